@@ -1,0 +1,98 @@
+"""`mocap-retrieval` command line. Unknown arguments are Beam pipeline options
+(--runner, --direct_num_workers, --direct_running_mode, ...) and pass through unchanged."""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import logging
+import sys
+
+__all__ = ["main", "build_parser"]
+
+
+def _add_limits(sp: argparse.ArgumentParser) -> None:
+    from mocap_retrieval.transforms.motion import Limits
+
+    d = Limits()
+    g = sp.add_argument_group("input limits (bad or hostile input becomes an error row, never a crash)")
+    g.add_argument("--max-file-bytes", type=int, default=d.max_file_bytes, help="one file or archive member (default %(default)s)")
+    g.add_argument("--max-frames", type=int, default=d.max_frames, help="default %(default)s")
+    g.add_argument("--max-joints", type=int, default=d.max_joints, help="joints or markers (default %(default)s)")
+    g.add_argument("--max-archive-members", type=int, default=d.max_archive_members, help="default %(default)s")
+    g.add_argument("--max-decompressed-bytes", type=int, default=d.max_decompressed_bytes, help="per archive (default %(default)s)")
+    g.add_argument("--max-compression-ratio", type=float, default=d.max_compression_ratio, help="per archive member (default %(default)s)")
+
+
+def _limits(args):
+    from mocap_retrieval.transforms.motion import Limits
+
+    return Limits(
+        max_file_bytes=args.max_file_bytes,
+        max_frames=args.max_frames,
+        max_joints=args.max_joints,
+        max_archive_members=args.max_archive_members,
+        max_decompressed_bytes=args.max_decompressed_bytes,
+        max_compression_ratio=args.max_compression_ratio,
+    )
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="mocap-retrieval",
+        description="Content-based motion-capture retrieval on Apache Beam. Arguments not listed here are Beam pipeline options.",
+    )
+    parser.add_argument("-v", "--verbose", action="store_true")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    ix = sub.add_parser("index", help="MoCap files -> Parquet signature table (+ error table)")
+    ix.add_argument("--input", action="append", required=True, metavar="GLOB", help="file pattern on any Beam filesystem; repeatable")
+    ix.add_argument("--output", required=True, metavar="DIR")
+    ix.add_argument("--labels", metavar="CSV", help="CSV with columns path,label[,performer][,source]; matched by file name")
+    ix.add_argument("--incremental", action="store_true", help="reuse rows of unchanged files from the table in DIR")
+    ix.add_argument("--bvh-units", default="auto", choices=["auto", "m", "cm", "mm", "inch", "cmu"], help="BVH declares no units (default: %(default)s, see README)")
+    ix.add_argument("--amc-fps", type=float, default=None, help="frame rate of AMC files (default: from a _<fps>.amc suffix, else 120)")
+    ix.add_argument("--indexed-at", default=None, help="ISO time to write as time_indexed (default: now)")
+    ix.add_argument("--num-shards", type=int, default=0, help="output shards (0 = runner decides)")
+    _add_limits(ix)
+    return parser
+
+
+def _reader_options(args) -> dict:
+    opts = {"bvh_units": args.bvh_units}
+    if getattr(args, "amc_fps", None):
+        opts["amc_fps"] = args.amc_fps
+    return opts
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args, beam_args = parser.parse_known_args(argv)
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    from apache_beam.options.pipeline_options import PipelineOptions
+
+    options = PipelineOptions(beam_args)
+    if args.command == "index":
+        from .index import IndexJob, run_index
+
+        job = IndexJob(
+            inputs=args.input,
+            output=args.output,
+            labels=args.labels,
+            incremental=args.incremental,
+            limits=_limits(args),
+            reader_options=_reader_options(args),
+            indexed_at=datetime.datetime.fromisoformat(args.indexed_at) if args.indexed_at else None,
+            num_shards=args.num_shards,
+        )
+        summary = run_index(job, options)
+        json.dump(summary, sys.stdout, indent=2, default=str)
+        sys.stdout.write("\n")
+        return 0
+    parser.error(f"unknown command {args.command}")
+    return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,101 @@
+"""Table directories: staging, atomic replacement, and reading the current version.
+
+A table directory holds `signatures-<generation>-SSSSS-of-NNNNN.parquet`,
+`errors-<generation>-...parquet` and `_table.json`, which names the current generation and
+its files. A run writes into `.staging-<generation>/`, moves the files in, then replaces
+`_table.json` in one rename, then deletes the previous generation: a reader that goes through
+`_table.json` (everything in this package does) never sees a half-written table. A plain glob
+`signatures-*.parquet` can see two generations for the moment between the rename and the
+delete; `current_files` is the way to read a table from outside.
+"""
+
+from __future__ import annotations
+
+import datetime
+import json
+import posixpath
+import uuid
+
+from apache_beam.io.filesystems import FileSystems
+
+__all__ = ["new_generation", "staging_dir", "commit_tables", "current_files", "read_table"]
+
+MANIFEST = "_table.json"
+TABLES = ("signatures", "errors")
+
+
+def new_generation() -> str:
+    now = datetime.datetime.now(datetime.timezone.utc)
+    return now.strftime("g%Y%m%dT%H%M%S") + "-" + uuid.uuid4().hex[:6]
+
+
+def staging_dir(directory: str, generation: str) -> str:
+    return FileSystems.join(directory, f".staging-{generation}")
+
+
+def _match(pattern: str) -> list[str]:
+    try:
+        return sorted(m.path for m in FileSystems.match([pattern])[0].metadata_list)
+    except Exception:
+        return []
+
+
+def _read_manifest(directory: str) -> dict | None:
+    path = FileSystems.join(directory, MANIFEST)
+    if not FileSystems.exists(path):
+        return None
+    with FileSystems.open(path) as f:
+        return json.loads(f.read().decode("utf-8"))
+
+
+def current_files(directory: str, table: str = "signatures") -> list[str]:
+    """The Parquet files of the current version of `table` in `directory` ([] if none)."""
+    manifest = _read_manifest(directory)
+    if manifest is not None:
+        return [FileSystems.join(directory, name) for name in manifest["files"].get(table, [])]
+    return _match(FileSystems.join(directory, f"{table}-*.parquet"))
+
+
+def commit_tables(directory: str, generation: str, extra: dict | None = None) -> dict:
+    """Move the staged files of `generation` into `directory` and make them the current table."""
+    stage = staging_dir(directory, generation)
+    previous = {t: set(current_files(directory, t)) | set(_match(FileSystems.join(directory, f"{t}-*.parquet"))) for t in TABLES}
+    files: dict[str, list[str]] = {}
+    for table in TABLES:
+        staged = _match(FileSystems.join(stage, f"{table}-*.parquet"))
+        names = [posixpath.basename(p) for p in staged]
+        if staged:
+            FileSystems.rename(staged, [FileSystems.join(directory, n) for n in names])
+        files[table] = names
+    manifest = {"generation": generation, "files": files, "committed": datetime.datetime.now(datetime.timezone.utc).isoformat()}
+    manifest.update(extra or {})
+    tmp = FileSystems.join(directory, f".{MANIFEST}.{generation}")
+    with FileSystems.create(tmp) as f:
+        f.write(json.dumps(manifest, indent=2, sort_keys=True).encode("utf-8"))
+    FileSystems.rename([tmp], [FileSystems.join(directory, MANIFEST)])  # the switch-over
+    new = {FileSystems.join(directory, n) for names in files.values() for n in names}
+    stale = sorted(p for t in TABLES for p in previous[t] if p not in new)
+    if stale:
+        FileSystems.delete(stale)
+    try:
+        FileSystems.delete([stage])
+    except Exception:
+        pass
+    return manifest
+
+
+def read_table(directory: str, table: str = "signatures"):
+    """The current table as one pyarrow.Table (for notebooks, tests and small indexes)."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from mocap_retrieval.schemas import ERROR_SCHEMA, SIGNATURE_SCHEMA
+
+    schema = SIGNATURE_SCHEMA if table == "signatures" else ERROR_SCHEMA
+    parts = []
+    for path in current_files(directory, table):
+        with FileSystems.open(path) as f:
+            parts.append(pq.read_table(f))
+    if not parts:
+        return schema.empty_table()
+    return pa.concat_tables(parts, promote_options="default")

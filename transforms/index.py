@@ -1,0 +1,481 @@
+"""Beam transforms that turn MoCap files into signature-table and error-table rows.
+
+    MatchInputFiles(patterns)            -> FileInfo per matched file (deduplicated)
+    ExpandClips(limits)                  -> ClipTask per clip (archive members expanded) | error
+    IndexClips(labels, limits, ...)      -> ("signature", row) | ("error", row)
+    IndexMotionFiles(patterns, ...)      -> the three above, composed
+    IncrementalIndex(patterns, existing) -> only new/changed files recomputed, others reused
+    WriteIndexTables(staging_dir)        -> signatures-*.parquet and errors-*.parquet
+
+Results and errors travel as ONE stream of (kind, row) pairs and are split only at the sink,
+because some runners (the DaskRunner) do not separate tagged outputs.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime
+import hashlib
+import logging
+import posixpath
+from dataclasses import dataclass
+from typing import Iterable
+
+import apache_beam as beam
+from apache_beam.io.filesystems import FileSystems
+from apache_beam.metrics import Metrics
+
+from ..schemas import ERROR_SCHEMA, SIGNATURE_SCHEMA, schema_with_metadata
+from .motion import Limits, MotionError
+from .readers import format_for_name, is_archive_name, read_motion_bytes
+from .rows import LabelInfo, Provenance, content_hash, error_row, lookup_label, signature_row
+from .signature import SIGNATURE_FORMAT_VERSION
+
+__all__ = [
+    "FileInfo",
+    "ClipTask",
+    "MatchInputFiles",
+    "ExpandClips",
+    "IndexClips",
+    "IndexMotionFiles",
+    "IncrementalIndex",
+    "WriteIndexTables",
+    "SIGNATURE",
+    "ERROR",
+]
+
+SIGNATURE = "signature"
+ERROR = "error"
+NAMESPACE = "mocap_retrieval.index"
+# Files a clip reader may need beside it; inside archives they travel with the member.
+SIBLING_SUFFIXES = (".asf", ".urdf")
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class FileInfo:
+    path: str
+    size: int
+    mtime: float
+    sha256: str | None = None  # set once the file's bytes have been read
+
+
+@dataclass(frozen=True)
+class ClipTask:
+    """One clip to read: a plain file (data None: read by the worker) or an archive member."""
+
+    source_path: str
+    container: FileInfo
+    data: bytes | None = None
+    siblings: tuple[tuple[str, bytes], ...] = ()  # archive members beside it (.asf, .urdf)
+
+
+def _provenance(task_or_file, source_path: str | None = None) -> Provenance:
+    f = task_or_file.container if isinstance(task_or_file, ClipTask) else task_or_file
+    src = source_path or (task_or_file.source_path if isinstance(task_or_file, ClipTask) else f.path)
+    return Provenance(
+        source_path=src, container_path=f.path, container_size=f.size, container_mtime=f.mtime, container_hash=f.sha256
+    )
+
+
+def _match_pattern(pattern: str) -> Iterable[FileInfo]:
+    try:
+        results = FileSystems.match([pattern])
+    except Exception as exc:  # a pattern that matches nothing is not a file: log it, do not fail
+        log.warning("input pattern %s matched nothing (%s)", pattern, exc)
+        return
+    for m in results[0].metadata_list:
+        if m.path.endswith("/"):
+            continue
+        yield FileInfo(path=m.path, size=int(m.size_in_bytes), mtime=float(m.last_updated_in_seconds or 0.0))
+
+
+class MatchInputFiles(beam.PTransform):
+    """File patterns (any Beam filesystem) -> one FileInfo per distinct matched file."""
+
+    def __init__(self, patterns: Iterable[str]):
+        super().__init__()
+        self.patterns = list(patterns)
+
+    def expand(self, pbegin):
+        return (
+            pbegin
+            | "Patterns" >> beam.Create(self.patterns)
+            | "Match" >> beam.FlatMap(_match_pattern)
+            | "ByPath" >> beam.Map(lambda f: (f.path, f))
+            | "Dedupe" >> beam.CombinePerKey(lambda fs: min(fs, key=lambda f: (f.size, f.mtime)) if fs else None)
+            | "Values" >> beam.Values()
+        )
+
+
+def _read_file(path: str, limit: int) -> bytes:
+    with FileSystems.open(path, compression_type="uncompressed") as f:
+        data = f.read(limit + 1)
+    if len(data) > limit:
+        raise MotionError("limit_exceeded", f"{path}: larger than the limit of {limit} bytes")
+    return data
+
+
+class _ExpandClipsFn(beam.DoFn):
+    def __init__(self, limits: Limits):
+        self.limits = limits
+        self.files = Metrics.counter(NAMESPACE, "files")
+        self.archives = Metrics.counter(NAMESPACE, "archives")
+
+    def process(self, f: FileInfo):
+        self.files.inc()
+        if is_archive_name(f.path):
+            self.archives.inc()
+            yield from self._expand_archive(f)
+        elif format_for_name(f.path) is None:
+            kind = "not_a_clip" if f.path.lower().endswith(SIBLING_SUFFIXES + (".csv", ".json", ".md")) else "unsupported_format"
+            what = "a skeleton or auxiliary file, read only beside the clips that need it" if kind == "not_a_clip" else "no reader for this file type"
+            yield (ERROR, error_row(_provenance(f), "match", MotionError(kind, f"{f.path}: {what}"), _NOW()))
+        else:
+            yield ClipTask(source_path=f.path, container=f)
+
+    def _expand_archive(self, f: FileInfo):
+        from .readers import archives
+
+        try:
+            f_limit = max(self.limits.max_file_bytes, self.limits.max_decompressed_bytes)
+            self.limits.check("archive bytes", f.size, f_limit)
+            data = _read_file(f.path, f_limit)
+            f = dataclasses.replace(f, sha256=hashlib.sha256(data).hexdigest())
+            members = list(archives.iter_members(data, f.path, self.limits))
+        except MotionError as exc:
+            yield (ERROR, error_row(_provenance(f), "archive", exc, _NOW()))
+            return
+        except Exception as exc:
+            yield (ERROR, error_row(_provenance(f), "archive", MotionError("parse_error", f"{f.path}: {exc}"), _NOW()))
+            return
+        for name, member in members:
+            if isinstance(member, MotionError):
+                yield (ERROR, error_row(_provenance(f, name), "archive", member, _NOW()))
+                continue
+            member_bytes, opener = member
+            siblings = ()
+            if format_for_name(name) in ("amc", "deepmimic"):
+                siblings = tuple(_archive_siblings(opener))
+            yield ClipTask(source_path=name, container=f, data=member_bytes, siblings=siblings)
+
+
+def _archive_siblings(opener) -> Iterable[tuple[str, bytes]]:
+    lister = getattr(opener, "list", None)
+    for n in (lister() if lister else []):
+        if n.lower().endswith(SIBLING_SUFFIXES):
+            try:
+                yield n, opener(n)
+            except MotionError:
+                continue
+
+
+class ExpandClips(beam.PTransform):
+    """FileInfo -> ClipTask per clip (archive members read in place) or an ("error", row)."""
+
+    def __init__(self, limits: Limits | None = None):
+        super().__init__()
+        self.limits = limits or Limits()
+
+    def expand(self, files):
+        return files | "Expand" >> beam.ParDo(_ExpandClipsFn(self.limits))
+
+
+class _RecordingOpener:
+    """Opens files beside a clip and remembers what it read, for the content hash and provenance."""
+
+    def __init__(self, task: ClipTask, limits: Limits):
+        self.task = task
+        self.limits = limits
+        self.read: list[tuple[str, bytes, str]] = []  # (name, bytes, "path|size|mtime")
+        self._archive = dict(task.siblings)
+
+    def list(self) -> list[str]:
+        if self.task.data is not None:
+            return sorted(self._archive)
+        folder = posixpath.dirname(self.task.source_path)
+        try:
+            found = FileSystems.match([FileSystems.join(folder, "*")])[0].metadata_list
+        except Exception:
+            return []
+        return sorted(posixpath.basename(m.path) for m in found)
+
+    def __call__(self, basename: str) -> bytes:
+        if "/" in basename or basename in ("", ".", ".."):
+            raise MotionError("missing_sibling", f"bad sibling name {basename!r}")
+        if self.task.data is not None:  # archive member: siblings came with it
+            if basename not in self._archive:
+                raise MotionError("missing_sibling", f"{basename} not found beside {self.task.source_path}")
+            data = self._archive[basename]
+            path = posixpath.join(posixpath.dirname(self.task.source_path), basename)
+            self.read.append((basename, data, f"{path}|{len(data)}|0"))
+            return data
+        path = FileSystems.join(posixpath.dirname(self.task.source_path), basename)
+        try:
+            meta = FileSystems.match([path])[0].metadata_list
+        except Exception:
+            meta = []
+        if not meta:
+            raise MotionError("missing_sibling", f"{basename} not found beside {self.task.source_path}")
+        self.limits.check_bytes(meta[0].size_in_bytes)
+        data = _read_file(path, self.limits.max_file_bytes)
+        self.read.append((basename, data, f"{path}|{meta[0].size_in_bytes}|{float(meta[0].last_updated_in_seconds or 0.0)!r}"))
+        return data
+
+
+def _NOW() -> datetime.datetime:
+    from .rows import utc_now
+
+    return utc_now()
+
+
+class _IndexClipFn(beam.DoFn):
+    def __init__(self, labels: dict[str, LabelInfo] | None, limits: Limits, reader_options: dict, indexed_at):
+        self.labels = labels or {}
+        self.limits = limits
+        self.reader_options = dict(reader_options or {})
+        self.indexed_at = indexed_at
+        self.clips = Metrics.counter(NAMESPACE, "clips")
+        self.errors = Metrics.counter(NAMESPACE, "errors")
+
+    def _error(self, prov: Provenance, stage: str, exc: MotionError):
+        self.errors.inc()
+        Metrics.counter(NAMESPACE, f"errors_{exc.kind}").inc()
+        return (ERROR, error_row(prov, stage, exc, self.indexed_at or _NOW()))
+
+    def process(self, item):
+        if not isinstance(item, ClipTask):  # an error row from an earlier stage passes through
+            if isinstance(item, tuple) and item[0] == ERROR:
+                self.errors.inc()
+                Metrics.counter(NAMESPACE, f"errors_{item[1]['error_kind']}").inc()
+            yield item
+            return
+        task = item
+        prov = _provenance(task)
+        try:
+            if task.data is not None:
+                data = task.data
+            else:
+                data = _read_file(task.source_path, self.limits.max_file_bytes)
+                task = dataclasses.replace(task, container=dataclasses.replace(task.container, sha256=hashlib.sha256(data).hexdigest()))
+                prov = _provenance(task)
+        except MotionError as exc:
+            yield self._error(prov, "read", exc)
+            return
+        except Exception as exc:
+            yield self._error(prov, "read", MotionError("io_error", f"{task.source_path}: {exc}"))
+            return
+        opener = _RecordingOpener(task, self.limits)
+        try:
+            motion = read_motion_bytes(data, task.source_path, limits=self.limits, open_sibling=opener, **self.reader_options)
+        except MotionError as exc:
+            yield self._error(prov, "read", exc)
+            return
+        except Exception as exc:  # never crash the pipeline on a reader bug; say so instead
+            yield self._error(prov, "read", MotionError("internal_error", f"{type(exc).__name__}: {exc}"))
+            return
+        prov = dataclasses.replace(
+            prov,
+            content_hash=content_hash(data, [b for _, b, _ in opener.read]),
+            dependencies=tuple(d for _, _, d in opener.read),
+        )
+        try:
+            row = signature_row(motion, prov, lookup_label(self.labels, task.source_path), self.indexed_at or _NOW())
+        except MotionError as exc:
+            yield self._error(prov, "signature", exc)
+            return
+        except Exception as exc:
+            yield self._error(prov, "signature", MotionError("internal_error", f"{type(exc).__name__}: {exc}"))
+            return
+        self.clips.inc()
+        yield (SIGNATURE, row)
+
+
+class IndexClips(beam.PTransform):
+    """ClipTask (or a passing error) -> ("signature", row) | ("error", row).
+
+    labels: {file name: LabelInfo} (see rows.parse_labels); indexed_at: the time written into
+    time_indexed (pass a fixed value for byte-identical re-runs); reader_options: e.g.
+    {"bvh_units": "cm"}.
+    """
+
+    def __init__(self, labels=None, limits: Limits | None = None, reader_options=None, indexed_at=None):
+        super().__init__()
+        self.labels = labels
+        self.limits = limits or Limits()
+        self.reader_options = reader_options or {}
+        self.indexed_at = indexed_at
+
+    def expand(self, tasks):
+        return tasks | "Index" >> beam.ParDo(_IndexClipFn(self.labels, self.limits, self.reader_options, self.indexed_at))
+
+
+class IndexMotionFiles(beam.PTransform):
+    """File patterns -> ("signature", row) | ("error", row), every matched file accounted for."""
+
+    def __init__(self, patterns, labels=None, limits=None, reader_options=None, indexed_at=None):
+        super().__init__()
+        self.patterns = list(patterns)
+        self.labels, self.limits, self.reader_options, self.indexed_at = labels, limits or Limits(), reader_options, indexed_at
+
+    def expand(self, pbegin):
+        files = pbegin | "MatchFiles" >> MatchInputFiles(self.patterns)
+        return files | "FromFiles" >> _IndexFiles(self.labels, self.limits, self.reader_options, self.indexed_at)
+
+
+class _IndexFiles(beam.PTransform):
+    def __init__(self, labels, limits, reader_options, indexed_at):
+        super().__init__()
+        self.labels, self.limits, self.reader_options, self.indexed_at = labels, limits, reader_options, indexed_at
+
+    def expand(self, files):
+        return (
+            files
+            | "ExpandClips" >> ExpandClips(self.limits)
+            # Archive members come out of one DoFn call: spread them over workers.
+            | "Spread" >> beam.Reshuffle()
+            | "IndexClips" >> IndexClips(self.labels, self.limits, self.reader_options, self.indexed_at)
+        )
+
+
+# ---------------------------------------------------------------------------------------------
+# Incremental re-indexing
+
+
+def _sha256_file(path: str, limit: int) -> str:
+    h = hashlib.sha256()
+    total = 0
+    with FileSystems.open(path, compression_type="uncompressed") as f:
+        while chunk := f.read(1 << 20):
+            total += len(chunk)
+            if total > limit:
+                raise MotionError("limit_exceeded", f"{path}: larger than {limit} bytes")
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _dependencies_unchanged(rows: list[dict]) -> bool:
+    for row in rows:
+        for dep in row.get("dependencies") or []:
+            path, size, mtime = dep.rsplit("|", 2)
+            if mtime == "0":  # inside the same archive: covered by the container's own check
+                continue
+            try:
+                meta = FileSystems.match([path])[0].metadata_list
+            except Exception:
+                return False
+            if not meta or meta[0].size_in_bytes != int(size) or repr(float(meta[0].last_updated_in_seconds or 0.0)) != mtime:
+                return False
+    return True
+
+
+class _DecideFn(beam.DoFn):
+    """Per container path: reuse stored rows, or send the file to be (re)indexed."""
+
+    def __init__(self, limits: Limits):
+        self.limits = limits
+        self.counters = {k: Metrics.counter(NAMESPACE, f"incremental_{k}") for k in ("new", "changed", "unchanged", "touched", "deleted")}
+
+    def process(self, element):
+        path, (files, old) = element
+        files, old = list(files), list(old)
+        if not files:
+            self.counters["deleted"].inc()
+            return
+        f = files[0]
+        if not old:
+            self.counters["new"].inc()
+            yield ("process", f)
+            return
+        rows = [r for _, r in old]
+        current_version = all(r.get("signature_version") == SIGNATURE_FORMAT_VERSION for r in rows)
+        same_stat = all(r["container_size"] == f.size and r["container_mtime"] == f.mtime for r in rows)
+        if current_version and same_stat and _dependencies_unchanged(rows):
+            self.counters["unchanged"].inc()
+            for kind_row in old:
+                yield ("reuse", kind_row)
+            return
+        if current_version and _dependencies_unchanged(rows) and all(r["container_size"] == f.size for r in rows):
+            # Same size, new mtime: compare content before recomputing anything.
+            stored = {r.get("container_hash") for r in rows}
+            try:
+                now = _sha256_file(f.path, max(self.limits.max_file_bytes, self.limits.max_decompressed_bytes))
+            except Exception:
+                now = None
+            if now is not None and stored == {now}:
+                self.counters["touched"].inc()
+                for kind, r in old:
+                    yield ("reuse", (kind, dict(r, container_mtime=f.mtime)))
+                return
+        self.counters["changed"].inc()
+        yield ("process", f)
+
+
+class IncrementalIndex(beam.PTransform):
+    """Like IndexMotionFiles, but rows of files whose size and mtime (then content hash) are
+    unchanged since `existing` are reused; rows of files that are gone are dropped.
+
+    existing: PCollection of ("signature" | "error", row) from the current tables.
+    """
+
+    def __init__(self, patterns, existing, labels=None, limits=None, reader_options=None, indexed_at=None):
+        super().__init__()
+        self.patterns = list(patterns)
+        self.existing = existing
+        self.labels, self.limits, self.reader_options, self.indexed_at = labels, limits or Limits(), reader_options, indexed_at
+
+    def expand(self, pbegin):
+        files = pbegin | "MatchFiles" >> MatchInputFiles(self.patterns)
+        keyed_files = files | "KeyFiles" >> beam.Map(lambda f: (f.path, f))
+        keyed_old = self.existing | "KeyOld" >> beam.Map(lambda kr: (kr[1]["container_path"], kr))
+        decisions = (
+            {"files": keyed_files, "old": keyed_old}
+            | "Join" >> beam.CoGroupByKey()
+            | "Decide" >> beam.ParDo(_DecideFn(self.limits)).with_input_types(tuple)
+        )
+        # Two Filters rather than tagged outputs: some runners do not separate tags.
+        reused = decisions | "Reused" >> beam.Filter(lambda d: d[0] == "reuse") | "ReusedRows" >> beam.Map(lambda d: d[1])
+        to_index = decisions | "ToIndex" >> beam.Filter(lambda d: d[0] == "process") | "Files" >> beam.Map(lambda d: d[1])
+        fresh = to_index | "IndexChanged" >> _IndexFiles(self.labels, self.limits, self.reader_options, self.indexed_at)
+        return (reused, fresh) | "All" >> beam.Flatten()
+
+
+# ---------------------------------------------------------------------------------------------
+# Sinks
+
+
+class WriteIndexTables(beam.PTransform):
+    """("signature" | "error", row) -> <prefix>signatures-*.parquet and <prefix>errors-*.parquet.
+
+    Writes into `directory` (a staging directory; `pipelines.tables.commit_tables` swaps it in).
+    """
+
+    def __init__(self, directory: str, num_shards: int = 0, generation: str = ""):
+        super().__init__()
+        self.directory = directory
+        self.num_shards = num_shards
+        self.suffix = f"-{generation}" if generation else ""
+
+    def expand(self, rows):
+        from apache_beam.io.parquetio import WriteToParquet
+
+        sig_schema = schema_with_metadata(SIGNATURE_SCHEMA, "signatures", signature_version=SIGNATURE_FORMAT_VERSION)
+        err_schema = schema_with_metadata(ERROR_SCHEMA, "errors", signature_version=SIGNATURE_FORMAT_VERSION)
+        sigs = (
+            rows
+            | "Signatures" >> beam.Filter(lambda kr: kr[0] == SIGNATURE)
+            | "SigRow" >> beam.Map(lambda kr: {k: kr[1].get(k) for k in sig_schema.names})
+        )
+        errs = (
+            rows
+            | "Errors" >> beam.Filter(lambda kr: kr[0] == ERROR)
+            | "ErrRow" >> beam.Map(lambda kr: {k: kr[1].get(k) for k in err_schema.names})
+        )
+        w_sig = sigs | "WriteSignatures" >> WriteToParquet(
+            FileSystems.join(self.directory, f"signatures{self.suffix}"), sig_schema, file_name_suffix=".parquet", num_shards=self.num_shards
+        )
+        w_err = errs | "WriteErrors" >> WriteToParquet(
+            FileSystems.join(self.directory, f"errors{self.suffix}"), err_schema, file_name_suffix=".parquet", num_shards=self.num_shards
+        )
+        return w_sig, w_err

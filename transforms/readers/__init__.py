@@ -1,0 +1,152 @@
+"""Motion readers (Beam-free): one function per format, one dispatcher.
+
+    read_motion(path)                      -> Motion  (local file, or "<archive>/<member>")
+    read_motion_bytes(data, name, ...)     -> Motion  (what the Beam transforms call)
+
+Archives (.zip, .tar, .tar.gz/.tgz) are read in place; their members are named
+"<archive>/<member>". Every failure is a `MotionError` with a kind from `ERROR_KINDS`.
+"""
+
+from __future__ import annotations
+
+import os
+import posixpath
+from typing import Callable, Iterator
+
+from ..motion import Limits, Motion, MotionError
+from .base import ReadContext, local_sibling_opener
+
+__all__ = [
+    "read_motion",
+    "read_motion_bytes",
+    "format_for_name",
+    "is_archive_name",
+    "is_clip_name",
+    "CLIP_FORMATS",
+    "ReadContext",
+]
+
+# Extension -> format. Skeleton-only and auxiliary files (.asf, .urdf) are not clips.
+_EXTENSIONS = {
+    ".bvh": "bvh",
+    ".amc": "amc",
+    ".c3d": "c3d",
+    ".trc": "trc",
+    ".npy": "npy",
+    ".npz": "npz",
+    ".txt": "deepmimic",  # DeepMimic motion JSON; other .txt content is a parse_error
+}
+_ARCHIVE_SUFFIXES = (".zip", ".tar", ".tar.gz", ".tgz")
+CLIP_FORMATS = tuple(sorted(set(_EXTENSIONS.values())))
+
+
+def format_for_name(name: str) -> str | None:
+    lower = name.lower()
+    return _EXTENSIONS.get(os.path.splitext(lower)[1])
+
+
+def is_archive_name(name: str) -> bool:
+    return name.lower().endswith(_ARCHIVE_SUFFIXES)
+
+
+def is_clip_name(name: str) -> bool:
+    return format_for_name(name) is not None
+
+
+def _reader(fmt: str):
+    # Imported lazily so that one broken optional reader never blocks the others.
+    if fmt == "bvh":
+        from .bvh import read_bvh
+
+        return read_bvh
+    if fmt == "amc":
+        from .asf_amc import read_amc
+
+        return read_amc
+    if fmt == "c3d":
+        from .c3d import read_c3d
+
+        return read_c3d
+    if fmt == "trc":
+        from .trc import read_trc
+
+        return read_trc
+    if fmt in ("npy", "npz"):
+        from .arrays import read_array
+
+        return read_array
+    if fmt == "deepmimic":
+        from .deepmimic import read_deepmimic
+
+        return read_deepmimic
+    raise MotionError("unsupported_format", f"no reader for format {fmt!r}")
+
+
+def read_motion_bytes(
+    data: bytes,
+    name: str,
+    *,
+    limits: Limits | None = None,
+    open_sibling: Callable[[str], bytes] | None = None,
+    **options,
+) -> Motion:
+    """Parse one clip from its bytes. `name` picks the format (by extension) and becomes
+    `Motion.source`; `open_sibling` fetches files beside it (the ASF of an AMC)."""
+    limits = limits or Limits()
+    fmt = format_for_name(name)
+    if fmt is None:
+        raise MotionError("unsupported_format", f"{name}: not a supported motion file (by extension)")
+    limits.check_bytes(len(data))
+    if len(data) == 0:
+        raise MotionError("empty", f"{name}: file is empty")
+    ctx = ReadContext(name=name, limits=limits, open_sibling=open_sibling, options=options)
+    try:
+        motion = _reader(fmt)(data, ctx)
+    except MotionError:
+        raise
+    except (MemoryError, RecursionError) as exc:
+        raise MotionError("limit_exceeded", f"{name}: {type(exc).__name__} while parsing") from exc
+    except Exception as exc:  # a reader bug or an unanticipated malformation: never crash the caller
+        raise MotionError("parse_error", f"{name}: {type(exc).__name__}: {exc}") from exc
+    if motion.frame_count == 0 or motion.joint_count == 0:
+        raise MotionError("empty", f"{name}: no frames or no joints")
+    return motion
+
+
+def read_motion(path: str | os.PathLike, *, limits: Limits | None = None, **options) -> Motion:
+    """Read a local motion file, or a member of a local archive given as "<archive>/<member>"."""
+    from . import archives
+
+    limits = limits or Limits()
+    path = os.fspath(path)
+    split = archives.split_archive_path(path)
+    if split is not None:
+        archive_path, member = split
+        data, opener = archives.read_member(archive_path, member, limits)
+        return read_motion_bytes(data, path, limits=limits, open_sibling=opener, **options)
+    try:
+        size = os.path.getsize(path)
+    except OSError as exc:
+        raise MotionError("io_error", f"{path}: {exc.strerror or exc}") from None
+    limits.check_bytes(size)
+    with open(path, "rb") as f:
+        data = f.read()
+    return read_motion_bytes(data, path, limits=limits, open_sibling=local_sibling_opener(path, limits), **options)
+
+
+def iter_archive_motions(path: str, *, limits: Limits | None = None, **options) -> Iterator[tuple[str, Motion | MotionError]]:
+    """Every clip member of a local archive, as (source name, Motion or the MotionError)."""
+    from . import archives
+
+    limits = limits or Limits()
+    with open(path, "rb") as f:
+        data = f.read()
+    for member_name, member in archives.iter_members(data, path, limits):
+        if isinstance(member, MotionError):
+            yield member_name, member
+            continue
+        member_bytes, opener = member
+        try:
+            yield member_name, read_motion_bytes(member_bytes, member_name, limits=limits, open_sibling=opener, **options)
+        except MotionError as exc:
+            yield member_name, exc

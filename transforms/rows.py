@@ -1,0 +1,203 @@
+"""Turning motions and signatures into table rows, and back (Beam-free).
+
+Rows are plain dicts keyed by the columns of `mocap_retrieval.schemas` (what Beam's parquetio
+writes and reads). The Beam transforms in `index.py` only move these dicts around.
+"""
+
+from __future__ import annotations
+
+import csv
+import datetime
+import hashlib
+import io
+import posixpath
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..schemas import ERROR_SCHEMA, SIGNATURE_CONFIG_NAMES, SIGNATURE_SCHEMA
+from .motion import Motion, MotionError
+from .signature import N_FEATURES, SIGNATURE_FORMAT_VERSION, Signature, compute_signatures
+
+__all__ = [
+    "Provenance",
+    "LabelInfo",
+    "parse_labels",
+    "lookup_label",
+    "clip_id_for",
+    "signature_row",
+    "error_row",
+    "signature_from_row",
+    "utc_now",
+]
+
+
+def utc_now() -> datetime.datetime:
+    return datetime.datetime.now(datetime.timezone.utc).replace(microsecond=0)
+
+
+@dataclass(frozen=True)
+class Provenance:
+    """Where a clip came from; enough to decide on a later run whether it changed."""
+
+    source_path: str
+    container_path: str
+    container_size: int
+    container_mtime: float
+    content_hash: str = ""
+    container_hash: str | None = None
+    dependencies: tuple[str, ...] = field(default_factory=tuple)  # "path|size|mtime"
+
+    def base(self) -> dict:
+        return {
+            "source_path": self.source_path,
+            "container_path": self.container_path,
+            "container_size": int(self.container_size),
+            "container_mtime": float(self.container_mtime),
+            "container_hash": self.container_hash,
+        }
+
+
+@dataclass(frozen=True)
+class LabelInfo:
+    label: str | None = None
+    performer: str | None = None
+    dataset: str | None = None
+
+
+def parse_labels(text: str) -> dict[str, LabelInfo]:
+    """Labels CSV (columns path,label[,performer][,source]) -> {file name: LabelInfo}.
+
+    A clip matches the row whose file name equals the clip's file name (unique in the shared
+    data); a file name that appears twice with different labels is ambiguous and dropped.
+    """
+    reader = csv.DictReader(io.StringIO(text))
+    if reader.fieldnames is None or "path" not in reader.fieldnames or "label" not in reader.fieldnames:
+        raise ValueError("labels CSV needs at least the columns 'path' and 'label'")
+    out: dict[str, LabelInfo] = {}
+    ambiguous: set[str] = set()
+    for row in reader:
+        name = posixpath.basename((row.get("path") or "").replace("\\", "/"))
+        if not name:
+            continue
+        info = LabelInfo(
+            label=(row.get("label") or None),
+            performer=(row.get("performer") or None),
+            dataset=(row.get("source") or None),
+        )
+        if name in out and out[name] != info:
+            ambiguous.add(name)
+        out[name] = info
+    for name in ambiguous:
+        del out[name]
+    return out
+
+
+def lookup_label(labels: dict[str, LabelInfo] | None, source_path: str) -> LabelInfo:
+    if not labels:
+        return LabelInfo()
+    return labels.get(posixpath.basename(source_path.replace("\\", "/")), LabelInfo())
+
+
+def content_hash(data: bytes, dependency_bytes: list[bytes] = ()) -> str:
+    h = hashlib.sha256(data)
+    for dep in dependency_bytes:
+        h.update(b"\0dep\0")
+        h.update(hashlib.sha256(dep).digest())
+    return h.hexdigest()
+
+
+def clip_id_for(content_hash_hex: str) -> str:
+    # Derived from content only: identical bytes give the same id wherever they are stored.
+    return "clip-" + content_hash_hex[:24]
+
+
+def _flat(sig: Signature) -> tuple[int, list[float], list[float]]:
+    return sig.rows, sig.features.reshape(-1).tolist(), sig.histogram.tolist()
+
+
+def signature_row(
+    motion: Motion,
+    provenance: Provenance,
+    label: LabelInfo,
+    indexed_at: datetime.datetime,
+    configs=SIGNATURE_CONFIG_NAMES,
+) -> dict:
+    """One signature-table row; raises MotionError if no configuration yields a signature
+    that the default retrieval can use (paper and generic both fail)."""
+    from .canonical import canonical_family
+
+    sigs = compute_signatures(motion, configs)
+    usable = [c for c in ("paper", "generic") if c in sigs and not isinstance(sigs[c], MotionError)]
+    if not usable:
+        first = next(v for v in sigs.values() if isinstance(v, MotionError))
+        raise first
+    fam = canonical_family(motion.joint_names)
+    row = provenance.base()
+    row.update(
+        clip_id=clip_id_for(provenance.content_hash),
+        content_hash=provenance.content_hash,
+        dependencies=list(provenance.dependencies),
+        format=motion.format,
+        joint_count=motion.joint_count,
+        joint_names=list(motion.joint_names),
+        root_joint=(motion.joint_names[motion.root] if motion.root is not None else None),
+        frame_count=motion.frame_count,
+        fps=float(motion.fps),
+        duration_s=float(motion.duration_s),
+        unit_scale=float(motion.unit_scale),
+        reader_notes=list(motion.notes),
+        label=label.label,
+        performer=label.performer,
+        dataset=label.dataset,
+        canonical_family=fam[0] if fam else None,
+        signature_version=SIGNATURE_FORMAT_VERSION,
+        time_indexed=indexed_at,
+    )
+    for c in SIGNATURE_CONFIG_NAMES:
+        sig = sigs.get(c)
+        if isinstance(sig, Signature):
+            rows, feats, hist = _flat(sig)
+            row.update({f"{c}_rows": rows, f"{c}_features": feats, f"{c}_histogram": hist, f"{c}_error": None})
+        else:
+            err = f"{sig.kind}: {sig.message}" if isinstance(sig, MotionError) else "not computed"
+            row.update({f"{c}_rows": None, f"{c}_features": None, f"{c}_histogram": None, f"{c}_error": err})
+    return row
+
+
+def error_row(provenance: Provenance, stage: str, exc: MotionError, indexed_at: datetime.datetime) -> dict:
+    row = provenance.base()
+    row.update(
+        stage=stage,
+        error_kind=exc.kind,
+        message=exc.message,
+        signature_version=SIGNATURE_FORMAT_VERSION,
+        time_indexed=indexed_at,
+    )
+    return row
+
+
+def signature_from_row(row: dict, config: str) -> Signature | None:
+    """The stored signature of one configuration, or None if the row has none."""
+    rows = row.get(f"{config}_rows")
+    if rows is None:
+        return None
+    feats = np.asarray(row[f"{config}_features"], dtype=np.float32).reshape(int(rows), N_FEATURES)
+    hist = np.asarray(row[f"{config}_histogram"], dtype=np.float32)
+    layout = "canonical" if config == "canonical" else "registered"
+    return Signature(
+        features=feats, histogram=hist, pairs=np.zeros((int(rows), 2), np.int32), point_names=(),
+        config=config, layout=layout, version=row.get("signature_version", SIGNATURE_FORMAT_VERSION),
+    )
+
+
+def check_row(row: dict, schema=SIGNATURE_SCHEMA) -> None:
+    """Raises if a row does not have exactly the schema's columns (used by tests)."""
+    missing = set(schema.names) - set(row)
+    extra = set(row) - set(schema.names)
+    if missing or extra:
+        raise ValueError(f"row columns differ from schema: missing {sorted(missing)}, extra {sorted(extra)}")
+
+
+SIGNATURE_COLUMNS = tuple(SIGNATURE_SCHEMA.names)
+ERROR_COLUMNS = tuple(ERROR_SCHEMA.names)
