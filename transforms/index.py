@@ -118,10 +118,14 @@ def _read_file(path: str, limit: int) -> bytes:
 
 
 class _ExpandClipsFn(beam.DoFn):
-    def __init__(self, limits: Limits):
+    def __init__(self, limits: Limits, indexed_at=None):
         self.limits = limits
+        self.indexed_at = indexed_at
         self.files = Metrics.counter(NAMESPACE, "files")
         self.archives = Metrics.counter(NAMESPACE, "archives")
+
+    def _now(self):
+        return self.indexed_at or _NOW()
 
     def process(self, f: FileInfo):
         self.files.inc()
@@ -131,7 +135,7 @@ class _ExpandClipsFn(beam.DoFn):
         elif format_for_name(f.path) is None:
             kind = "not_a_clip" if f.path.lower().endswith(SIBLING_SUFFIXES + (".csv", ".json", ".md")) else "unsupported_format"
             what = "a skeleton or auxiliary file, read only beside the clips that need it" if kind == "not_a_clip" else "no reader for this file type"
-            yield (ERROR, error_row(_provenance(f), "match", MotionError(kind, f"{f.path}: {what}"), _NOW()))
+            yield (ERROR, error_row(_provenance(f), "match", MotionError(kind, f"{f.path}: {what}"), self._now()))
         else:
             yield ClipTask(source_path=f.path, container=f)
 
@@ -145,14 +149,14 @@ class _ExpandClipsFn(beam.DoFn):
             f = dataclasses.replace(f, sha256=hashlib.sha256(data).hexdigest())
             members = list(archives.iter_members(data, f.path, self.limits))
         except MotionError as exc:
-            yield (ERROR, error_row(_provenance(f), "archive", exc, _NOW()))
+            yield (ERROR, error_row(_provenance(f), "archive", exc, self._now()))
             return
         except Exception as exc:
-            yield (ERROR, error_row(_provenance(f), "archive", MotionError("parse_error", f"{f.path}: {exc}"), _NOW()))
+            yield (ERROR, error_row(_provenance(f), "archive", MotionError("parse_error", f"{f.path}: {exc}"), self._now()))
             return
         for name, member in members:
             if isinstance(member, MotionError):
-                yield (ERROR, error_row(_provenance(f, name), "archive", member, _NOW()))
+                yield (ERROR, error_row(_provenance(f, name), "archive", member, self._now()))
                 continue
             member_bytes, opener = member
             siblings = ()
@@ -174,12 +178,13 @@ def _archive_siblings(opener) -> Iterable[tuple[str, bytes]]:
 class ExpandClips(beam.PTransform):
     """FileInfo -> ClipTask per clip (archive members read in place) or an ("error", row)."""
 
-    def __init__(self, limits: Limits | None = None):
+    def __init__(self, limits: Limits | None = None, indexed_at=None):
         super().__init__()
         self.limits = limits or Limits()
+        self.indexed_at = indexed_at
 
     def expand(self, files):
-        return files | "Expand" >> beam.ParDo(_ExpandClipsFn(self.limits))
+        return files | "Expand" >> beam.ParDo(_ExpandClipsFn(self.limits, self.indexed_at))
 
 
 class _RecordingOpener:
@@ -332,7 +337,7 @@ class _IndexFiles(beam.PTransform):
     def expand(self, files):
         return (
             files
-            | "ExpandClips" >> ExpandClips(self.limits)
+            | "ExpandClips" >> ExpandClips(self.limits, self.indexed_at)
             # Archive members come out of one DoFn call: spread them over workers.
             | "Spread" >> beam.Reshuffle()
             | "IndexClips" >> IndexClips(self.labels, self.limits, self.reader_options, self.indexed_at)
@@ -378,8 +383,8 @@ class _DecideFn(beam.DoFn):
         self.counters = {k: Metrics.counter(NAMESPACE, f"incremental_{k}") for k in ("new", "changed", "unchanged", "touched", "deleted")}
 
     def process(self, element):
-        path, (files, old) = element
-        files, old = list(files), list(old)
+        path, grouped = element
+        files, old = list(grouped["files"]), list(grouped["old"])
         if not files:
             self.counters["deleted"].inc()
             return

@@ -1,0 +1,170 @@
+"""The index pipeline: transforms under TestPipeline, and the whole job with its tables."""
+
+from __future__ import annotations
+
+import datetime
+import os
+import shutil
+import time
+
+import apache_beam as beam
+import numpy as np
+import pytest
+from apache_beam.options.pipeline_options import PipelineOptions
+from apache_beam.testing.test_pipeline import TestPipeline
+from apache_beam.testing.util import BeamAssertException, assert_that
+
+from conftest import RUNNERS, random_walk_clip
+from mocap_retrieval.pipelines import tables
+from mocap_retrieval.pipelines.cli import main as cli_main
+from mocap_retrieval.pipelines.index import IndexJob, run_index
+from mocap_retrieval.schemas import ERROR_SCHEMA, SIGNATURE_SCHEMA
+from mocap_retrieval.transforms.index import ERROR, SIGNATURE, IndexMotionFiles
+
+FIXED_TIME = datetime.datetime(2026, 1, 1, tzinfo=datetime.timezone.utc)
+
+
+def accounted_for(expected_sources: dict[str, str]):
+    """Matcher: every expected source appears exactly once, as the given kind."""
+
+    def _check(actual):
+        got = {}
+        for kind, row in actual:
+            src = os.path.basename(row["source_path"])
+            if src in got:
+                raise BeamAssertException(f"{src} appears twice")
+            got[src] = kind
+        if got != expected_sources:
+            raise BeamAssertException(f"expected {expected_sources}, got {got}")
+
+    return _check
+
+
+def rows_follow_schema(actual):
+    for kind, row in actual:
+        schema = SIGNATURE_SCHEMA if kind == SIGNATURE else ERROR_SCHEMA
+        missing = [f.name for f in schema if f.name not in row or (row[f.name] is None and not f.nullable)]
+        if missing:
+            raise BeamAssertException(f"{row['source_path']}: missing {missing}")
+
+
+def test_index_transform_accounts_for_every_file(clip_dir):
+    expected = {
+        "walk_0.npy": SIGNATURE, "walk_1.npy": SIGNATURE, "walk_2.npy": SIGNATURE,
+        "kinect_0.trc": SIGNATURE, "broken.bvh": ERROR, "notes.csv": ERROR,
+    }  # fmt: skip
+    with TestPipeline() as p:
+        rows = p | IndexMotionFiles([str(clip_dir / "**")], indexed_at=FIXED_TIME)
+        assert_that(rows, accounted_for(expected))
+        assert_that(rows, rows_follow_schema, label="schema")
+
+
+def _run(inputs, out, *extra, beam_args=()):
+    argv = ["index", *sum((["--input", i] for i in inputs), []), "--output", str(out), *extra, *beam_args]
+    assert cli_main(argv) == 0
+    return tables.read_table(str(out), "signatures"), tables.read_table(str(out), "errors")
+
+
+def _comparable(table, drop=("time_indexed",)):
+    rows = table.drop_columns([c for c in drop if c in table.column_names]).to_pylist()
+    return sorted(rows, key=lambda r: r["source_path"])
+
+
+def test_index_job_tables_and_errors(clip_dir, tmp_path):
+    sig, err = _run([str(clip_dir / "**")], tmp_path / "idx")
+    assert sig.schema.names == SIGNATURE_SCHEMA.names
+    assert sig.num_rows == 4 and err.num_rows == 2
+    kinds = dict(zip([os.path.basename(p) for p in err.column("source_path").to_pylist()], err.column("error_kind").to_pylist()))
+    assert kinds == {"broken.bvh": kinds["broken.bvh"], "notes.csv": "not_a_clip"}
+    assert kinds["broken.bvh"] in ("truncated", "parse_error")
+    row = [r for r in sig.to_pylist() if r["source_path"].endswith("walk_0.npy")][0]
+    assert row["paper_rows"] == 15 * 14 // 2
+    assert len(row["paper_features"]) == row["paper_rows"] * 22
+    assert row["frame_count"] == 120 and row["joint_count"] == 15
+    assert row["clip_id"].startswith("clip-") and row["content_hash"]
+    assert row["canonical_rows"] is None and row["canonical_error"]  # unnamed points: no canonical signature
+
+
+def test_same_input_twice_gives_identical_rows(clip_dir, tmp_path):
+    a, _ = _run([str(clip_dir / "**")], tmp_path / "a")
+    b, _ = _run([str(clip_dir / "**")], tmp_path / "b")
+    assert _comparable(a) == _comparable(b)
+    # and the same content elsewhere gets the same clip ids
+    assert sorted(a.column("clip_id").to_pylist()) == sorted(b.column("clip_id").to_pylist())
+
+
+def test_rerun_into_same_directory_replaces_the_table(clip_dir, tmp_path):
+    out = tmp_path / "idx"
+    _run([str(clip_dir / "**")], out)
+    first = set(os.listdir(out))
+    _run([str(clip_dir / "**")], out)
+    second = set(os.listdir(out))
+    parquet = [f for f in second if f.endswith(".parquet")]
+    assert len([f for f in parquet if f.startswith("signatures-")]) >= 1
+    assert not (first & second) - {"_table.json"}, "old generation files must be gone"
+    assert not [f for f in second if f.startswith(".staging")]
+
+
+def test_incremental_touches_exactly_the_changed_files(clip_dir, tmp_path):
+    out = tmp_path / "idx"
+    t0 = datetime.datetime(2026, 1, 1, tzinfo=datetime.timezone.utc)
+    _run([str(clip_dir / "**")], out, "--indexed-at", t0.isoformat())
+
+    # no change: nothing recomputed, rows identical
+    t1 = datetime.datetime(2026, 1, 2, tzinfo=datetime.timezone.utc)
+    sig, err = _run([str(clip_dir / "**")], out, "--incremental", "--indexed-at", t1.isoformat())
+    assert set(sig.column("time_indexed").to_pylist()) == {t0}
+    assert set(err.column("time_indexed").to_pylist()) == {t0}
+
+    # add one, change one, delete one, touch one (new mtime, same bytes)
+    np.save(clip_dir / "new_clip.npy", random_walk_clip(seed=99))
+    np.save(clip_dir / "walk_1.npy", random_walk_clip(seed=123))
+    os.remove(clip_dir / "walk_2.npy")
+    later = time.time() + 5
+    os.utime(clip_dir / "walk_0.npy", (later, later))
+    t2 = datetime.datetime(2026, 1, 3, tzinfo=datetime.timezone.utc)
+    sig, err = _run([str(clip_dir / "**")], out, "--incremental", "--indexed-at", t2.isoformat())
+    by_name = {os.path.basename(r["source_path"]): r for r in sig.to_pylist()}
+    assert set(by_name) == {"walk_0.npy", "walk_1.npy", "new_clip.npy", "kinect_0.trc"}
+    fresh = {n for n, r in by_name.items() if r["time_indexed"] == t2}
+    assert fresh == {"walk_1.npy", "new_clip.npy"}
+    assert by_name["walk_0.npy"]["container_mtime"] == pytest.approx(later, abs=1e-3)  # touched: reused, mtime updated
+
+    # matches a full re-index of the same files, apart from time_indexed
+    full, _ = _run([str(clip_dir / "**")], tmp_path / "full")
+    assert _comparable(sig) == _comparable(full)
+
+
+def test_labels_csv_fills_label_columns(clip_dir, tmp_path):
+    labels = tmp_path / "labels.csv"
+    labels.write_text("path,label,performer,source\nx/walk_0.npy,walk,p1,synthetic\nkinect_0.trc,wave,p2,kinect\n")
+    sig, _ = _run([str(clip_dir / "**")], tmp_path / "idx", "--labels", str(labels))
+    got = {os.path.basename(r["source_path"]): (r["label"], r["performer"], r["dataset"]) for r in sig.to_pylist()}
+    assert got["walk_0.npy"] == ("walk", "p1", "synthetic")
+    assert got["kinect_0.trc"] == ("wave", "p2", "kinect")
+    assert got["walk_1.npy"] == (None, None, None)
+
+
+@pytest.mark.slow
+def test_multiprocess_direct_runner_gives_the_same_rows(clip_dir, tmp_path):
+    a, ea = _run([str(clip_dir / "**")], tmp_path / "a", "--indexed-at", FIXED_TIME.isoformat())
+    b, eb = _run([str(clip_dir / "**")], tmp_path / "b", "--indexed-at", FIXED_TIME.isoformat(), beam_args=RUNNERS["direct-multiprocess"])
+    assert _comparable(a, drop=()) == _comparable(b, drop=())
+    assert _comparable(ea, drop=()) == _comparable(eb, drop=())
+
+
+def test_real_files_of_every_format(mocap_dir, tmp_path):
+    """A few real files per format, the archive member naming, and labels from the manifest."""
+    inputs = [
+        str(mocap_dir / "cmu" / "01_01.bvh"),
+        str(mocap_dir / "hdm05" / "bd" / "HDM_bd_jumpingJack*_001_120.amc"),
+        str(mocap_dir / "hdm05" / "bd" / "HDM_bd.asf"),
+        str(mocap_dir / "utd_mhad" / "a1_s1_t1.trc"),
+        str(mocap_dir / "c3d" / "85_02.c3d"),
+        str(mocap_dir / "deepmimic" / "humanoid3d_walk.txt"),
+    ]
+    sig, err = _run(inputs, tmp_path / "idx", "--labels", str(mocap_dir / "manifest.csv"))
+    formats = sorted(set(sig.column("format").to_pylist()))
+    assert {"bvh", "c3d", "trc"} <= set(formats), (formats, err.to_pylist())
+    assert all(r["label"] for r in sig.to_pylist() if r["format"] in ("bvh", "trc"))
+    assert set(err.column("error_kind").to_pylist()) <= {"not_a_clip"}

@@ -1,0 +1,560 @@
+"""Archives (.zip, .tar, .tar.gz / .tgz) read in place: members are never extracted to disk.
+
+A member's source name is "<archive path>/<member>", e.g. "data/bandai1.zip/a.bvh"; member
+names keep their folders ("x.tar/sub/dir/a.bvh").
+
+    split_archive_path(path)                  -> (archive_path, member) | None
+    read_member(archive_path, member, limits) -> (bytes, open_sibling)      (local archive)
+    iter_members(data, archive_name, limits)  -> (source, (bytes, open_sibling) | MotionError)...
+    list_members(data, archive_name, limits)  -> [MemberInfo]  (no decompression; for indexing)
+    read_member_bytes(data, archive_name, member, limits) -> (bytes, open_sibling)
+
+Rules (the open choices are marked "choice"):
+- Directories are skipped (no entry). Every other member is one entry, in archive order.
+- Unsafe members -> MotionError("unsafe_archive"), without reading them: absolute names
+  ("/etc/x.bvh", "\\\\x"), drive letters ("C:x"), ".." components, NUL bytes, and, in tar,
+  symlinks, hard links, devices and fifos; in zip, members whose Unix mode is a symlink or a
+  device. Encrypted zip members -> "parse_error".
+- Nested archives are not recursed (choice): "unsupported_format", because they may well
+  hold clips that this reader does not reach; the message says so.
+- Other non-clip members (by `is_clip_name`: README.md, the .asf skeletons beside AMC files,
+  .urdf, ...) -> "not_a_clip". Note that ".txt" is a clip name (DeepMimic), so a README.txt
+  goes to the DeepMimic reader and comes back as its parse error.
+- Member count: at most `Limits.max_archive_members` non-directory members get entries;
+  the rest are summarised by ONE "limit_exceeded" entry named after the archive itself,
+  saying how many were skipped (for tar the count stops at 10x the limit: "at least N").
+- Zip bomb defence, in three layers:
+  1. declared sizes: a member declaring more than `max_file_bytes` -> "limit_exceeded";
+     a declared compression ratio above `max_compression_ratio` -> "unsafe_archive"
+     (choice: only for members declaring more than 1 MiB, since small text files can
+     legitimately compress very well and cannot hurt);
+  2. while decompressing, in 1 MiB chunks: the member stops at min(max_file_bytes, the
+     archive's remaining budget) and at the ratio limit relative to its compressed size,
+     whatever it declared (and CPython's zipfile stops at the declared size and checks the
+     CRC, so a lying size header becomes a "parse_error");
+  3. per archive, the members read add up to at most `max_decompressed_bytes`; past it,
+     "limit_exceeded" for that member and the rest are skipped with one entry.
+  For .tar.gz the gzip stream as a whole is capped at
+  min(max_decompressed_bytes, max(64 MiB, compressed size x max_compression_ratio)), because
+  tar headers between members are decompressed too; past it -> "unsafe_archive".
+- Compression inside tar is recognised by content (gzip magic), not by the name; bz2/xz
+  tarballs -> "unsupported_format".
+- The `open_sibling` of a member reads members of the SAME folder of the same archive (an
+  AMC finds its ASF inside the zip), with the same safety and size checks; exact name first,
+  then a case-insensitive match. It also has `.list()` giving the folder's file names.
+"""
+
+from __future__ import annotations
+
+import gzip
+import io
+import os
+import posixpath
+import re
+import tarfile
+import zipfile
+import zlib
+from dataclasses import dataclass
+from typing import Callable, Iterator
+
+from ..motion import Limits, MotionError
+from . import is_archive_name, is_clip_name
+
+__all__ = [
+    "split_archive_path",
+    "read_member",
+    "read_member_bytes",
+    "iter_members",
+    "list_members",
+    "MemberInfo",
+    "unsafe_member_reason",
+]
+
+CHUNK = 1 << 20
+RATIO_FLOOR_BYTES = 1 << 20  # declared-ratio check only above this size
+GZ_FLOOR_BYTES = 64 << 20  # a gzip stream may always inflate this far
+
+_DRIVE = re.compile(r"^[A-Za-z]:")
+
+
+def unsafe_member_reason(name: str) -> str | None:
+    """Why a member name is unsafe to use as a path, or None."""
+    if not name:
+        return "empty member name"
+    if "\x00" in name:
+        return "NUL byte in member name"
+    n = name.replace("\\", "/")
+    if n.startswith("/"):
+        return "absolute member name"
+    if _DRIVE.match(n):
+        return "drive letter in member name"
+    if ".." in n.split("/"):
+        return "'..' in member name (path traversal)"
+    return None
+
+
+def _norm(name: str) -> str:
+    """Canonical member name: forward slashes, no '.' or empty components."""
+    parts = [p for p in name.replace("\\", "/").split("/") if p not in ("", ".")]
+    return "/".join(parts)
+
+
+def split_archive_path(path) -> tuple[str, str] | None:
+    """("x/bandai1.zip", "sub/a.bvh") for "x/bandai1.zip/sub/a.bvh" when "x/bandai1.zip" is an
+    existing file with an archive suffix; None otherwise (also when `path` itself is a file)."""
+    p = os.fspath(path)
+    if os.path.isfile(p):
+        return None
+    if os.sep != "/":
+        p = p.replace(os.sep, "/")
+    parts = p.split("/")
+    for i in range(1, len(parts)):
+        prefix = "/".join(parts[:i])
+        if prefix and is_archive_name(prefix) and os.path.isfile(prefix):
+            member = "/".join(parts[i:])
+            if member:
+                return prefix, member
+            return None
+    return None
+
+
+# --------------------------------------------------------------------------- archive access
+
+
+@dataclass
+class _Entry:
+    name: str  # as stored
+    kind: str  # "file", "dir", "link", "special", "encrypted"
+    size: int  # declared uncompressed size
+    csize: int  # compressed size (zip), or size (tar)
+    handle: object  # ZipInfo / TarInfo
+
+
+class _Budget:
+    """Decompressed bytes left for one archive."""
+
+    def __init__(self, total: int):
+        self.left = total
+
+
+class _BoundedGzip(io.RawIOBase):
+    """A seekable read-only view of a gzip stream that refuses to inflate past `cap` bytes."""
+
+    def __init__(self, fileobj, cap: int, name: str):
+        self._gz = gzip.GzipFile(fileobj=fileobj, mode="rb")
+        self._cap = cap
+        self._name = name
+
+    def _guard(self, target: int):
+        if target > self._cap:
+            raise MotionError(
+                "unsafe_archive",
+                f"{self._name}: gzip stream inflates past {self._cap} bytes (compression bomb?)",
+            )
+
+    def readable(self):
+        return True
+
+    def seekable(self):
+        return True
+
+    def tell(self):
+        return self._gz.tell()
+
+    def seek(self, offset, whence=io.SEEK_SET):
+        if whence == io.SEEK_CUR:
+            offset = self._gz.tell() + offset
+        elif whence == io.SEEK_END:
+            raise io.UnsupportedOperation("SEEK_END on a gzip stream")
+        self._guard(offset)
+        return self._gz.seek(offset)
+
+    def read(self, n=-1):
+        pos = self._gz.tell()
+        room = max(self._cap - pos, 0) + 1  # one byte past the cap, to detect crossing it
+        if n is None or n < 0 or n > room:
+            n = room
+        out = self._gz.read(n)
+        self._guard(self._gz.tell())
+        return out
+
+    def readinto(self, b):
+        data = self.read(len(b))
+        b[: len(data)] = data
+        return len(data)
+
+
+_ERRORS = (zipfile.BadZipFile, tarfile.TarError, gzip.BadGzipFile, zlib.error, EOFError, OSError, ValueError, KeyError, NotImplementedError, RuntimeError)
+
+
+def _corrupt(name: str, exc: Exception) -> MotionError:
+    if isinstance(exc, MotionError):
+        return exc
+    if isinstance(exc, EOFError):
+        return MotionError("truncated", f"{name}: archive ends early ({exc})")
+    return MotionError("parse_error", f"{name}: corrupt archive ({type(exc).__name__}: {exc})")
+
+
+class _Archive:
+    """Uniform access to a zip or tar (optionally gzip) archive held in a binary file object."""
+
+    def __init__(self, fileobj, size: int, name: str, limits: Limits):
+        self.name = name
+        self.limits = limits
+        head = fileobj.read(4)
+        fileobj.seek(0)
+        try:
+            if head[:2] == b"PK":
+                self.kind = "zip"
+                self._zip = zipfile.ZipFile(fileobj)
+            elif head[:2] == b"\x1f\x8b":
+                self.kind = "tar"
+                cap = min(limits.max_decompressed_bytes, max(GZ_FLOOR_BYTES, int(size * limits.max_compression_ratio)))
+                self._tar = tarfile.open(fileobj=_BoundedGzip(fileobj, cap, name), mode="r:")
+            elif head[:3] == b"BZh" or head[:4] == b"\xfd7zX":
+                raise MotionError("unsupported_format", f"{name}: bz2/xz compressed archives are not supported")
+            else:
+                if size == 0:
+                    raise MotionError("empty", f"{name}: archive is empty")
+                self.kind = "tar"
+                self._tar = tarfile.open(fileobj=fileobj, mode="r:")
+        except MotionError:
+            raise
+        except _ERRORS as exc:
+            if size == 0:
+                raise MotionError("empty", f"{name}: archive is empty") from None
+            raise _corrupt(name, exc) from None
+        self._all: list[_Entry] | None = None
+
+    # -- entries
+    def _zip_entry(self, info: zipfile.ZipInfo) -> _Entry:
+        mode = (info.external_attr >> 16) & 0o170000
+        if info.is_dir() or mode == 0o040000:
+            kind = "dir"
+        elif mode == 0o120000:
+            kind = "link"
+        elif mode not in (0, 0o100000):
+            kind = "special"
+        elif info.flag_bits & 0x1:
+            kind = "encrypted"
+        else:
+            kind = "file"
+        return _Entry(info.filename, kind, info.file_size, info.compress_size, info)
+
+    @staticmethod
+    def _tar_entry(ti: tarfile.TarInfo) -> _Entry:
+        if ti.isdir():
+            kind = "dir"
+        elif ti.issym() or ti.islnk():
+            kind = "link"
+        elif ti.isreg():
+            kind = "file"
+        else:
+            kind = "special"
+        return _Entry(ti.name, kind, ti.size, ti.size, ti)
+
+    def iter_entries(self) -> Iterator[_Entry]:
+        """Entries in archive order, lazily for tar (so a huge tar is never listed in full)."""
+        try:
+            if self.kind == "zip":
+                for info in self._zip.infolist():
+                    yield self._zip_entry(info)
+            else:
+                for ti in self._tar:
+                    yield self._tar_entry(ti)
+        except MotionError:
+            raise
+        except _ERRORS as exc:
+            raise _corrupt(self.name, exc) from None
+
+    def entries(self) -> list[_Entry]:
+        if self._all is None:
+            self._all = list(self.iter_entries())
+        return self._all
+
+    # -- reading
+    def read(self, entry: _Entry, budget: _Budget | None = None) -> bytes:
+        """A regular member's bytes, under every size and ratio limit."""
+        src = f"{self.name}/{_norm(entry.name)}"
+        lim = self.limits
+        lim_bytes = lim.max_file_bytes
+        if entry.size > lim_bytes:
+            raise MotionError("limit_exceeded", f"{src}: member declares {entry.size} bytes, limit {lim_bytes}")
+        if budget is not None and entry.size > budget.left:
+            raise MotionError(
+                "limit_exceeded",
+                f"{src}: archive decompressed-bytes limit {lim.max_decompressed_bytes} reached",
+            )
+        if self.kind == "zip" and entry.size > RATIO_FLOOR_BYTES:
+            ratio = entry.size / max(entry.csize, 1)
+            if ratio > lim.max_compression_ratio:
+                raise MotionError(
+                    "unsafe_archive",
+                    f"{src}: compression ratio {ratio:.0f} exceeds {lim.max_compression_ratio:g} (zip bomb?)",
+                )
+        cap = lim_bytes if budget is None else min(lim_bytes, budget.left)
+        ratio_cap = max(RATIO_FLOOR_BYTES, int(entry.csize * lim.max_compression_ratio)) if self.kind == "zip" else None
+        chunks: list[bytes] = []
+        total = 0
+        try:
+            f = self._zip.open(entry.handle) if self.kind == "zip" else self._tar.extractfile(entry.handle)
+            if f is None:
+                raise MotionError("unsafe_archive", f"{src}: not a regular file")
+            with f:
+                while True:
+                    chunk = f.read(CHUNK)
+                    if not chunk:
+                        break
+                    total += len(chunk)
+                    # Enforced while inflating: declared sizes can lie.
+                    if ratio_cap is not None and total > ratio_cap:
+                        raise MotionError(
+                            "unsafe_archive",
+                            f"{src}: inflates past {ratio_cap} bytes from {entry.csize} compressed (zip bomb?)",
+                        )
+                    if total > cap:
+                        kind_msg = "member size limit" if cap == lim_bytes else "archive decompressed-bytes limit"
+                        raise MotionError("limit_exceeded", f"{src}: inflates past the {kind_msg} ({cap} bytes)")
+                    chunks.append(chunk)
+        except MotionError:
+            raise
+        except RuntimeError as exc:  # zipfile: encrypted member without password
+            raise MotionError("parse_error", f"{src}: {exc}") from None
+        except _ERRORS as exc:
+            raise _corrupt(src, exc) from None
+        if budget is not None:
+            budget.left -= total
+        if entry.kind == "file" and self.kind == "tar" and total < entry.size:
+            raise MotionError("truncated", f"{src}: member ends after {total} of {entry.size} bytes")
+        return b"".join(chunks)
+
+    def find(self, member: str) -> _Entry | None:
+        want = _norm(member)
+        entries = self.entries()
+        for e in entries:
+            if _norm(e.name) == want and e.kind != "dir":
+                return e
+        low = want.lower()
+        for e in entries:
+            if _norm(e.name).lower() == low and e.kind != "dir":
+                return e
+        return None
+
+
+def _precheck(entry: _Entry, source: str) -> MotionError | None:
+    """The error a member gets before any byte of it is read, or None if it is readable."""
+    reason = unsafe_member_reason(entry.name)
+    if reason:
+        return MotionError("unsafe_archive", f"{source}: {reason}")
+    if entry.kind == "link":
+        return MotionError("unsafe_archive", f"{source}: links are not followed in archives")
+    if entry.kind == "special":
+        return MotionError("unsafe_archive", f"{source}: device, fifo or other special member")
+    if entry.kind == "encrypted":
+        return MotionError("parse_error", f"{source}: encrypted member")
+    if is_archive_name(entry.name):
+        return MotionError("unsupported_format", f"{source}: nested archive, not expanded (extract it to read its clips)")
+    if not is_clip_name(entry.name):
+        return MotionError("not_a_clip", f"{source}: not a motion clip (by extension)")
+    return None
+
+
+def _sibling_opener(get_archive: Callable[[], _Archive], member: str, limits: Limits) -> Callable[[str], bytes]:
+    folder = posixpath.dirname(_norm(member))
+
+    def open_sibling(basename: str) -> bytes:
+        arch = get_archive()
+        if "/" in basename or "\\" in basename or basename in ("", ".", ".."):
+            raise MotionError("missing_sibling", f"bad sibling name {basename!r}")
+        target = posixpath.join(folder, basename) if folder else basename
+        entry = arch.find(target)
+        if entry is None:
+            raise MotionError("missing_sibling", f"{basename} not found beside {arch.name}/{_norm(member)}")
+        source = f"{arch.name}/{_norm(entry.name)}"
+        reason = unsafe_member_reason(entry.name)
+        if reason or entry.kind != "file":
+            raise MotionError("unsafe_archive", f"{source}: {reason or 'not a regular file'}")
+        return arch.read(entry)
+
+    def listing() -> list[str]:
+        arch = get_archive()
+        names = []
+        for e in arch.entries():
+            n = _norm(e.name)
+            if e.kind == "file" and posixpath.dirname(n) == folder and not unsafe_member_reason(e.name):
+                names.append(posixpath.basename(n))
+        return sorted(names)
+
+    open_sibling.list = listing  # type: ignore[attr-defined]
+    return open_sibling
+
+
+# --------------------------------------------------------------------------- public API
+
+
+def _open_bytes(data: bytes, archive_name: str, limits: Limits) -> _Archive:
+    if len(data) == 0:
+        raise MotionError("empty", f"{archive_name}: archive is empty")
+    return _Archive(io.BytesIO(data), len(data), archive_name, limits)
+
+
+def _open_path(archive_path: str, limits: Limits) -> _Archive:
+    try:
+        size = os.path.getsize(archive_path)
+        f = open(archive_path, "rb")
+    except OSError as exc:
+        raise MotionError("io_error", f"{archive_path}: {exc.strerror or exc}") from None
+    try:
+        return _Archive(f, size, archive_path, limits)
+    except BaseException:
+        f.close()
+        raise
+
+
+def _read_one(arch: _Archive, member: str) -> bytes:
+    entry = arch.find(member)
+    source = f"{arch.name}/{_norm(member)}"
+    if entry is None:
+        reason = unsafe_member_reason(member)
+        if reason:
+            raise MotionError("unsafe_archive", f"{source}: {reason}")
+        raise MotionError("io_error", f"{source}: no such member in the archive")
+    err = _precheck(entry, source)
+    if err is not None:
+        raise err
+    return arch.read(entry, _Budget(arch.limits.max_decompressed_bytes))
+
+
+def read_member(archive_path: str, member: str, limits: Limits | None = None) -> tuple[bytes, Callable[[str], bytes]]:
+    """One member of a local archive, and an opener for its siblings in the same archive folder.
+
+    The opener re-opens the archive on each call, so no file handle outlives this function."""
+    limits = limits or Limits()
+    arch = _open_path(archive_path, limits)
+    try:
+        data = _read_one(arch, member)
+    finally:
+        _close(arch)
+
+    def get_archive() -> _Archive:
+        return _open_path(archive_path, limits)
+
+    return data, _sibling_opener(get_archive, member, limits)
+
+
+def read_member_bytes(
+    data: bytes, archive_name: str, member: str, limits: Limits | None = None
+) -> tuple[bytes, Callable[[str], bytes]]:
+    """One member of an archive held in memory (e.g. read by a Beam worker), and its sibling opener."""
+    limits = limits or Limits()
+    arch = _open_bytes(data, archive_name, limits)
+    return _read_one(arch, member), _sibling_opener(lambda: arch, member, limits)
+
+
+def _close(arch: _Archive) -> None:
+    try:
+        (arch._zip if arch.kind == "zip" else arch._tar).close()
+        fobj = arch._zip.fp if arch.kind == "zip" else arch._tar.fileobj
+        if fobj is not None:
+            fobj.close()
+    except Exception:
+        pass
+
+
+@dataclass(frozen=True)
+class MemberInfo:
+    """One member as listed (nothing decompressed): source = "<archive>/<member>"; error is the
+    MotionError it would yield without reading (unsafe, not a clip, too big, ...), else None."""
+
+    source: str
+    member: str
+    size: int
+    error: MotionError | None = None
+
+
+def _walk(arch: _Archive, limits: Limits) -> Iterator[tuple[_Entry | None, str, MotionError | None]]:
+    """(entry, source, pre-read error) per member, then (None, archive, error) for skipped ones."""
+    count = 0
+    skipped = 0
+    cap_count = 10 * limits.max_archive_members
+    try:
+        for entry in arch.iter_entries():
+            if entry.kind == "dir":
+                continue
+            count += 1
+            if count > limits.max_archive_members:
+                skipped += 1
+                if arch.kind == "tar" and skipped >= cap_count:
+                    break
+                continue
+            source = f"{arch.name}/{_norm(entry.name) or entry.name}"
+            err = _precheck(entry, source)
+            if err is None and entry.size > limits.max_file_bytes:
+                err = MotionError("limit_exceeded", f"{source}: member declares {entry.size} bytes, limit {limits.max_file_bytes}")
+            yield entry, source, err
+    except MotionError as exc:
+        yield None, arch.name, exc
+        return
+    if skipped:
+        at_least = "at least " if arch.kind == "tar" and skipped >= cap_count else ""
+        yield None, arch.name, MotionError(
+            "limit_exceeded",
+            f"{arch.name}: more than {limits.max_archive_members} members; {at_least}{skipped} members skipped",
+        )
+
+
+def list_members(data: bytes, archive_name: str, limits: Limits | None = None) -> list[MemberInfo]:
+    """The members an index pipeline would expand, without decompressing any (Beam-free).
+
+    Read the good ones with `read_member_bytes`; the archive-level problems (corrupt archive,
+    too many members) come as a MemberInfo whose member is "" and source is the archive."""
+    limits = limits or Limits()
+    try:
+        arch = _open_bytes(data, archive_name, limits)
+    except MotionError as exc:
+        return [MemberInfo(archive_name, "", 0, exc)]
+    out = []
+    for entry, source, err in _walk(arch, limits):
+        if entry is None:
+            out.append(MemberInfo(source, "", 0, err))
+        else:
+            out.append(MemberInfo(source, _norm(entry.name) or entry.name, entry.size, err))
+    return out
+
+
+def iter_members(
+    data: bytes, archive_name: str, limits: Limits | None = None
+) -> Iterator[tuple[str, tuple[bytes, Callable[[str], bytes]] | MotionError]]:
+    """Every non-directory member of an archive in memory: (source, (bytes, open_sibling)) or
+    (source, MotionError). A corrupt archive gives one error entry named after the archive."""
+    limits = limits or Limits()
+    try:
+        arch = _open_bytes(data, archive_name, limits)
+    except MotionError as exc:
+        yield archive_name, exc
+        return
+    budget = _Budget(limits.max_decompressed_bytes)
+    exhausted = 0
+    for entry, source, err in _walk(arch, limits):
+        if entry is None:
+            yield source, err
+            continue
+        if err is not None:
+            yield source, err
+            continue
+        if budget.left <= 0:
+            exhausted += 1
+            continue
+        try:
+            member_bytes = arch.read(entry, budget)
+        except MotionError as exc:
+            if exc.kind == "limit_exceeded" and "decompressed-bytes" in exc.message:
+                budget.left = 0  # the rest are skipped, summarised below
+            yield source, exc
+            continue
+        yield source, (member_bytes, _sibling_opener(lambda: arch, entry.name, limits))
+    if exhausted:
+        yield archive_name, MotionError(
+            "limit_exceeded",
+            f"{archive_name}: decompressed-bytes limit {limits.max_decompressed_bytes} reached; {exhausted} members skipped",
+        )
