@@ -190,7 +190,8 @@ _ERRORS = (zipfile.BadZipFile, tarfile.TarError, gzip.BadGzipFile, zlib.error, E
 def _corrupt(name: str, exc: Exception) -> MotionError:
     if isinstance(exc, MotionError):
         return exc
-    if isinstance(exc, EOFError):
+    text = str(exc)
+    if isinstance(exc, EOFError) or "unexpected end of data" in text or "truncated" in text:
         return MotionError("truncated", f"{name}: archive ends early ({exc})")
     return MotionError("parse_error", f"{name}: corrupt archive ({type(exc).__name__}: {exc})")
 
@@ -206,7 +207,13 @@ class _Archive:
         try:
             if head[:2] == b"PK":
                 self.kind = "zip"
-                self._zip = zipfile.ZipFile(fileobj)
+                try:
+                    self._zip = zipfile.ZipFile(fileobj)
+                except zipfile.BadZipFile as exc:
+                    if head == b"PK\x03\x04" and "not a zip file" in str(exc):
+                        # Starts like a zip but has no central directory at the end: cut short.
+                        raise MotionError("truncated", f"{name}: zip without its central directory (truncated?)") from None
+                    raise
             elif head[:2] == b"\x1f\x8b":
                 self.kind = "tar"
                 cap = min(limits.max_decompressed_bytes, max(GZ_FLOOR_BYTES, int(size * limits.max_compression_ratio)))
@@ -487,7 +494,9 @@ def _walk(arch: _Archive, limits: Limits) -> Iterator[tuple[_Entry | None, str, 
                 if arch.kind == "tar" and skipped >= cap_count:
                     break
                 continue
-            source = f"{arch.name}/{_norm(entry.name) or entry.name}"
+            # Unsafe names keep their raw spelling in the source, so the report shows them as stored.
+            shown = entry.name if unsafe_member_reason(entry.name) else _norm(entry.name)
+            source = f"{arch.name}/{shown}"
             err = _precheck(entry, source)
             if err is None and entry.size > limits.max_file_bytes:
                 err = MotionError("limit_exceeded", f"{source}: member declares {entry.size} bytes, limit {limits.max_file_bytes}")
@@ -518,7 +527,7 @@ def list_members(data: bytes, archive_name: str, limits: Limits | None = None) -
         if entry is None:
             out.append(MemberInfo(source, "", 0, err))
         else:
-            out.append(MemberInfo(source, _norm(entry.name) or entry.name, entry.size, err))
+            out.append(MemberInfo(source, entry.name if unsafe_member_reason(entry.name) else _norm(entry.name), entry.size, err))
     return out
 
 

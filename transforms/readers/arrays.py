@@ -52,8 +52,10 @@ def read_npy_header(f, name: str) -> tuple[tuple[int, ...], bool, np.dtype]:
         return fmt._read_array_header(f, version)  # (3, 0): utf-8 header, no public reader
     except EOFError:
         raise MotionError("truncated", f"{name}: ends inside the .npy header") from None
-    except (ValueError, SyntaxError, TypeError, OverflowError) as exc:
-        raise MotionError("parse_error", f"{name}: not a valid .npy file ({exc})") from None
+    except MotionError:
+        raise
+    except Exception as exc:  # the header is a Python literal from an untrusted file: any failure is its fault
+        raise MotionError("parse_error", f"{name}: not a valid .npy header ({type(exc).__name__}: {exc})") from None
 
 
 def _check_positions_header(shape, dtype: np.dtype, name: str, limits: Limits) -> int:
@@ -116,7 +118,7 @@ def _read_npz(data: bytes, name: str, limits: Limits):
         raise MotionError("unsafe_archive", f"{name}: positions compression ratio above {limits.max_compression_ratio:g}")
     try:
         positions = _load_positions(lambda: zf.open(info), f"{name}:positions", limits, info.file_size)
-    except (zipfile.BadZipFile, zlib.error, EOFError, OSError) as exc:
+    except (zipfile.BadZipFile, zlib.error, EOFError, OSError, RuntimeError, NotImplementedError) as exc:
         raise MotionError("parse_error", f"{name}: corrupt .npz member ({exc})") from None
 
     extras: dict[str, np.ndarray] = {}
@@ -131,7 +133,7 @@ def _read_npz(data: bytes, name: str, limits: Limits):
                 extras[key] = np.lib.format.read_array(f, allow_pickle=False)
         except ValueError as exc:  # e.g. an object array (would need pickle)
             raise MotionError("parse_error", f"{name}: '{key}' cannot be read without pickle ({exc})") from None
-        except (zipfile.BadZipFile, zlib.error, EOFError, OSError) as exc:
+        except (zipfile.BadZipFile, zlib.error, EOFError, OSError, RuntimeError, NotImplementedError) as exc:
             raise MotionError("parse_error", f"{name}: corrupt .npz member '{key}' ({exc})") from None
     return positions, extras
 

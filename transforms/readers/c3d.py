@@ -110,6 +110,8 @@ def _param_value(ptype: int, dims: tuple[int, ...], raw: bytes, codec: _Codec):
         if len(dims) <= 1:
             return raw.decode("latin-1").strip(" \x00")
         width = dims[0]
+        if width == 0:
+            return [""] * int(np.prod(dims[1:], dtype=np.int64))
         return [raw[i : i + width].decode("latin-1").strip(" \x00") for i in range(0, len(raw), width)]
     if ptype == 1:
         return np.frombuffer(raw, np.int8)
