@@ -87,6 +87,21 @@ def build_index_pipeline(p: beam.Pipeline, job: IndexJob, generation: str):
     return rows
 
 
+def write_normalization(stage: str, generation: str) -> dict:
+    """Per-feature scales (and the generic->canonical calibration) of the staged signature
+    table, written beside it as normalization-<generation>.json; committed with the table."""
+    import json
+
+    from mocap_retrieval.transforms.distance import normalization_from_tables
+
+    files = sorted(m.path for m in FileSystems.match([FileSystems.join(stage, "signatures-*.parquet")])[0].metadata_list)
+    norm = normalization_from_tables(files, open_file=FileSystems.open)
+    norm["generation"] = generation
+    with FileSystems.create(FileSystems.join(stage, f"normalization-{generation}.json")) as f:
+        f.write(json.dumps(norm, indent=1, sort_keys=True).encode("utf-8"))
+    return norm
+
+
 def _counters(result) -> dict[str, int]:
     out: dict[str, int] = {}
     try:
@@ -106,6 +121,7 @@ def run_index(job: IndexJob, pipeline_options: PipelineOptions | None = None) ->
     with beam.Pipeline(options=options) as p:
         build_index_pipeline(p, job, generation)
     result = p.result if hasattr(p, "result") else None
+    write_normalization(tables.staging_dir(job.output, generation), generation)
     manifest = tables.commit_tables(job.output, generation)
     seconds = time.perf_counter() - start
     sig = tables.read_table(job.output, "signatures")

@@ -18,7 +18,10 @@ import uuid
 
 from apache_beam.io.filesystems import FileSystems
 
-__all__ = ["new_generation", "staging_dir", "commit_tables", "current_files", "read_table"]
+__all__ = [
+    "new_generation", "staging_dir", "commit_tables", "current_files", "read_table", "read_manifest",
+    "read_normalization", "table_rows",
+]
 
 MANIFEST = "_table.json"
 TABLES = ("signatures", "errors")
@@ -56,8 +59,12 @@ def current_files(directory: str, table: str = "signatures") -> list[str]:
     return _match(FileSystems.join(directory, f"{table}-*.parquet"))
 
 
-def commit_tables(directory: str, generation: str, extra: dict | None = None) -> dict:
-    """Move the staged files of `generation` into `directory` and make them the current table."""
+def commit_tables(directory: str, generation: str, extra: dict | None = None, table_names=TABLES) -> dict:
+    """Move the staged files of `generation` into `directory` and make them the current table.
+
+    Staged `normalization-<generation>.json` (the per-feature scales of a signature table) moves
+    in too and is named in the manifest."""
+    TABLES = tuple(table_names)
     stage = staging_dir(directory, generation)
     previous = {t: set(current_files(directory, t)) | set(_match(FileSystems.join(directory, f"{t}-*.parquet"))) for t in TABLES}
     files: dict[str, list[str]] = {}
@@ -68,6 +75,12 @@ def commit_tables(directory: str, generation: str, extra: dict | None = None) ->
             FileSystems.rename(staged, [FileSystems.join(directory, n) for n in names])
         files[table] = names
     manifest = {"generation": generation, "files": files, "committed": datetime.datetime.now(datetime.timezone.utc).isoformat()}
+    old_manifest = _read_manifest(directory) or {}
+    norm_name = f"normalization-{generation}.json"
+    staged_norm = FileSystems.join(stage, norm_name)
+    if FileSystems.exists(staged_norm):
+        FileSystems.rename([staged_norm], [FileSystems.join(directory, norm_name)])
+        manifest["normalization"] = norm_name
     manifest.update(extra or {})
     tmp = FileSystems.join(directory, f".{MANIFEST}.{generation}")
     with FileSystems.create(tmp) as f:
@@ -75,6 +88,9 @@ def commit_tables(directory: str, generation: str, extra: dict | None = None) ->
     FileSystems.rename([tmp], [FileSystems.join(directory, MANIFEST)])  # the switch-over
     new = {FileSystems.join(directory, n) for names in files.values() for n in names}
     stale = sorted(p for t in TABLES for p in previous[t] if p not in new)
+    old_norm = old_manifest.get("normalization")
+    if old_norm and old_norm != manifest.get("normalization"):
+        stale.append(FileSystems.join(directory, old_norm))
     if stale:
         FileSystems.delete(stale)
     try:
@@ -84,6 +100,31 @@ def commit_tables(directory: str, generation: str, extra: dict | None = None) ->
     return manifest
 
 
+def read_manifest(directory: str) -> dict | None:
+    return _read_manifest(directory)
+
+
+def read_normalization(directory: str) -> dict | None:
+    """The normalization JSON committed with the signature table (None for older tables)."""
+    manifest = _read_manifest(directory) or {}
+    name = manifest.get("normalization")
+    if not name:
+        return None
+    with FileSystems.open(FileSystems.join(directory, name)) as f:
+        return json.loads(f.read().decode("utf-8"))
+
+
+def table_rows(directory: str, table: str = "signatures") -> int:
+    """Row count of the current table from the Parquet footers (reads no data pages)."""
+    import pyarrow.parquet as pq
+
+    total = 0
+    for path in current_files(directory, table):
+        with FileSystems.open(path) as f:
+            total += pq.ParquetFile(f).metadata.num_rows
+    return total
+
+
 def read_table(directory: str, table: str = "signatures"):
     """The current table as one pyarrow.Table (for notebooks, tests and small indexes)."""
     import pyarrow as pa
@@ -91,7 +132,9 @@ def read_table(directory: str, table: str = "signatures"):
 
     from mocap_retrieval.schemas import ERROR_SCHEMA, SIGNATURE_SCHEMA
 
-    schema = SIGNATURE_SCHEMA if table == "signatures" else ERROR_SCHEMA
+    from mocap_retrieval.schemas import RESULT_SCHEMA
+
+    schema = {"signatures": SIGNATURE_SCHEMA, "results": RESULT_SCHEMA}.get(table, ERROR_SCHEMA)
     parts = []
     for path in current_files(directory, table):
         with FileSystems.open(path) as f:

@@ -451,36 +451,28 @@ class IncrementalIndex(beam.PTransform):
 
 
 class WriteIndexTables(beam.PTransform):
-    """("signature" | "error", row) -> <prefix>signatures-*.parquet and <prefix>errors-*.parquet.
+    """("signature" | "error", row) -> signatures-<generation>-*.parquet and errors-<generation>-*.parquet.
 
     Writes into `directory` (a staging directory; `pipelines.tables.commit_tables` swaps it in).
+    Both tables go through ONE terminal stage (`sinks.WriteTables`) whose last step depends on
+    every row: the DaskRunner computes only the last applied transform, and two separate
+    WriteToParquet sinks would leave one table unwritten there. Returns the PCollection of the
+    write summary ({"signatures": {"files", "rows"}, "errors": {...}}).
     """
 
     def __init__(self, directory: str, num_shards: int = 0, generation: str = ""):
         super().__init__()
         self.directory = directory
         self.num_shards = num_shards
-        self.suffix = f"-{generation}" if generation else ""
+        self.generation = generation
 
     def expand(self, rows):
-        from apache_beam.io.parquetio import WriteToParquet
+        from .sinks import TableSpec, WriteTables
 
         sig_schema = schema_with_metadata(SIGNATURE_SCHEMA, "signatures", signature_version=SIGNATURE_FORMAT_VERSION)
         err_schema = schema_with_metadata(ERROR_SCHEMA, "errors", signature_version=SIGNATURE_FORMAT_VERSION)
-        sigs = (
-            rows
-            | "Signatures" >> beam.Filter(lambda kr: kr[0] == SIGNATURE)
-            | "SigRow" >> beam.Map(lambda kr: {k: kr[1].get(k) for k in sig_schema.names})
-        )
-        errs = (
-            rows
-            | "Errors" >> beam.Filter(lambda kr: kr[0] == ERROR)
-            | "ErrRow" >> beam.Map(lambda kr: {k: kr[1].get(k) for k in err_schema.names})
-        )
-        w_sig = sigs | "WriteSignatures" >> WriteToParquet(
-            FileSystems.join(self.directory, f"signatures{self.suffix}"), sig_schema, file_name_suffix=".parquet", num_shards=self.num_shards
-        )
-        w_err = errs | "WriteErrors" >> WriteToParquet(
-            FileSystems.join(self.directory, f"errors{self.suffix}"), err_schema, file_name_suffix=".parquet", num_shards=self.num_shards
-        )
-        return w_sig, w_err
+        specs = {
+            SIGNATURE: TableSpec("signatures", sig_schema, sort_by=("source_path", "clip_id")),
+            ERROR: TableSpec("errors", err_schema, sort_by=("source_path", "stage", "error_kind", "message")),
+        }
+        return rows | "WriteTables" >> WriteTables(self.directory, specs, generation=self.generation, num_shards=self.num_shards)

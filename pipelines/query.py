@@ -1,0 +1,174 @@
+"""The query and evaluate jobs: query files -> ranked result rows (+ metrics and a report)."""
+
+from __future__ import annotations
+
+import datetime
+import json
+import time
+from dataclasses import dataclass, field
+
+import apache_beam as beam
+from apache_beam.io.filesystems import FileSystems
+from apache_beam.options.pipeline_options import PipelineOptions
+
+from mocap_retrieval.transforms.distance import resolve_config
+from mocap_retrieval.transforms.index import ERROR
+from mocap_retrieval.transforms.motion import Limits
+from mocap_retrieval.transforms.query import RESULT, QueriesFromFiles, RankQueries
+
+from . import tables
+from .index import _counters, load_labels
+
+__all__ = ["QueryJob", "run_query", "run_evaluate", "load_weights"]
+
+QUERY_TABLES = ("results", "errors")
+
+
+@dataclass
+class QueryJob:
+    index: str
+    queries: list[str]
+    output: str
+    top_k: int | None = 10
+    config: str = "default"
+    weights: str | None = None
+    labels: str | None = None
+    exclude_self: bool = False
+    exclude_same_performer: bool = False
+    shard_size: int = 20_000
+    force_mode: str | None = None  # "whole_index" | "sharded" (tests compare both)
+    limits: Limits = field(default_factory=Limits)
+    reader_options: dict = field(default_factory=dict)
+    num_shards: int = 0
+
+
+def load_weights(path: str | None, config):
+    """A weights JSON written by `fit-weights` -> the retrieval config with those weights."""
+    cfg = resolve_config(config)
+    if not path:
+        return cfg
+    with FileSystems.open(path) as f:
+        data = json.loads(f.read().decode("utf-8"))
+    if data.get("config") not in (None, cfg.name):
+        raise ValueError(f"{path} holds weights for config {data.get('config')!r}, not {cfg.name!r}")
+    return cfg.with_weights(data["weights"], data.get("fallback_weights"))
+
+
+def build_query_pipeline(p: beam.Pipeline, job: QueryJob, generation: str):
+    from apache_beam.io.parquetio import WriteToParquet
+
+    from mocap_retrieval.schemas import ERROR_SCHEMA, RESULT_SCHEMA, schema_with_metadata
+
+    if not tables.current_files(job.index, "signatures"):
+        raise FileNotFoundError(f"no signature table in {job.index}")
+    config = load_weights(job.weights, job.config)
+    normalization = tables.read_normalization(job.index)
+    manifest = tables.read_manifest(job.index) or {}
+    now = datetime.datetime.now(datetime.timezone.utc).replace(microsecond=0)
+    queries = p | "Queries" >> QueriesFromFiles(job.queries, load_labels(job.labels), job.limits, job.reader_options, now)
+    ranked = queries | "Rank" >> RankQueries(
+        tables.current_files(job.index, "signatures"),
+        tables.table_rows(job.index, "signatures"),
+        normalization=normalization,
+        config=config,
+        top_k=job.top_k,
+        shard_size=job.shard_size,
+        exclude_self=job.exclude_self,
+        exclude_same_performer=job.exclude_same_performer,
+        indexed_at=now,
+        force_mode=job.force_mode,
+        index_token=manifest.get("generation", job.index),
+    )
+    stage = tables.staging_dir(job.output, generation)
+    res_schema = schema_with_metadata(RESULT_SCHEMA, "results", config=config.name)
+    err_schema = schema_with_metadata(ERROR_SCHEMA, "errors")
+    (
+        ranked
+        | "Results" >> beam.Filter(lambda kr: kr[0] == RESULT)
+        | "ResultRow" >> beam.Map(lambda kr: kr[1])
+        | "WriteResults" >> WriteToParquet(FileSystems.join(stage, f"results-{generation}"), res_schema, file_name_suffix=".parquet", num_shards=job.num_shards)
+    )
+    (
+        ranked
+        | "Errors" >> beam.Filter(lambda kr: kr[0] == ERROR)
+        | "ErrorRow" >> beam.Map(lambda kr: {k: kr[1].get(k) for k in err_schema.names})
+        | "WriteErrors" >> WriteToParquet(FileSystems.join(stage, f"errors-{generation}"), err_schema, file_name_suffix=".parquet", num_shards=job.num_shards)
+    )
+    return ranked
+
+
+def run_query(job: QueryJob, pipeline_options: PipelineOptions | None = None) -> dict:
+    if not FileSystems.exists(job.output):
+        FileSystems.mkdirs(job.output)
+    generation = tables.new_generation()
+    options = pipeline_options or PipelineOptions()
+    start = time.perf_counter()
+    with beam.Pipeline(options=options) as p:
+        build_query_pipeline(p, job, generation)
+    manifest = tables.commit_tables(job.output, generation, extra={"index": job.index, "config": job.config}, table_names=QUERY_TABLES)
+    results = tables.read_table(job.output, "results")
+    errors = tables.read_table(job.output, "errors")
+    return {
+        "output": job.output,
+        "results": results.num_rows,
+        "queries": len(set(results.column("query_path").to_pylist())),
+        "errors": errors.num_rows,
+        "seconds": round(time.perf_counter() - start, 2),
+        "config": job.config,
+        "counters": _counters(p.result),
+        "files": manifest["files"],
+    }
+
+
+def print_top(results_table, n: int = 5, out=None) -> None:
+    """A readable top-n per query (the sample job prints this)."""
+    import sys
+
+    out = out or sys.stdout
+    rows = sorted(results_table.to_pylist(), key=lambda r: (r["query_path"], r["rank"]))
+    current = None
+    for r in rows:
+        if r["rank"] > n:
+            continue
+        if r["query_path"] != current:
+            current = r["query_path"]
+            out.write(f"\nquery {current}" + (f"  [{r['query_label']}]" if r["query_label"] else "") + "\n")
+        out.write(f"  {r['rank']:2d}. {r['distance']:9.3f}  {r['clip_label'] or '-':<20s} {r['clip_path']}\n")
+
+
+def run_evaluate(job: QueryJob, pipeline_options: PipelineOptions | None = None) -> dict:
+    """Rank the whole index for every labelled query, then metrics.json and report.html."""
+    from mocap_retrieval.transforms.metrics import evaluate_rankings
+    from mocap_retrieval.transforms.report import render_report
+
+    if not job.labels:
+        raise ValueError("evaluate needs --labels")
+    job = QueryJob(**{**job.__dict__, "top_k": None})  # AP needs the whole ranking
+    summary = run_query(job, pipeline_options)
+    results = tables.read_table(job.output, "results").to_pylist()
+    index = tables.read_table(job.index, "signatures").select(["clip_id", "source_path", "label", "dataset"]).to_pylist()
+    labels = load_labels(job.labels) or {}
+    rankings: dict[str, list[str]] = {}
+    query_labels: dict[str, str] = {}
+    for r in sorted(results, key=lambda r: (r["query_path"], r["rank"])):
+        rankings.setdefault(r["query_path"], []).append(r["clip_path"])
+        if r["query_label"]:
+            query_labels[r["query_path"]] = r["query_label"]
+    rankings = {q: v for q, v in rankings.items() if q in query_labels}
+    clip_labels = {r["source_path"]: r["label"] for r in index}
+    clip_sources = {r["source_path"]: r["dataset"] for r in index}
+    import posixpath
+
+    query_sources = {q: (labels.get(posixpath.basename(q)) or None) and labels[posixpath.basename(q)].dataset for q in rankings}
+    metrics = evaluate_rankings(rankings, query_labels, clip_labels, clip_sources=clip_sources, query_sources=query_sources)
+    metrics["config"] = job.config
+    metrics["index"] = job.index
+    metrics["exclusions"] = {"exclude_self": job.exclude_self, "exclude_same_performer": job.exclude_same_performer}
+    metrics["query_errors"] = summary["errors"]
+    with FileSystems.create(FileSystems.join(job.output, "metrics.json")) as f:
+        f.write(json.dumps(metrics, indent=1, sort_keys=True, default=str).encode("utf-8"))
+    html = render_report(metrics, title=f"mocap-retrieval evaluation ({job.config})")
+    with FileSystems.create(FileSystems.join(job.output, "report.html")) as f:
+        f.write(html.encode("utf-8"))
+    summary.update(macro_map=metrics.get("macro_map"), micro_map=metrics.get("micro_map"), p_at_n=metrics.get("p_at_n"))
+    return summary

@@ -1,0 +1,920 @@
+"""Distance between motion signatures (METHOD.md section 3) and ranking (Beam-free, numpy only).
+
+    D(S, S') = sum_l W[l] * D_F(S, S', l),   l = 1..22 (index 0..21 here)
+
+- Index 0 (the shape function `s`): the histogram term D_H(h, h') = 1 / sum_b min(h_b, h'_b) - 1.
+  The "- 1" makes D_H(h, h) = 0, so D(S, S) = 0. The intersection is floored at
+  `HISTOGRAM_MIN_INTERSECTION` (1e-3), i.e. D_H is capped at 999 for disjoint histograms: finite,
+  so rankings stay defined, and far above every other term's typical size.
+- Index 1..21: (1/P) sum_i |f_i[l] - f'_c(i)[l]| + (1/P') sum_j |f'_j[l] - f_c'(j)[l]|, on features
+  divided by the per-feature scale sigma_l (`feature_scale`: std over the index rows).
+- Registration (layout "registered", rows in ascending s): j_i is the row of S' whose s is closest
+  to s_i; c(i) the row j of S' in [j_i - w, j_i + w] (clipped to 0..P'-1) that minimises the
+  registration cost sum_{l>=1} W[l] |f_i[l] - f'_j[l]| / sigma_l; c'(j) the same the other way.
+  Ties: j_i is the lowest row index among the equally close rows; c(i) the lowest row index among
+  equal costs. Because sum_l W[l] D_F(l) equals the mean of those minimal costs (both directions),
+  the distance needs no second gather; `feature_distances` returns the per-feature split.
+  Caveat: rows with equal s (common with the MST weight floor) that form a run longer than w+1
+  can make D(S, S) > 0 for the paper configuration, since j_i is the first row of the run.
+- registration=False (layout "canonical": the same 120 name-ordered pairs in every signature):
+  c(i) = i, so D_F(l) = (2/P) sum_p |f_q[p, l] - f_k[p, l]| / sigma_l (FINDINGS.md, "best
+  combination", step 5); the histogram term is off there.
+- Weights must be >= 0 (features with W = 0 are skipped, which is exact). Retrieval returns clips
+  in ascending D; equal distances keep index order (stable sort).
+
+Batched form: `PackedSignatures` holds N signatures as concatenated rows plus offsets; `distances`
+scores one query against all N clips with array operations over chunks of clips (no Python loop
+per clip): the window search is one `searchsorted` on (clip, s) keys, the window is scanned as
+2w+1 shifted gathers. Arithmetic is float64 throughout.
+
+Named retrieval configurations (`RETRIEVAL_CONFIGS`, see `RetrievalConfig`): "paper" and
+"default"; `RetrievalIndex` + `rank` apply them, with the per-feature scales and the
+generic->canonical calibration kept in a normalization JSON (`fit_normalization`,
+`save_normalization`, `load_normalization`).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field, replace
+from typing import Iterable, Mapping, Sequence
+
+import numpy as np
+
+from .signature import FEATURE_NAMES, N_FEATURES, SIGNATURE_FORMAT_VERSION, Signature
+
+__all__ = [
+    "HISTOGRAM_MIN_INTERSECTION",
+    "NORMALIZATION_FORMAT_VERSION",
+    "DEFAULT_WEIGHTS",
+    "PAPER_WEIGHTS",
+    "PackedSignatures",
+    "RetrievalConfig",
+    "RETRIEVAL_CONFIGS",
+    "RetrievalIndex",
+    "histogram_distance",
+    "signature_distance",
+    "distances",
+    "feature_distances",
+    "top_k",
+    "pack_rows",
+    "feature_scale",
+    "fit_normalization",
+    "save_normalization",
+    "load_normalization",
+    "package_version",
+    "rank",
+    "clip_distances",
+    "resolve_config",
+]
+
+HISTOGRAM_MIN_INTERSECTION = 1e-3  # D_H <= 1 / 1e-3 - 1 = 999
+NORMALIZATION_FORMAT_VERSION = "mocap-normalization/1"
+SCALE_FLOOR = 1e-9  # a feature whose std over the index is below this gets scale 1 (see feature_scale)
+_CHUNK_ELEMENTS = 1 << 18  # elements of the largest float64 temporary per chunk (4 MiB)
+
+
+def package_version() -> str:
+    try:
+        from importlib.metadata import version
+
+        return version("mocap-retrieval")
+    except Exception:  # not installed (e.g. run from a source tree)
+        return "0+unknown"
+
+
+# --------------------------------------------------------------------------------------------
+# Weights. Index 0 weights the histogram term D_H, 1..21 the kinematic statistics (FEATURE_NAMES).
+
+PAPER_WEIGHTS = (1.0,) * N_FEATURES
+
+
+def _weights_by_name(values: Mapping[str, float]) -> tuple[float, ...]:
+    w = np.zeros(N_FEATURES)
+    for name, v in values.items():
+        w[FEATURE_NAMES.index(name)] = v
+    return tuple(float(x) for x in w)
+
+
+# Starting point for the default configuration: the coordinate-search result of FINDINGS.md
+# ("best combination", step 6; fitted on HDM05 bd, bk, dg, canonical layout, CV(d) in the d_mean
+# slot, std scale, no histogram). They are the research prototype's numbers, not ours: they must
+# be re-fitted with our own `fit-weights` job (transforms/weights.py) on training data only, and
+# the fitted values replace these through RetrievalConfig.with_weights / the weights JSON.
+DEFAULT_WEIGHTS = _weights_by_name(
+    {
+        "s": 0.0,
+        "v1_mean": 0.0, "v1_std": 0.25, "v1_skew": 0.0,
+        "a1_mean": 1.0, "a1_std": 0.5, "a1_skew": 0.5,
+        "d_mean": 4.0, "d_std": 4.0, "d_skew": 4.0,  # d_mean holds CV(d) = std(d)/mean(d) here
+        "v2_mean": 0.0, "v2_std": 0.5, "v2_skew": 0.0,
+        "a2_mean": 2.0, "a2_std": 2.0, "a2_skew": 0.5,
+        "v3_mean": 0.25, "v3_std": 1.0, "v3_skew": 2.0,
+        "a3_mean": 0.0, "a3_std": 0.0, "a3_skew": 1.0,
+    }
+)
+
+
+def _check_weights(weights) -> np.ndarray:
+    w = np.asarray(weights, dtype=np.float64).reshape(-1)
+    if w.shape != (N_FEATURES,):
+        raise ValueError(f"weights must have {N_FEATURES} values, not {w.shape[0]}")
+    if not np.all(np.isfinite(w)) or np.any(w < 0):
+        raise ValueError("weights must be finite and >= 0")
+    return w
+
+
+def _check_scale(scale) -> np.ndarray:
+    if scale is None:
+        return np.ones(N_FEATURES)
+    s = np.asarray(scale, dtype=np.float64).reshape(-1)
+    if s.shape != (N_FEATURES,) or not np.all(np.isfinite(s)) or np.any(s <= 0):
+        raise ValueError(f"scale must be {N_FEATURES} finite positive values")
+    return s
+
+
+# --------------------------------------------------------------------------------------------
+# Packed signatures
+
+
+def _float_keys(s: np.ndarray) -> np.ndarray:
+    """Order-preserving map float32 -> uint32 (as int64), exact; -0.0 is folded onto 0.0."""
+    s = np.asarray(s, dtype=np.float32) + np.float32(0.0)
+    u = s.view(np.uint32).astype(np.int64)
+    neg = (u & 0x80000000) != 0
+    return np.where(neg, u ^ 0xFFFFFFFF, u | 0x80000000)
+
+
+@dataclass(eq=False)
+class PackedSignatures:
+    """N signatures of one layout as concatenated rows.
+
+    features: float32 [R, 22] (rows of clip k are features[offsets[k]:offsets[k+1]], for the
+    registered layout in ascending s); offsets: int64 [N+1]; histograms: float32 [N, B] or None
+    when the signatures' histograms differ in length.
+    """
+
+    features: np.ndarray
+    offsets: np.ndarray
+    histograms: np.ndarray | None
+    layout: str
+    config: str = ""
+    _cache: dict = field(default_factory=dict, repr=False)
+
+    @classmethod
+    def from_signatures(cls, signatures: Sequence[Signature]) -> "PackedSignatures":
+        signatures = list(signatures)
+        if not signatures:
+            raise ValueError("no signatures to pack")
+        layouts = {s.layout for s in signatures}
+        if len(layouts) != 1:
+            raise ValueError(f"signatures of different layouts cannot be packed together: {sorted(layouts)}")
+        layout = layouts.pop()
+        sizes = np.array([s.rows for s in signatures], dtype=np.int64)
+        if np.any(sizes < 1):
+            raise ValueError("a signature has no rows")
+        offsets = np.zeros(len(signatures) + 1, dtype=np.int64)
+        np.cumsum(sizes, out=offsets[1:])
+        feats = np.concatenate([np.asarray(s.features, dtype=np.float32) for s in signatures], axis=0)
+        if feats.shape[1] != N_FEATURES:
+            raise ValueError(f"signature features must have {N_FEATURES} columns")
+        bins = {int(np.asarray(s.histogram).size) for s in signatures}
+        hists = None
+        if len(bins) == 1 and bins.pop() > 0:
+            hists = np.stack([np.asarray(s.histogram, dtype=np.float32) for s in signatures])
+        configs = {s.config for s in signatures}
+        packed = cls(feats, offsets, hists, layout, configs.pop() if len(configs) == 1 else "")
+        packed._validate()
+        return packed
+
+    def __getstate__(self):  # caches are derived: do not ship them to Beam workers
+        state = dict(self.__dict__)
+        state["_cache"] = {}
+        return state
+
+    def _validate(self):
+        if self.layout == "canonical":
+            if len(set(np.diff(self.offsets).tolist())) != 1:
+                raise ValueError("canonical signatures must all have the same number of rows")
+        elif self.layout == "registered":
+            if not np.all(np.isfinite(self.features[:, 0])):
+                raise ValueError("non-finite s values")
+            d = np.diff(self.features[:, 0])
+            inner = np.ones(d.shape, dtype=bool)
+            inner[self.offsets[1:-1] - 1] = False  # differences across clip boundaries
+            if np.any(d[inner] < 0):
+                raise ValueError("registered signatures must have rows in ascending s")
+        else:
+            raise ValueError(f"unknown layout {self.layout!r}")
+
+    @property
+    def n(self) -> int:
+        return int(self.offsets.size - 1)
+
+    def __len__(self) -> int:
+        return self.n
+
+    @property
+    def s(self) -> np.ndarray:
+        """The s column of all rows (float32 [R])."""
+        return self.features[:, 0]
+
+    @property
+    def sizes(self) -> np.ndarray:
+        return np.diff(self.offsets)
+
+    def signature(self, k: int) -> Signature:
+        a, b = int(self.offsets[k]), int(self.offsets[k + 1])
+        hist = self.histograms[k] if self.histograms is not None else np.zeros(0, np.float32)
+        return Signature(self.features[a:b], hist, np.zeros((b - a, 2), np.int32), (), self.config, self.layout)
+
+    def subset(self, clips: Sequence[int] | np.ndarray) -> "PackedSignatures":
+        clips = np.asarray(clips, dtype=np.int64).reshape(-1)
+        sizes = self.sizes[clips]
+        offsets = np.zeros(clips.size + 1, dtype=np.int64)
+        np.cumsum(sizes, out=offsets[1:])
+        rows = np.repeat(self.offsets[clips] - offsets[:-1], sizes) + np.arange(offsets[-1])
+        hists = self.histograms[clips] if self.histograms is not None else None
+        return PackedSignatures(self.features[rows], offsets, hists, self.layout, self.config)
+
+    # Cached derived arrays (the index is fixed while queries come and go).
+    def _keys(self) -> np.ndarray:
+        if "keys" not in self._cache:
+            clip = np.repeat(np.arange(self.n, dtype=np.int64), self.sizes)
+            self._cache["keys"] = (clip << 32) | _float_keys(self.features[:, 0])
+        return self._cache["keys"]
+
+    def _s64(self) -> np.ndarray:
+        if "s64" not in self._cache:
+            self._cache["s64"] = self.features[:, 0].astype(np.float64)
+        return self._cache["s64"]
+
+    def _scaled(self, sigma: np.ndarray) -> np.ndarray:
+        key = ("scaled", sigma.tobytes())
+        hit = self._cache.get(key)
+        if hit is None:
+            for k in [k for k in list(self._cache) if isinstance(k, tuple) and k[0] == "scaled"]:
+                self._cache.pop(k, None)
+            hit = self.features.astype(np.float64) / sigma
+            self._cache[key] = hit
+        return hit
+
+    def _windows(self, xw: np.ndarray, w: int) -> np.ndarray:
+        key = ("win", id(xw), w)
+        hit = self._cache.get(key)
+        if hit is None or hit[0] is not xw:
+            for k in [k for k in list(self._cache) if isinstance(k, tuple) and k[0] == "win"]:
+                self._cache.pop(k, None)
+            hit = (xw, _padded_windows(xw, w))
+            self._cache[key] = hit
+        return hit[1]
+
+    def _weighted(self, active: np.ndarray, mult: np.ndarray) -> np.ndarray:
+        """Rows [R, len(active)] float64 of features[:, active] * mult (mult = W / sigma)."""
+        key = ("w", active.tobytes(), mult.tobytes())
+        hit = self._cache.get(key)
+        if hit is None:
+            for k in [k for k in list(self._cache) if isinstance(k, tuple) and k[0] == "w"]:
+                self._cache.pop(k, None)  # keep one weighting: an index serves one configuration at a time
+            hit = self.features[:, active].astype(np.float64) * mult
+            self._cache[key] = hit
+        return hit
+
+
+# --------------------------------------------------------------------------------------------
+# Scoring
+
+
+def histogram_distance(h: np.ndarray, hists: np.ndarray) -> np.ndarray:
+    """D_H = 1 / max(sum_b min(h_b, h'_b), 1e-3) - 1, for one h against hists [N, B] (or [B])."""
+    h = np.asarray(h, dtype=np.float64)
+    hists = np.asarray(hists, dtype=np.float64)
+    if hists.shape[-1] != h.shape[-1]:
+        raise ValueError("histograms have different bin counts")
+    inter = np.minimum(hists, h).sum(axis=-1)
+    return 1.0 / np.maximum(inter, HISTOGRAM_MIN_INTERSECTION) - 1.0
+
+
+def _nearest_first(sorted_s: np.ndarray, pos: np.ndarray, lo_bound: np.ndarray, hi_bound: np.ndarray,
+                   target: np.ndarray, first_of) -> np.ndarray:
+    """Index of the element closest to `target` in sorted_s[lo_bound:hi_bound] given pos = first
+    index with sorted_s >= target (searchsorted left); ties -> lowest index (first_of(i) returns
+    the first index holding the same value as i)."""
+    has_right = pos < hi_bound
+    has_left = pos > lo_bound
+    right = np.minimum(pos, hi_bound - 1)
+    left = np.maximum(pos - 1, lo_bound)
+    d_right = np.where(has_right, np.abs(sorted_s[right] - target), np.inf)
+    d_left = np.where(has_left, np.abs(target - sorted_s[left]), np.inf)
+    take_left = d_left <= d_right
+    out = np.where(take_left, left, right)
+    if np.any(take_left):
+        out = np.where(take_left, first_of(out), out)
+    return out
+
+
+def _split_weights(weights, scale, histogram: bool):
+    w = _check_weights(weights)
+    sigma = _check_scale(scale)
+    active = np.flatnonzero(w[1:] > 0) + 1
+    mult = w[active] / sigma[active]
+    w_hist = float(w[0]) if histogram else 0.0
+    return w, sigma, active, mult, w_hist
+
+
+def _query_arrays(query: Signature, active, mult):
+    qf = np.asarray(query.features)
+    if qf.ndim != 2 or qf.shape[1] != N_FEATURES or qf.shape[0] < 1:
+        raise ValueError(f"query features must be [P>=1, {N_FEATURES}]")
+    return qf[:, active].astype(np.float64) * mult, qf[:, 0].astype(np.float32).astype(np.float64)
+
+
+def _chunks(n: int, per_clip_elements: int):
+    step = max(1, _CHUNK_ELEMENTS // max(per_clip_elements, 1))
+    for a in range(0, n, step):
+        yield a, min(n, a + step)
+
+
+def _window_min(rows_win: np.ndarray, start: np.ndarray, span: np.ndarray, other: np.ndarray, want_args: bool):
+    """Minimal L1 cost of each `other` row against the 2w+1 rows starting at `start`.
+
+    rows_win: sliding-window view [R, 2w+1, L] of the (padded) rows searched; start: [...]
+    window start rows; span: [...] hi - start (window positions beyond it are invalid);
+    other: [..., L] the rows they are compared with. Returns (min [...], argmin offset [...]);
+    np.argmin gives the first minimum, i.e. the lowest row index on ties."""
+    block = rows_win[start]  # [..., 2w+1, L]: one contiguous copy per window
+    block -= other[..., None, :]
+    np.abs(block, out=block)
+    cost = np.einsum("...tl->...t", block)
+    cost[np.arange(cost.shape[-1]) > span[..., None]] = np.inf
+    if want_args:
+        off = np.argmin(cost, axis=-1)
+        return np.take_along_axis(cost, off[..., None], axis=-1)[..., 0], off
+    return cost.min(axis=-1), None
+
+
+def _padded_windows(rows: np.ndarray, w: int) -> np.ndarray:
+    """[R, 2w+1, L] view: window k holds rows k..k+2w (rows padded with 2w zero rows)."""
+    pad = np.concatenate([rows, np.zeros((2 * w, rows.shape[1]), dtype=rows.dtype)], axis=0)
+    return np.lib.stride_tricks.sliding_window_view(pad, 2 * w + 1, axis=0).transpose(0, 2, 1)
+
+
+def _registered_core(qw, qs, packed: PackedSignatures, xw, window: int, want_args: bool):
+    """Both registration directions for all clips.
+
+    Returns (m1 [N] mean over query rows of the minimal cost, m2 [N] mean over clip rows, and if
+    want_args: c1 [P, N] global clip row chosen for each query row, c2 [R] query row chosen for
+    each clip row)."""
+    P, L = qw.shape
+    n = packed.n
+    offsets, sizes = packed.offsets, packed.sizes
+    s_all = packed._s64()
+    keys = packed._keys()
+    qkeys = _float_keys(qs.astype(np.float32))
+    w = int(window)
+    if w < 0:
+        raise ValueError("window must be >= 0")
+    width = 2 * w + 1
+    m1 = np.empty(n)
+    m2 = np.empty(n)
+    c1 = np.empty((P, n), dtype=np.int64) if want_args else None
+    c2 = np.empty(packed.features.shape[0], dtype=np.int64) if want_args else None
+    xwin = packed._windows(xw, w)
+    qwin = _padded_windows(qw, w)
+    # ---- direction 1: each query row against a window of every clip ----
+    first_of = lambda g: np.searchsorted(keys, keys[g], side="left")  # noqa: E731
+    for a, b in _chunks(n, P * width * max(L, 1)):
+        clips = np.arange(a, b, dtype=np.int64)
+        off = offsets[a:b][None, :]  # [1, C]
+        end = offsets[a + 1 : b + 1][None, :]
+        pos = np.searchsorted(keys, (clips[None, :] << 32) | qkeys[:, None], side="left")  # [P, C]
+        j = _nearest_first(s_all, pos, off, end, qs[:, None], first_of)  # global row
+        lo = np.maximum(j - w, off)
+        span = np.minimum(j + w, end - 1) - lo
+        best, arg = _window_min(xwin, lo, span, qw[:, None, :], want_args)
+        m1[a:b] = best.mean(axis=0)
+        if want_args:
+            c1[:, a:b] = lo + arg
+    # ---- direction 2: each clip row against a window of the query ----
+    q_first = lambda i: np.searchsorted(qs, qs[i], side="left")  # noqa: E731
+    mean_rows = max(1, int(np.ceil(offsets[-1] / n)))
+    for a, b in _chunks(n, mean_rows * width * max(L, 1)):
+        ra, rb = int(offsets[a]), int(offsets[b])
+        s = s_all[ra:rb]
+        pos = np.searchsorted(qs, s, side="left")
+        i = _nearest_first(qs, pos, 0, P, s, q_first)
+        lo = np.maximum(i - w, 0)
+        span = np.minimum(i + w, P - 1) - lo
+        best, arg = _window_min(qwin, lo, span, xw[ra:rb], want_args)
+        m2[a:b] = np.add.reduceat(best, offsets[a:b] - ra) / sizes[a:b]
+        if want_args:
+            c2[ra:rb] = lo + arg
+    return m1, m2, c1, c2
+
+
+def _canonical_core(qw, packed: PackedSignatures, xw) -> np.ndarray:
+    P = qw.shape[0]
+    if packed.sizes[0] != P:
+        raise ValueError(f"registration=False needs equal row counts: query {P}, index {int(packed.sizes[0])}")
+    n = packed.n
+    out = np.empty(n)
+    if qw.shape[1] == 0:
+        out[:] = 0.0
+        return out
+    x3 = xw.reshape(n, P * qw.shape[1])
+    q = qw.reshape(-1)
+    for a, b in _chunks(n, q.size):
+        out[a:b] = np.abs(x3[a:b] - q).sum(axis=1)
+    return out * (2.0 / P)
+
+
+def distances(
+    query: Signature,
+    packed: PackedSignatures,
+    *,
+    weights=PAPER_WEIGHTS,
+    scale=None,
+    window: int = 7,
+    histogram: bool = True,
+    registration: bool = True,
+) -> np.ndarray:
+    """D(query, clip k) for every clip of `packed`, float64 [N]. See the module docstring."""
+    w, sigma, active, mult, w_hist = _split_weights(weights, scale, histogram)
+    qw, qs = _query_arrays(query, active, mult)
+    xw = packed._weighted(active, mult)
+    if registration:
+        if packed.layout != "registered":
+            raise ValueError("registration needs the registered layout (rows in ascending s)")
+        if np.any(np.diff(qs) < 0):
+            raise ValueError("registration needs the query's rows in ascending s")
+        m1, m2, _, _ = _registered_core(qw, qs, packed, xw, window, want_args=False)
+        d = m1 + m2
+    else:
+        d = _canonical_core(qw, packed, xw)
+    if w_hist > 0:
+        d = d + w_hist * _hist_term(query, packed)
+    return d
+
+
+def _hist_term(query: Signature, packed: PackedSignatures) -> np.ndarray:
+    if packed.histograms is None:
+        raise ValueError("the packed signatures have no (consistent) histograms")
+    return histogram_distance(query.histogram, packed.histograms)
+
+
+def feature_distances(
+    query: Signature,
+    packed: PackedSignatures,
+    *,
+    weights=PAPER_WEIGHTS,
+    scale=None,
+    window: int = 7,
+    histogram: bool = True,
+    registration: bool = True,
+) -> np.ndarray:
+    """Per-feature terms [N, 22]: column 0 = D_H (0 when histogram=False), column l = D_F(l) on
+    sigma-scaled features, with the registration chosen by `weights` (and `scale`).
+    distances(...) == feature_distances(...) @ weights (up to rounding)."""
+    w, sigma, active, mult, w_hist = _split_weights(weights, scale, histogram)
+    qf = np.asarray(query.features, dtype=np.float64) / sigma
+    xf = packed._scaled(sigma)
+    n = packed.n
+    out = np.zeros((n, N_FEATURES))
+    if registration:
+        qw, qs = _query_arrays(query, active, mult)
+        if np.any(np.diff(qs) < 0):
+            raise ValueError("registration needs the query's rows in ascending s")
+        if packed.layout != "registered":
+            raise ValueError("registration needs the registered layout (rows in ascending s)")
+        xw = packed._weighted(active, mult)
+        _, _, c1, c2 = _registered_core(qw, qs, packed, xw, window, want_args=True)
+        P = qf.shape[0]
+        # direction 1: mean over query rows of |q_i - x_c(i)|
+        for a, b in _chunks(n, P * N_FEATURES):
+            diff = np.abs(xf[c1[:, a:b], 1:] - qf[:, None, 1:])  # [P, C, 21]
+            out[a:b, 1:] = diff.mean(axis=0)
+        # direction 2: per clip, mean over its rows of |x_j - q_c'(j)|
+        diff2 = np.abs(xf[:, 1:] - qf[c2, 1:])  # [R, 21]
+        out[:, 1:] += np.add.reduceat(diff2, packed.offsets[:-1], axis=0) / packed.sizes[:, None]
+    else:
+        P = qf.shape[0]
+        if packed.sizes[0] != P:
+            raise ValueError("registration=False needs equal row counts")
+        x3 = xf.reshape(n, P, N_FEATURES)
+        for a, b in _chunks(n, P * N_FEATURES):
+            out[a:b, 1:] = np.abs(x3[a:b, :, 1:] - qf[None, :, 1:]).sum(axis=1) * (2.0 / P)
+    if histogram and packed.histograms is not None:
+        out[:, 0] = _hist_term(query, packed)
+    return out
+
+
+def signature_distance(
+    q: Signature,
+    k: Signature,
+    *,
+    weights=PAPER_WEIGHTS,
+    scale=None,
+    window: int = 7,
+    histogram: bool = True,
+    registration: bool = True,
+) -> float:
+    """D(q, k) of METHOD.md section 3 (one pair; see `distances` for many)."""
+    packed = PackedSignatures.from_signatures([k])
+    return float(
+        distances(q, packed, weights=weights, scale=scale, window=window, histogram=histogram,
+                  registration=registration)[0]
+    )
+
+
+def _order(d: np.ndarray, k: int | None = None) -> np.ndarray:
+    """Ascending distance, ties by index (NaN treated as +inf)."""
+    d = np.where(np.isnan(d), np.inf, d)
+    n = d.size
+    if k is None or k >= n:
+        return np.argsort(d, kind="stable")
+    k = max(int(k), 0)
+    if k == 0:
+        return np.zeros(0, dtype=np.int64)
+    part = np.argpartition(d, k - 1)[:k]
+    kth = d[part].max()
+    cand = np.flatnonzero(d <= kth)  # all ties of the k-th value, so the index tie-break is exact
+    return cand[np.lexsort((cand, d[cand]))][:k]
+
+
+def top_k(query: Signature, packed: PackedSignatures, k: int, **kw) -> tuple[np.ndarray, np.ndarray]:
+    """The k nearest clips: (positions in `packed`, distances), ascending, ties by position."""
+    d = distances(query, packed, **kw)
+    idx = _order(d, k)
+    return idx, d[idx]
+
+
+def pack_rows(rows: Sequence[Mapping], config: str) -> tuple[PackedSignatures | None, np.ndarray]:
+    """Signature-table row dicts -> (PackedSignatures of `config`, indices of the rows kept).
+    Rows without that configuration are skipped; (None, []) if no row has it."""
+    from .rows import signature_from_row
+
+    sigs, kept = [], []
+    for i, row in enumerate(rows):
+        sig = signature_from_row(row, config)
+        if sig is not None:
+            sigs.append(sig)
+            kept.append(i)
+    kept = np.asarray(kept, dtype=np.int64)
+    if not sigs:
+        return None, kept
+    return PackedSignatures.from_signatures(sigs), kept
+
+
+# --------------------------------------------------------------------------------------------
+# Normalisation
+
+
+def feature_scale(packed_or_signatures) -> np.ndarray:
+    """sigma [22]: the standard deviation (ddof 0) of each feature over all index rows.
+
+    FINDINGS.md: std beat MAD and no scaling. A feature whose std is below 1e-9 (constant over
+    the index, e.g. a degenerate test index) gets scale 1 rather than a division by ~0: it then
+    carries only the query's raw deviation."""
+    if isinstance(packed_or_signatures, PackedSignatures):
+        feats = packed_or_signatures.features
+    else:
+        feats = np.concatenate([np.asarray(s.features) for s in packed_or_signatures], axis=0)
+    std = np.asarray(feats, dtype=np.float64).std(axis=0)
+    return np.where(np.isfinite(std) & (std > SCALE_FLOOR), std, 1.0)
+
+
+def save_normalization(path: str, data: Mapping) -> None:
+    """Write the normalization dict as JSON, adding format / package / signature versions."""
+    out = dict(data)
+    out["format"] = NORMALIZATION_FORMAT_VERSION
+    out.setdefault("mocap_retrieval_version", package_version())
+    out.setdefault("signature_version", SIGNATURE_FORMAT_VERSION)
+    out.setdefault("feature_names", list(FEATURE_NAMES))
+    tmp = f"{path}.tmp-{os.getpid()}"
+    with open(tmp, "w", encoding="utf-8") as fh:
+        json.dump(_jsonable(out), fh, indent=1, sort_keys=True, allow_nan=False)
+        fh.write("\n")
+    os.replace(tmp, path)
+
+
+def load_normalization(path: str) -> dict:
+    """Read a normalization JSON; raises ValueError on a different format or signature version."""
+    with open(path, encoding="utf-8") as fh:
+        data = json.load(fh)
+    if data.get("format") != NORMALIZATION_FORMAT_VERSION:
+        raise ValueError(f"{path}: normalization format {data.get('format')!r}, expected {NORMALIZATION_FORMAT_VERSION!r}")
+    if data.get("signature_version") != SIGNATURE_FORMAT_VERSION:
+        raise ValueError(
+            f"{path}: made for signatures {data.get('signature_version')!r}, these are {SIGNATURE_FORMAT_VERSION!r}"
+        )
+    return data
+
+
+def _jsonable(x):
+    if isinstance(x, Mapping):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return _jsonable(x.tolist())
+    if isinstance(x, (np.floating, float)):
+        v = float(x)
+        return v if np.isfinite(v) else None
+    if isinstance(x, (np.integer,)):
+        return int(x)
+    if isinstance(x, np.bool_):
+        return bool(x)
+    return x
+
+
+# --------------------------------------------------------------------------------------------
+# Named retrieval configurations
+
+
+@dataclass(frozen=True)
+class RetrievalConfig:
+    """How a query is scored against the index.
+
+    signature: the signature configuration compared (a column group of the signature table);
+    weights: 22 values (index 0 weights D_H); window: registration half-width w; histogram: use
+    D_H; registration: False only for the canonical layout (c(i) = i).
+    fallback: where the query or a clip lacks the primary signature, compare this signature
+    configuration instead (with the fallback_* settings) and multiply its distance by the
+    calibration factor stored in the normalization (key calibration[<config name>]), so both
+    kinds of distance share one ranking. None: such clips get distance +inf (ranked last).
+    """
+
+    name: str
+    signature: str
+    weights: tuple[float, ...]
+    window: int = 7
+    histogram: bool = True
+    registration: bool = True
+    fallback: str | None = None
+    fallback_weights: tuple[float, ...] | None = None
+    fallback_window: int = 7
+    fallback_histogram: bool = False
+    fallback_registration: bool = True
+    notes: str = ""
+
+    def __post_init__(self):
+        _check_weights(self.weights)
+        if self.fallback_weights is not None:
+            _check_weights(self.fallback_weights)
+
+    def with_weights(self, weights, fallback_weights=None) -> "RetrievalConfig":
+        fw = self.fallback_weights if fallback_weights is None else tuple(float(x) for x in fallback_weights)
+        return replace(self, weights=tuple(float(x) for x in _check_weights(weights)), fallback_weights=fw)
+
+    def primary_kwargs(self) -> dict:
+        return dict(weights=self.weights, window=self.window, histogram=self.histogram,
+                    registration=self.registration)
+
+    def fallback_kwargs(self) -> dict:
+        return dict(weights=self.fallback_weights if self.fallback_weights is not None else self.weights,
+                    window=self.fallback_window, histogram=self.fallback_histogram,
+                    registration=self.fallback_registration)
+
+    def to_dict(self) -> dict:
+        return _jsonable(self.__dict__)
+
+
+RETRIEVAL_CONFIGS: dict[str, RetrievalConfig] = {
+    "paper": RetrievalConfig(
+        "paper", signature="paper", weights=PAPER_WEIGHTS, window=7, histogram=True, registration=True,
+        notes="METHOD.md section 3 as written: D_H + 21 features, registration w = 7, all weights 1, std scale",
+    ),
+    "default": RetrievalConfig(
+        "default", signature="canonical", weights=DEFAULT_WEIGHTS, window=0, histogram=False, registration=False,
+        fallback="generic", fallback_weights=DEFAULT_WEIGHTS, fallback_window=7, fallback_histogram=False,
+        notes="canonical pairs (no registration, no histogram, CV(d)); generic signature with registration "
+              "w = 7, calibrated onto the canonical scale, where a side has no canonical signature",
+    ),
+}
+
+
+def resolve_config(config: str | RetrievalConfig) -> RetrievalConfig:
+    if isinstance(config, RetrievalConfig):
+        return config
+    try:
+        return RETRIEVAL_CONFIGS[config]
+    except KeyError:
+        raise ValueError(f"unknown retrieval config {config!r}; known: {sorted(RETRIEVAL_CONFIGS)}") from None
+
+
+class RetrievalIndex:
+    """The stored clips, packed once per signature configuration.
+
+    packed[c]: PackedSignatures of the clips that have configuration c; members[c]: their
+    positions (0..n-1, the order of the rows given). scales[c]: sigma of c (from the
+    normalization if given, else computed from these clips)."""
+
+    def __init__(self, n: int, packed: dict, members: dict, normalization: dict | None = None,
+                 clip_ids: Sequence[str] | None = None):
+        self.n = int(n)
+        self.packed = packed
+        self.members = members
+        self.normalization = dict(normalization or {})
+        self.clip_ids = list(clip_ids) if clip_ids is not None else None
+        self._has = {c: np.isin(np.arange(self.n), m) for c, m in members.items()}
+        self._subsets: dict = {}
+        scales = dict(self.normalization.get("scale", {}))
+        self.scales = {}
+        for c, p in packed.items():
+            self.scales[c] = _check_scale(scales[c]) if c in scales else feature_scale(p)
+
+    @classmethod
+    def from_rows(cls, rows: Sequence[Mapping], configs=("paper", "generic", "canonical"),
+                  normalization: dict | None = None) -> "RetrievalIndex":
+        packed, members = {}, {}
+        for c in configs:
+            p, kept = pack_rows(rows, c)
+            if p is not None:
+                packed[c], members[c] = p, kept
+        return cls(len(rows), packed, members, normalization, [r.get("clip_id") for r in rows])
+
+    @classmethod
+    def from_signatures(cls, signatures: Sequence[Mapping[str, Signature | None]],
+                        normalization: dict | None = None, clip_ids=None) -> "RetrievalIndex":
+        """signatures: one {config: Signature or None} per clip."""
+        configs = sorted({c for d in signatures for c, s in d.items() if isinstance(s, Signature)})
+        packed, members = {}, {}
+        for c in configs:
+            kept = [i for i, d in enumerate(signatures) if isinstance(d.get(c), Signature)]
+            packed[c] = PackedSignatures.from_signatures([signatures[i][c] for i in kept])
+            members[c] = np.asarray(kept, dtype=np.int64)
+        return cls(len(signatures), packed, members, normalization, clip_ids)
+
+    def has(self, config: str) -> np.ndarray:
+        return self._has.get(config, np.zeros(self.n, dtype=bool))
+
+    def restricted(self, config: str, clips: np.ndarray) -> tuple[PackedSignatures, np.ndarray]:
+        """The packed signatures of `config` for the clips (positions) in `clips` that have it."""
+        key = (config, clips.tobytes())
+        if key not in self._subsets:
+            members = self.members[config]
+            sel = np.flatnonzero(np.isin(members, clips))
+            self._subsets[key] = (self.packed[config].subset(sel), members[sel])
+        return self._subsets[key]
+
+    def calibration(self, config: RetrievalConfig) -> float:
+        cal = self.normalization.get("calibration", {}).get(config.name)
+        if cal is None or cal.get("factor") is None:
+            return 1.0
+        return float(cal["factor"])
+
+
+def clip_distances(query_signatures: Mapping[str, Signature | None], index: RetrievalIndex,
+                   config: str | RetrievalConfig = "default") -> np.ndarray:
+    """D(query, clip) for every clip of the index, float64 [n]; +inf where no signature pair is
+    comparable. The primary signature is used wherever both sides have it; the fallback (times
+    the calibration factor) for the clips that lack it, or for all clips if the query lacks it.
+    Two packed sets and masks, no loop over clips."""
+    cfg = resolve_config(config)
+    out = np.full(index.n, np.inf)
+    q_main = query_signatures.get(cfg.signature)
+    q_fb = query_signatures.get(cfg.fallback) if cfg.fallback else None
+    q_main = q_main if isinstance(q_main, Signature) else None
+    q_fb = q_fb if isinstance(q_fb, Signature) else None
+    if q_main is None and q_fb is None:
+        raise ValueError(f"the query has neither a {cfg.signature!r} nor a fallback signature")
+    if q_main is not None and cfg.signature in index.packed:
+        members = index.members[cfg.signature]
+        out[members] = distances(q_main, index.packed[cfg.signature], scale=index.scales[cfg.signature],
+                                 **cfg.primary_kwargs())
+        need = np.flatnonzero(~index.has(cfg.signature))
+    else:
+        need = np.arange(index.n)
+    if q_fb is not None and need.size and cfg.fallback in index.packed:
+        factor = index.calibration(cfg)
+        if need.size == index.n:
+            packed, members = index.packed[cfg.fallback], index.members[cfg.fallback]
+        else:
+            packed, members = index.restricted(cfg.fallback, need)
+        if members.size:
+            out[members] = factor * distances(q_fb, packed, scale=index.scales[cfg.fallback],
+                                              **cfg.fallback_kwargs())
+    return out
+
+
+def rank(query_signatures: Mapping[str, Signature | None], index: RetrievalIndex,
+         config: str | RetrievalConfig = "default", k: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(order, distances): clip positions best first and their distances (distances[r] belongs to
+    clip order[r]); all n clips, or the first k. Ties keep index order; +inf (incomparable) last."""
+    d = clip_distances(query_signatures, index, config)
+    order = _order(d, k)
+    return order, d[order]
+
+
+def fit_normalization(index: RetrievalIndex, configs: Iterable[str | RetrievalConfig] = ("paper", "default"),
+                      max_calibration_clips: int = 100) -> dict:
+    """Per-feature scales of every packed signature configuration, and for each retrieval config
+    with a fallback the calibration factor: median(primary D) / median(fallback D) over the pairs
+    (a < b) of up to `max_calibration_clips` index clips that have both signatures (chosen evenly
+    spaced in index order, so deterministic). Returns the dict `save_normalization` writes."""
+    scales = {c: feature_scale(p) for c, p in index.packed.items()}
+    norm = {
+        "scale": {c: s.tolist() for c, s in scales.items()},
+        "n_clips": {c: int(p.n) for c, p in index.packed.items()},
+        "n_index_clips": index.n,
+        "scale_method": "std over all index rows (ddof 0); < 1e-9 -> 1",
+        "calibration": {},
+    }
+    tmp = RetrievalIndex(index.n, index.packed, index.members, {"scale": norm["scale"]}, index.clip_ids)
+    for config in configs:
+        cfg = resolve_config(config)
+        if not cfg.fallback:
+            continue
+        entry = {"primary": cfg.signature, "fallback": cfg.fallback, "factor": None, "n_pairs": 0,
+                 "method": "median(primary distance) / median(fallback distance) over index pairs having both"}
+        if cfg.signature in index.packed and cfg.fallback in index.packed:
+            both = np.flatnonzero(index.has(cfg.signature) & index.has(cfg.fallback))
+            if both.size > max_calibration_clips:
+                both = both[np.linspace(0, both.size - 1, max_calibration_clips).round().astype(np.int64)]
+            if both.size >= 2:
+                p_main, _ = tmp.restricted(cfg.signature, both)
+                p_fb, _ = tmp.restricted(cfg.fallback, both)
+                d_main, d_fb = [], []
+                for a in range(both.size - 1):
+                    rest = np.arange(a + 1, both.size)
+                    dm = distances(p_main.signature(a), p_main, scale=tmp.scales[cfg.signature],
+                                   **cfg.primary_kwargs())
+                    df = distances(p_fb.signature(a), p_fb, scale=tmp.scales[cfg.fallback],
+                                   **cfg.fallback_kwargs())
+                    d_main.append(dm[rest])
+                    d_fb.append(df[rest])
+                d_main, d_fb = np.concatenate(d_main), np.concatenate(d_fb)
+                med_m, med_f = float(np.median(d_main)), float(np.median(d_fb))
+                entry.update(n_pairs=int(d_main.size), median_primary=med_m, median_fallback=med_f,
+                             factor=(med_m / med_f) if med_f > 0 else None)
+        norm["calibration"][cfg.name] = entry
+    return norm
+
+
+def normalization_from_tables(signature_files: Sequence[str], open_file=None, configs=("paper", "default"),
+                              max_calibration_clips: int = 100) -> dict:
+    """`fit_normalization` for a stored signature table of any size: per-feature scales stream
+    over the Parquet files (sums of x and x^2, one file in memory at a time); the calibration uses
+    the first `max_calibration_clips` clips (by clip id) that have both signatures."""
+    import pyarrow.compute as pc
+    import pyarrow.parquet as pq
+
+    open_file = open_file or (lambda p: open(p, "rb"))
+    sums: dict = {}
+    sample: list = []
+    for path in signature_files:
+        with open_file(path) as f:
+            table = pq.read_table(f)
+        for c in ("paper", "generic", "canonical"):
+            col = f"{c}_features"
+            if col not in table.column_names:
+                continue
+            flat = pc.list_flatten(table.column(col)).to_numpy(zero_copy_only=False).astype(np.float64)
+            if flat.size == 0:
+                continue
+            x = flat.reshape(-1, N_FEATURES)
+            s = sums.setdefault(c, [np.zeros(N_FEATURES), np.zeros(N_FEATURES), 0, 0])
+            s[0] += x.sum(axis=0)
+            s[1] += (x * x).sum(axis=0)
+            s[2] += x.shape[0]
+            s[3] += int(pc.sum(pc.is_valid(table.column(f"{c}_rows"))).as_py() or 0)
+        both = table.filter(pc.and_(pc.is_valid(table.column("canonical_rows")), pc.is_valid(table.column("generic_rows"))))
+        both = both.sort_by([("clip_id", "ascending"), ("source_path", "ascending")]).slice(0, max_calibration_clips)
+        sample.extend(both.to_pylist())
+        sample.sort(key=lambda r: (r["clip_id"], r["source_path"]))
+        del sample[max_calibration_clips:]
+    scale = {}
+    for c, (s1, s2, n, _) in sums.items():
+        var = np.maximum(s2 / n - (s1 / n) ** 2, 0.0)
+        std = np.sqrt(var)
+        scale[c] = np.where(np.isfinite(std) & (std > SCALE_FLOOR), std, 1.0).tolist()
+    norm = {
+        "format": NORMALIZATION_FORMAT_VERSION,
+        "signature_version": SIGNATURE_FORMAT_VERSION,
+        "scale": scale,
+        "n_clips": {c: int(v[3]) for c, v in sums.items()},
+        "n_rows": {c: int(v[2]) for c, v in sums.items()},
+        "scale_method": "std over all index rows (ddof 0); < 1e-9 -> 1",
+        "calibration": {},
+    }
+    if len(sample) >= 2:
+        idx = RetrievalIndex.from_rows(sample, normalization={"scale": scale})
+        for config in configs:
+            cfg = resolve_config(config)
+            if not cfg.fallback or cfg.signature not in idx.packed or cfg.fallback not in idx.packed:
+                continue
+            p_main, p_fb = idx.packed[cfg.signature], idx.packed[cfg.fallback]
+            d_main, d_fb = [], []
+            for a in range(p_main.n - 1):
+                dm = distances(p_main.signature(a), p_main, scale=idx.scales[cfg.signature], **cfg.primary_kwargs())
+                df = distances(p_fb.signature(a), p_fb, scale=idx.scales[cfg.fallback], **cfg.fallback_kwargs())
+                d_main.append(dm[a + 1:])
+                d_fb.append(df[a + 1:])
+            med_m, med_f = float(np.median(np.concatenate(d_main))), float(np.median(np.concatenate(d_fb)))
+            norm["calibration"][cfg.name] = {
+                "primary": cfg.signature, "fallback": cfg.fallback, "n_pairs": int(sum(len(d) for d in d_main)),
+                "median_primary": med_m, "median_fallback": med_f, "factor": (med_m / med_f) if med_f > 0 else None,
+                "method": "median(primary distance) / median(fallback distance) over index pairs having both",
+            }
+    return norm

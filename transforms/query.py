@@ -1,0 +1,273 @@
+"""Beam transforms that rank index clips for queries.
+
+    QueriesFromFiles(patterns, ...)          -> Query | ("error", row)
+    RankQueries(index_files, size, ...)     -> ("result", row) | ("error", row)
+                config, top_k, shard_size)
+
+Two ways to score, with identical results (ties broken by clip id, then clip path):
+- whole index (at most `shard_size` clips): the packed index is loaded once per worker
+  (`apache_beam.utils.shared.Shared`, straight from Parquet into numpy) and every query is
+  ranked against it;
+- sharded: the table is split into row ranges of at most `shard_size` clips; each shard scores
+  all queries (the queries are the side input) and keeps its top K per query; a per-query
+  combine merges the shard lists. No worker holds more than one shard of the index.
+
+Exclusions for evaluation (`exclude_self`, `exclude_same_performer`) are applied before top K.
+"""
+
+from __future__ import annotations
+
+import heapq
+from dataclasses import dataclass, field
+
+import apache_beam as beam
+import numpy as np
+from apache_beam.metrics import Metrics
+
+from .distance import RetrievalIndex, clip_distances, resolve_config
+from .index import ERROR, SIGNATURE, IndexMotionFiles
+from .motion import MotionError
+from .rows import Provenance, error_row, signature_from_row
+
+__all__ = ["Query", "QueriesFromFiles", "RankQueries", "RESULT", "query_from_row"]
+
+RESULT = "result"
+NAMESPACE = "mocap_retrieval.query"
+_CONFIGS = ("paper", "generic", "canonical")
+
+
+@dataclass(frozen=True, eq=False)
+class Query:
+    query_id: str
+    query_path: str
+    clip_id: str  # content id, the same as an index clip with the same bytes
+    label: str | None
+    performer: str | None
+    signatures: dict = field(default_factory=dict)  # config -> Signature | None
+    provenance: dict = field(default_factory=dict)  # container path/size/mtime, for error rows
+
+
+def query_from_row(row: dict) -> Query:
+    return Query(
+        query_id="query-" + row["content_hash"][:24],
+        query_path=row["source_path"],
+        clip_id=row["clip_id"],
+        label=row.get("label"),
+        performer=row.get("performer"),
+        signatures={c: signature_from_row(row, c) for c in _CONFIGS},
+        provenance={k: row[k] for k in ("container_path", "container_size", "container_mtime", "container_hash") if k in row},
+    )
+
+
+class QueriesFromFiles(beam.PTransform):
+    """Query files (any format the index reads) -> Query, or ("error", row) for unreadable ones."""
+
+    def __init__(self, patterns, labels=None, limits=None, reader_options=None, indexed_at=None):
+        super().__init__()
+        self.patterns = list(patterns)
+        self.labels, self.limits, self.reader_options, self.indexed_at = labels, limits, reader_options, indexed_at
+
+    def expand(self, pbegin):
+        rows = pbegin | "SignQueries" >> IndexMotionFiles(self.patterns, self.labels, self.limits, self.reader_options, self.indexed_at)
+        return rows | "ToQuery" >> beam.Map(lambda kr: query_from_row(kr[1]) if kr[0] == SIGNATURE else (ERROR, dict(kr[1], stage="query:" + kr[1]["stage"])))
+
+
+def _candidates(stored, q: Query, config, k: int | None, exclude_self: bool, exclude_same_performer: bool) -> list[tuple]:
+    """[(distance, clip_id, clip_path, clip_label)] best first, at most k (all if k is None)."""
+    if len(stored) == 0:
+        return []
+    d = clip_distances(q.signatures, stored.index, config)
+    keep = np.isfinite(d)
+    if exclude_self:
+        keep &= (stored.clip_ids != q.clip_id) & (stored.paths != q.query_path)
+    if exclude_same_performer and q.performer:
+        keep &= stored.performers != q.performer
+    idx = np.flatnonzero(keep)
+    order = idx[np.lexsort((stored.paths[idx], stored.clip_ids[idx], d[idx]))]
+    if k is not None:
+        order = order[:k]
+    return [(float(d[i]), stored.clip_ids[i], stored.paths[i], stored.labels[i]) for i in order]
+
+
+def _result_rows(q: Query, candidates: list[tuple], config_name: str):
+    for rank, (dist, clip_id, path, label) in enumerate(candidates, start=1):
+        yield (
+            RESULT,
+            {
+                "query_id": q.query_id,
+                "query_path": q.query_path,
+                "rank": rank,
+                "clip_id": clip_id,
+                "clip_path": path,
+                "distance": dist,
+                "clip_label": label,
+                "query_label": q.label,
+                "config": config_name,
+            },
+        )
+
+
+def _query_error(q: Query, exc: MotionError, indexed_at):
+    p = q.provenance
+    prov = Provenance(q.query_path, p.get("container_path", q.query_path), p.get("container_size", 0), p.get("container_mtime", 0.0), container_hash=p.get("container_hash"))
+    from .rows import utc_now
+
+    return (ERROR, error_row(prov, "query", exc, indexed_at or utc_now()))
+
+
+class _RankWholeIndexFn(beam.DoFn):
+    """Ranks each query against the whole index, loaded once per worker (`Shared`) straight
+    from the Parquet files into numpy (no per-row Python objects)."""
+
+    def __init__(self, files, normalization, config, top_k, exclude_self, exclude_same_performer, indexed_at, index_token):
+        self.files = list(files)
+        self.normalization = normalization
+        self.index_token = index_token
+        self.config = resolve_config(config)
+        self.top_k = top_k
+        self.exclude_self, self.exclude_same_performer = exclude_self, exclude_same_performer
+        self.indexed_at = indexed_at
+        self._shared = None
+        self._stored = None
+
+    def setup(self):
+        from apache_beam.utils.shared import Shared
+
+        self._shared = Shared()
+
+    def _load(self):
+        from apache_beam.io.filesystems import FileSystems
+
+        from .store import StoredIndex, read_tables
+
+        return _Holder(StoredIndex(read_tables(self.files, FileSystems.open), self.normalization))
+
+    def process(self, q):
+        if self._stored is None:  # one copy per worker process, shared by its threads
+            self._stored = self._shared.acquire(self._load, tag=f"mocap-index-{self.index_token}")
+        try:
+            cands = _candidates(self._stored.value, q, self.config, self.top_k, self.exclude_self, self.exclude_same_performer)
+        except ValueError as exc:
+            yield _query_error(q, MotionError("unsupported_format", str(exc)), self.indexed_at)
+            return
+        Metrics.counter(NAMESPACE, "queries").inc()
+        yield from _result_rows(q, cands, self.config.name)
+
+
+class _Holder:
+    """Shared.acquire needs a weak-referenceable object."""
+
+    def __init__(self, value):
+        self.value = value
+
+
+class _ScoreShardFn(beam.DoFn):
+    """One index shard (a row range of one Parquet file) against every query."""
+
+    def __init__(self, normalization, config, top_k, exclude_self, exclude_same_performer):
+        self.normalization = normalization
+        self.config = resolve_config(config)
+        self.top_k = top_k
+        self.exclude_self, self.exclude_same_performer = exclude_self, exclude_same_performer
+
+    def process(self, spec, queries):
+        from apache_beam.io.filesystems import FileSystems
+
+        from .store import StoredIndex, read_shard
+
+        stored = StoredIndex(read_shard(spec, FileSystems.open), self.normalization)
+        Metrics.counter(NAMESPACE, "shards").inc()
+        for q in queries:
+            try:
+                cands = _candidates(stored, q, self.config, self.top_k, self.exclude_self, self.exclude_same_performer)
+            except ValueError:
+                cands = None  # the query has no comparable signature; reported once, below
+            yield ((q.query_id, q.query_path), cands)
+
+
+class _MergeTopK(beam.CombineFn):
+    """Merges per-shard candidate lists (each sorted) into the global top K."""
+
+    def __init__(self, top_k):
+        self.top_k = top_k
+
+    def create_accumulator(self):
+        return []
+
+    def add_input(self, acc, cands):
+        return acc if cands is None else self.merge_accumulators([acc, cands])
+
+    def merge_accumulators(self, accs):
+        merged = list(heapq.merge(*[a for a in accs if a], key=lambda c: (c[0], c[1], c[2])))
+        return merged[: self.top_k] if self.top_k is not None else merged
+
+    def extract_output(self, acc):
+        return acc
+
+
+class RankQueries(beam.PTransform):
+    """Queries (plus passing error rows) -> ("result", row) per (query, rank) | ("error", row).
+
+    index_files: the signature table's Parquet files; index_size: its number of rows (from
+    the footers), which picks whole-index or sharded scoring; shard_size: most clips per shard
+    (and the whole-index threshold).
+    """
+
+    def __init__(self, index_files, index_size: int, normalization=None, config="default", top_k: int | None = 10,
+                 shard_size: int = 20_000, exclude_self=False, exclude_same_performer=False, indexed_at=None,
+                 force_mode: str | None = None, index_token: str = ""):
+        super().__init__()
+        self.index_token = index_token
+        self.index_files = list(index_files)
+        self.index_size = int(index_size)
+        self.normalization = normalization
+        self.config = resolve_config(config)
+        self.top_k = top_k if top_k and top_k > 0 else None
+        self.shard_size = max(1, int(shard_size))
+        self.exclude_self, self.exclude_same_performer = exclude_self, exclude_same_performer
+        self.indexed_at = indexed_at
+        self.mode = force_mode or ("whole_index" if self.index_size <= self.shard_size else "sharded")
+
+    def expand(self, items):
+        errors = items | "PassErrors" >> beam.Filter(lambda x: isinstance(x, tuple) and x[0] == ERROR)
+        queries = items | "Queries" >> beam.Filter(lambda x: isinstance(x, Query))
+        if self.mode == "whole_index":
+            ranked = queries | "RankWholeIndex" >> beam.ParDo(
+                _RankWholeIndexFn(self.index_files, self.normalization, self.config, self.top_k, self.exclude_self,
+                                  self.exclude_same_performer, self.indexed_at, self.index_token)
+            )
+        else:
+            from apache_beam.io.filesystems import FileSystems
+
+            from .store import shard_specs
+
+            specs = shard_specs(self.index_files, self.shard_size, FileSystems.open)
+            shards = items.pipeline | "ShardSpecs" >> beam.Create(specs) | "SpreadShards" >> beam.Reshuffle()
+            per_shard = shards | "ScoreShards" >> beam.ParDo(
+                _ScoreShardFn(self.normalization, self.config, self.top_k, self.exclude_self, self.exclude_same_performer),
+                beam.pvalue.AsList(queries),
+            )
+            merged = per_shard | "MergeTopK" >> beam.CombinePerKey(_MergeTopK(self.top_k))
+            by_key = queries | "KeyQueries" >> beam.Map(lambda q: ((q.query_id, q.query_path), q))
+            config_name, indexed_at = self.config.name, self.indexed_at
+
+            def emit(element):
+                _, grouped = element
+                qs, cands = list(grouped["query"]), list(grouped["cands"])
+                if not qs:
+                    return
+                q = qs[0]
+                got = cands[0] if cands else []
+                if not got and not _comparable(q, config_name):
+                    yield _query_error(q, MotionError("unsupported_format", "the query has no signature comparable to this configuration"), indexed_at)
+                    return
+                Metrics.counter(NAMESPACE, "queries").inc()
+                yield from _result_rows(q, got, config_name)
+
+            ranked = {"query": by_key, "cands": merged} | "JoinQueries" >> beam.CoGroupByKey() | "Emit" >> beam.FlatMap(emit)
+        return (ranked, errors) | "ResultsAndErrors" >> beam.Flatten()
+
+
+def _comparable(q: Query, config_name: str) -> bool:
+    cfg = resolve_config(config_name)
+    return any(q.signatures.get(c) is not None for c in (cfg.signature, cfg.fallback) if c)

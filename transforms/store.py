@@ -1,0 +1,131 @@
+"""Signature tables as search indexes (Beam-free: pyarrow + numpy).
+
+Stored signatures go from Parquet straight into packed numpy arrays (no Python list per row),
+either the whole table or one shard of it: a shard is a row range of one file, read through
+the Parquet row groups that cover it, so a worker never loads more than its shard.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable, Sequence
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
+
+from .distance import PackedSignatures, RetrievalIndex
+from .signature import N_FEATURES
+
+__all__ = ["ShardSpec", "shard_specs", "read_shard", "read_tables", "StoredIndex", "META_COLUMNS"]
+
+META_COLUMNS = ("clip_id", "source_path", "label", "performer", "dataset")
+_CONFIGS = ("paper", "generic", "canonical")
+
+
+def _open(path: str):
+    return open(path, "rb")
+
+
+@dataclass(frozen=True)
+class ShardSpec:
+    path: str
+    start: int  # first row (in the file)
+    stop: int  # one past the last row
+
+    @property
+    def rows(self) -> int:
+        return self.stop - self.start
+
+
+def shard_specs(files: Sequence[str], shard_size: int, open_file: Callable = _open) -> list[ShardSpec]:
+    """Row ranges of at most `shard_size` rows covering every file (from the Parquet footers)."""
+    specs = []
+    for path in sorted(files):
+        with open_file(path) as f:
+            n = pq.ParquetFile(f).metadata.num_rows
+        for start in range(0, n, shard_size):
+            specs.append(ShardSpec(path, start, min(n, start + shard_size)))
+    return specs
+
+
+def _columns(configs) -> list[str]:
+    cols = list(META_COLUMNS)
+    for c in configs:
+        cols += [f"{c}_rows", f"{c}_features", f"{c}_histogram"]
+    return cols
+
+
+def read_shard(spec: ShardSpec, open_file: Callable = _open, configs=_CONFIGS) -> pa.Table:
+    """Only the row groups that overlap the shard's rows, then the exact slice."""
+    with open_file(spec.path) as f:
+        pf = pq.ParquetFile(f)
+        groups, first_row, row = [], None, 0
+        for g in range(pf.metadata.num_row_groups):
+            n = pf.metadata.row_group(g).num_rows
+            if row + n > spec.start and row < spec.stop:
+                groups.append(g)
+                first_row = row if first_row is None else first_row
+            row += n
+        names = set(pf.schema_arrow.names)
+        table = pf.read_row_groups(groups, columns=[c for c in _columns(configs) if c in names])
+    return table.slice(spec.start - first_row, spec.rows)
+
+
+def read_tables(files: Sequence[str], open_file: Callable = _open, configs=_CONFIGS) -> pa.Table:
+    parts = []
+    for path in sorted(files):
+        with open_file(path) as f:
+            pf = pq.ParquetFile(f)
+            names = set(pf.schema_arrow.names)
+            parts.append(pf.read(columns=[c for c in _columns(configs) if c in names]))
+    return pa.concat_tables(parts, promote_options="default") if parts else pa.table({c: [] for c in META_COLUMNS})
+
+
+def _packed(table: pa.Table, config: str) -> tuple[PackedSignatures | None, np.ndarray]:
+    if f"{config}_rows" not in table.column_names:
+        return None, np.zeros(0, np.int64)
+    rows_col = table.column(f"{config}_rows")
+    valid = pc.is_valid(rows_col).to_numpy(zero_copy_only=False)
+    members = np.flatnonzero(valid).astype(np.int64)
+    if members.size == 0:
+        return None, members
+    sub = table.filter(pa.array(valid))
+    sizes = sub.column(f"{config}_rows").to_numpy(zero_copy_only=False).astype(np.int64)
+    feats = pc.list_flatten(sub.column(f"{config}_features")).to_numpy(zero_copy_only=False).astype(np.float32, copy=False)
+    feats = feats.reshape(-1, N_FEATURES)
+    offsets = np.zeros(sizes.size + 1, np.int64)
+    np.cumsum(sizes, out=offsets[1:])
+    hist_col = sub.column(f"{config}_histogram")
+    lengths = pc.list_value_length(hist_col).to_numpy(zero_copy_only=False)
+    hists = None
+    if lengths.size and np.all(lengths == lengths[0]) and lengths[0] > 0:
+        hists = pc.list_flatten(hist_col).to_numpy(zero_copy_only=False).astype(np.float32).reshape(sizes.size, int(lengths[0]))
+    layout = "canonical" if config == "canonical" else "registered"
+    packed = PackedSignatures(np.ascontiguousarray(feats), offsets, hists, layout, config)
+    return packed, members
+
+
+class StoredIndex:
+    """A signature table (or a shard of it) ready to rank against: the RetrievalIndex plus the
+    columns result rows and exclusions need. Rows are ordered by (clip_id, source_path) so that
+    ties are broken the same way however the table was split."""
+
+    def __init__(self, table: pa.Table, normalization: dict | None):
+        if table.num_rows:
+            table = table.sort_by([("clip_id", "ascending"), ("source_path", "ascending")])
+        packed, members = {}, {}
+        for c in _CONFIGS:
+            p, m = _packed(table, c)
+            if p is not None:
+                packed[c], members[c] = p, m
+        self.clip_ids = np.array(table.column("clip_id").to_pylist() if table.num_rows else [], dtype=object)
+        self.paths = np.array(table.column("source_path").to_pylist() if table.num_rows else [], dtype=object)
+        self.labels = table.column("label").to_pylist() if "label" in table.column_names else [None] * table.num_rows
+        perf = table.column("performer").to_pylist() if "performer" in table.column_names else [None] * table.num_rows
+        self.performers = np.array([p or "" for p in perf], dtype=object)
+        self.index = RetrievalIndex(table.num_rows, packed, members, normalization, list(self.clip_ids))
+
+    def __len__(self) -> int:
+        return self.index.n

@@ -1,0 +1,166 @@
+"""Video file -> `Motion` of 33 BlazePose world landmarks (Beam-free).
+
+    est = VideoPoseEstimator(model_path)        # once per worker process (DoFn.setup / Shared)
+    motion = est.motion_from_video("clip.mp4")  # per element
+    motion = video_to_motion("clip.mp4")        # one-shot convenience (builds a session)
+
+Pipeline: decode + sample to `target_fps` (decode.py) -> HOG person box, then BlazePose
+tracking from the alignment points (track.py, pose.py) -> gaps, light smoothing, y-up axes
+(smoothing.py). `VideoPoses` keeps the per-frame raw outputs (image keypoints, world
+landmarks, presence) for inspection and tests.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..motion import Motion, MotionError
+from .decode import VideoLimits, VideoStream, is_video_name
+from .detect import HogPersonDetector
+from .models import landmark_model_path
+from .pose import load_landmark_model
+from .smoothing import BLAZEPOSE_NAMES, poses_to_motion
+from .track import PoseTracker
+
+__all__ = ["VideoPoses", "VideoPoseEstimator", "video_to_motion", "VideoOptions"]
+
+
+@dataclass(frozen=True)
+class VideoOptions:
+    target_fps: float = 30.0
+    presence_threshold: float = 0.5
+    sigma_frames: float = 1.0
+    max_gap_s: float = 0.5
+    min_valid_s: float = 1.0
+    min_valid_fraction: float = 0.5
+    refine_heatmap: bool = True
+    hog_max_side: int = 640
+    first_frames: int | None = None  # process only the first N sampled frames (previews, tests)
+
+
+@dataclass
+class VideoPoses:
+    """Per sampled frame: image [F, 33, 4] (x, y px, visibility, presence), world [F, 33, 3]
+    (metres, MediaPipe axes: y down), presence [F] (0 where no person), valid [F]."""
+
+    image: np.ndarray
+    world: np.ndarray
+    presence: np.ndarray
+    valid: np.ndarray
+    fps: float
+    width: int
+    height: int
+    source: str
+    notes: tuple = ()
+    timings: dict = field(default_factory=dict)
+    detections: int = 0
+
+
+class VideoPoseEstimator:
+    """Holds ONE landmark-model session and one HOG detector; reuse it across videos."""
+
+    def __init__(self, model_path=None, *, model_dir=None, variant: str = "full", options: VideoOptions | None = None,
+                 limits: VideoLimits | None = None, model=None):  # fmt: skip
+        import cv2
+
+        cv2.setNumThreads(1)
+        self.options = options or VideoOptions()
+        self.limits = limits or VideoLimits()
+        if model is not None:
+            self.model = model
+            self.model_path = getattr(model, "model_path", "")
+        else:
+            path = Path(model_path) if model_path else landmark_model_path(model_dir, variant)
+            self.model_path = str(path)
+            self.model = load_landmark_model(path)
+        self.detector = HogPersonDetector(max_side=self.options.hog_max_side)
+
+    def poses_from_video(self, path, *, source: str | None = None) -> VideoPoses:
+        o = self.options
+        src = source or str(path)
+        vs = VideoStream(path, target_fps=o.target_fps, limits=self.limits)
+        tracker = PoseTracker(self.model, self.detector, presence_threshold=o.presence_threshold, refine=o.refine_heatmap)
+        img, wld, pres, val = [], [], [], []
+        t0 = time.perf_counter()
+        t_decode = 0.0
+        it = iter(vs)
+        while True:
+            td = time.perf_counter()
+            nxt = next(it, None)
+            t_decode += time.perf_counter() - td
+            if nxt is None or (o.first_frames is not None and len(val) >= o.first_frames):
+                break
+            fp = tracker.step(nxt[1])
+            if fp is None:
+                img.append(np.full((33, 4), np.nan, np.float32))
+                wld.append(np.full((33, 3), np.nan, np.float32))
+                pres.append(0.0)
+                val.append(False)
+            else:
+                img.append(fp.image)
+                wld.append(fp.world)
+                pres.append(fp.presence)
+                val.append(True)
+        total = time.perf_counter() - t0
+        n = len(val)
+        if n == 0:
+            raise MotionError("empty", f"{src}: no frames")
+        return VideoPoses(
+            np.stack(img), np.stack(wld), np.asarray(pres, np.float32), np.asarray(val, bool), vs.fps, vs.width,
+            vs.height, src, tuple(vs.notes),
+            {"frames": n, "total_s": total, "decode_s": t_decode, "pose_ms_per_frame": 1000 * (total - t_decode) / n},
+            tracker.detections,
+        )  # fmt: skip
+
+    def motion_from_poses(self, vp: VideoPoses) -> Motion:
+        o = self.options
+        notes = list(vp.notes) + [
+            "BlazePose GHUM world landmarks (hip-centred, no global translation); x image-right, y up, z towards camera",
+            f"person found in {int(vp.valid.sum())} of {len(vp.valid)} frames; HOG ran {vp.detections} times",
+        ]
+        return poses_to_motion(
+            vp.world, vp.valid, vp.fps, source=vp.source, sigma_frames=o.sigma_frames, max_gap_s=o.max_gap_s,
+            min_valid_s=o.min_valid_s, min_valid_fraction=o.min_valid_fraction, joint_names=BLAZEPOSE_NAMES,
+            fmt="video", notes=notes,
+        )  # fmt: skip
+
+    def motion_from_video(self, path, *, source: str | None = None) -> Motion:
+        return self.motion_from_poses(self.poses_from_video(path, source=source))
+
+    def motion_from_bytes(self, data: bytes, name: str) -> Motion:
+        """Bytes (e.g. from Beam's fileio): written to a temp file that OpenCV can open."""
+        import tempfile
+
+        if not is_video_name(name):
+            raise MotionError("unsupported_format", f"{name}: not a video file name")
+        if len(data) == 0:
+            raise MotionError("empty", f"{name}: file is empty")
+        if len(data) > self.limits.max_file_bytes:
+            raise MotionError("limit_exceeded", f"{name}: file bytes = {len(data)} exceeds {self.limits.max_file_bytes}")
+        with tempfile.TemporaryDirectory(prefix="mocap-video-") as tmp:
+            p = Path(tmp) / ("clip" + os.path.splitext(name)[1].lower())
+            p.write_bytes(data)
+            try:
+                return self.motion_from_video(p, source=name)
+            except MotionError as exc:
+                raise MotionError(exc.kind, exc.message.replace(str(p), name)) from None
+
+
+def video_to_motion(path, *, model_dir=None, target_fps: float = 30.0, limits: VideoLimits | None = None,
+                    session=None, options: VideoOptions | None = None) -> Motion:  # fmt: skip
+    """One video -> Motion. `session`: a VideoPoseEstimator (or a landmark model) to reuse."""
+    opts = options or VideoOptions(target_fps=target_fps)
+    if target_fps != opts.target_fps:
+        opts = VideoOptions(**{**opts.__dict__, "target_fps": target_fps})
+    if isinstance(session, VideoPoseEstimator):
+        est = session
+        if est.options != opts or (limits is not None and limits != est.limits):
+            est = VideoPoseEstimator(model=est.model, options=opts, limits=limits or est.limits)
+    else:
+        est = VideoPoseEstimator(model_dir=model_dir, options=opts, limits=limits, model=session)
+    return est.motion_from_video(path)

@@ -1,0 +1,121 @@
+"""Per-frame pose estimates -> a `Motion`: gaps, light temporal smoothing, axes (Beam-free).
+
+Gaps: a frame without a confident person (None, or NaN) is a gap. Gaps up to `max_gap_s`
+(0.5 s) are filled by linear interpolation per coordinate; leading/trailing gaps are trimmed;
+a longer interior gap is also interpolated but only when the clip still has enough valid frames
+(it is rare: tracking re-acquires on the next frame). The clip fails with
+MotionError("no_motion") when fewer than `min_valid_s` (1 s) of valid frames, or fewer than
+`min_valid_fraction` (50 %) of the sampled frames, have a person.
+
+Smoothing: a Gaussian over time (scipy.ndimage.gaussian_filter1d, mode "nearest") with
+`sigma_frames` = 1.0 at the sampled rate by default: light on purpose, because the retrieval
+signature smooths again (configs generic/canonical, sigma 6 frames at 30 fps) before it
+differentiates; this pass only takes off BlazePose's frame-to-frame jitter. sigma 0 disables it.
+
+Axes of the output (world landmarks, `Motion.positions`): metres, origin at the hip centre of
+each frame (BlazePose world landmarks are hip-centred, so global translation is NOT recovered),
+x = image right, y = UP (MediaPipe's y-down negated), z = towards the camera (MediaPipe's z,
+"away from the camera", negated too, so the frame stays right-handed: a 180-degree rotation
+about x). `up_axis` "y". root None: there is no pelvis joint among the 33 points (the canonical
+family "keypoints" derives the pelvis as the mean of the hips).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.ndimage import gaussian_filter1d
+
+from ..motion import Motion, MotionError
+
+__all__ = ["BLAZEPOSE_NAMES", "fill_gaps", "smooth", "poses_to_motion", "MEDIAPIPE_TO_Y_UP"]
+
+BLAZEPOSE_NAMES = (
+    "nose", "left_eye_inner", "left_eye", "left_eye_outer", "right_eye_inner", "right_eye",
+    "right_eye_outer", "left_ear", "right_ear", "mouth_left", "mouth_right",
+    "left_shoulder", "right_shoulder", "left_elbow", "right_elbow", "left_wrist", "right_wrist",
+    "left_pinky", "right_pinky", "left_index", "right_index", "left_thumb", "right_thumb",
+    "left_hip", "right_hip", "left_knee", "right_knee", "left_ankle", "right_ankle",
+    "left_heel", "right_heel", "left_foot_index", "right_foot_index",
+)  # fmt: skip
+
+MEDIAPIPE_TO_Y_UP = np.diag([1.0, -1.0, -1.0]).astype(np.float32)
+
+
+def fill_gaps(x: np.ndarray, valid: np.ndarray, max_gap: int) -> tuple[np.ndarray, np.ndarray, dict]:
+    """x [F, ...]; valid [F] bool. Returns (x trimmed to the first..last valid frame with all
+    interior gaps interpolated, the kept-frame slice mask, stats)."""
+    valid = np.asarray(valid, bool)
+    idx = np.flatnonzero(valid)
+    if len(idx) == 0:
+        return x[:0], valid, {"longest_gap": len(valid), "filled": 0}
+    a, b = int(idx[0]), int(idx[-1]) + 1
+    xs = np.array(x[a:b], dtype=np.float64)
+    v = valid[a:b]
+    longest, run = 0, 0
+    for ok in v:
+        run = 0 if ok else run + 1
+        longest = max(longest, run)
+    if not v.all():
+        t = np.arange(len(v))
+        flat = xs.reshape(len(v), -1)
+        for c in range(flat.shape[1]):
+            flat[~v, c] = np.interp(t[~v], t[v], flat[v, c])
+        xs = flat.reshape(xs.shape)
+    keep = np.zeros(len(valid), bool)
+    keep[a:b] = True
+    return xs, keep, {"longest_gap": longest, "filled": int((~v).sum()), "long_gaps": longest > max_gap}
+
+
+def smooth(x: np.ndarray, sigma_frames: float) -> np.ndarray:
+    if sigma_frames and sigma_frames > 0 and len(x) > 1:
+        return gaussian_filter1d(np.asarray(x, np.float64), float(sigma_frames), axis=0, mode="nearest")
+    return np.asarray(x, np.float64)
+
+
+def poses_to_motion(
+    world: np.ndarray,
+    valid: np.ndarray,
+    fps: float,
+    *,
+    source: str = "",
+    sigma_frames: float = 1.0,
+    max_gap_s: float = 0.5,
+    min_valid_s: float = 1.0,
+    min_valid_fraction: float = 0.5,
+    joint_names=BLAZEPOSE_NAMES,
+    fmt: str = "video",
+    notes=(),
+    to_y_up: np.ndarray | None = MEDIAPIPE_TO_Y_UP,
+    root: int | None = None,
+    parents=None,
+) -> Motion:
+    """world [F, J, 3] (NaN or anything where not valid), valid [F] -> Motion."""
+    world = np.asarray(world, np.float64)
+    valid = np.asarray(valid, bool) & np.isfinite(world).all(axis=(1, 2))
+    n, nv = len(valid), int(valid.sum())
+    if n == 0:
+        raise MotionError("empty", f"{source}: no frames")
+    if nv / fps < min_valid_s or nv < max(2, min_valid_fraction * n):
+        raise MotionError(
+            "no_motion",
+            f"{source}: a person was found in {nv} of {n} frames ({nv / fps:.2f} s); need >= {min_valid_s:g} s "
+            f"and >= {min_valid_fraction:.0%} of the frames",
+        )
+    max_gap = int(round(max_gap_s * fps))
+    xs, _, stats = fill_gaps(world, valid, max_gap)
+    notes = list(notes)
+    if stats["filled"]:
+        notes.append(f"{stats['filled']} frames without a person interpolated (longest gap {stats['longest_gap']} frames)")
+    if stats.get("long_gaps"):
+        notes.append(f"warning: a gap longer than {max_gap_s:g} s was interpolated")
+    if len(xs) < n:
+        notes.append(f"{n - len(xs)} leading/trailing frames without a person trimmed")
+    xs = smooth(xs, sigma_frames)
+    if sigma_frames:
+        notes.append(f"Gaussian smoothing over time, sigma {sigma_frames:g} frames")
+    if to_y_up is not None:
+        xs = xs @ np.asarray(to_y_up, np.float64).T
+    return Motion(
+        positions=xs.astype(np.float32), fps=float(fps), joint_names=tuple(joint_names), root=root, parents=parents,
+        source=source, format=fmt, up_axis="y", unit_scale=1.0, notes=tuple(notes),
+    )  # fmt: skip

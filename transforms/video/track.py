@@ -1,0 +1,109 @@
+"""Single-person BlazePose tracking over a frame sequence (MediaPipe's scheme, HOG detector).
+
+Per frame:
+  * tracking: the crop comes from the previous frame's alignment points 33/34
+    (`roi_from_alignment`); if the model's person-present score is below
+    `presence_threshold` (0.5, MediaPipe's min_tracking_confidence), tracking is lost and the
+    person is re-acquired on the SAME frame;
+  * acquiring: HOG box (`HogPersonDetector`) -> upright square crop -> landmark model -> a
+    second pass on the crop from that result's alignment points (the HOG box is only a rough
+    crop; the second pass gives MediaPipe's crop). When HOG finds nobody, a square crop of the
+    whole frame is tried (HOG misses wide or small poses; the model's presence score decides).
+  * a frame whose person-present score stays below the threshold is a gap (None).
+
+Several people: one is followed. Tracking sticks to the person it has (its crop follows that
+person); on re-acquisition the HOG box overlapping the last tracked person's box most is
+preferred, else the highest-scoring box. So the followed person is the first one found and kept
+while visible; it is not re-chosen as "largest" later.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .detect import HogPersonDetector
+from .pose import PoseResult, Roi, roi_from_alignment, roi_from_box, run_pose
+
+__all__ = ["FramePose", "PoseTracker"]
+
+
+@dataclass
+class FramePose:
+    image: np.ndarray  # [33, 4] x, y (image pixels), visibility, presence
+    world: np.ndarray  # [33, 3] metres, MediaPipe axes (x right, y down, z away from camera)
+    presence: float
+    roi: Roi
+    acquired: bool  # True when this frame needed (re-)detection
+    box: tuple | None  # the HOG box used when acquired
+
+
+class PoseTracker:
+    def __init__(self, model, detector: HogPersonDetector | None = None, *, presence_threshold: float = 0.5,
+                 refine: bool = True, full_frame_fallback: bool = True, min_roi_px: float = 24.0):  # fmt: skip
+        self.model = model
+        self.detector = detector or HogPersonDetector()
+        self.presence_threshold = float(presence_threshold)
+        self.refine = bool(refine)
+        self.full_frame_fallback = bool(full_frame_fallback)
+        self.min_roi_px = float(min_roi_px)
+        self.reset()
+
+    def reset(self) -> None:
+        self.roi: Roi | None = None
+        self.last_box = None
+        self.detections = 0  # HOG runs
+        self.frames = 0
+
+    def _ok(self, r: PoseResult) -> bool:
+        return r.presence >= self.presence_threshold
+
+    def _next_roi(self, r: PoseResult, shape) -> Roi | None:
+        roi = roi_from_alignment(r.image[33, :2], r.image[34, :2])
+        h, w = shape[:2]
+        if not (roi.size >= self.min_roi_px and -w < roi.cx < 2 * w and -h < roi.cy < 2 * h):
+            return None
+        return roi
+
+    def _acquire(self, image):
+        self.detections += 1
+        box = self.detector.detect(image, prefer=self.last_box)
+        candidates = []
+        if box is not None:
+            candidates.append(roi_from_box(box))
+        if self.full_frame_fallback:
+            h, w = image.shape[:2]
+            candidates.append(Roi(w / 2.0, h / 2.0, float(max(h, w)), 0.0))
+        for roi in candidates:
+            r = run_pose(self.model, image, roi, refine=self.refine)
+            if not self._ok(r):
+                continue
+            nxt = self._next_roi(r, image.shape)
+            if nxt is not None:
+                r2 = run_pose(self.model, image, nxt, refine=self.refine)
+                if self._ok(r2):
+                    r = r2
+            return r, box
+        return None, box
+
+    def step(self, image_rgb: np.ndarray) -> FramePose | None:
+        self.frames += 1
+        r, acquired, box = None, False, None
+        if self.roi is not None:
+            r = run_pose(self.model, image_rgb, self.roi, refine=self.refine)
+            if not self._ok(r):
+                r = None
+        if r is None:
+            acquired = True
+            r, box = self._acquire(image_rgb)
+        if r is None:
+            self.roi = None
+            return None
+        self.roi = self._next_roi(r, image_rgb.shape)
+        pts = r.image[:33, :2]
+        x0, y0 = pts.min(axis=0)
+        x1, y1 = pts.max(axis=0)
+        self.last_box = (float(x0), float(y0), float(x1 - x0), float(y1 - y0))
+        img = r.image[:33][:, [0, 1, 3, 4]].astype(np.float32)
+        return FramePose(img, r.world[:33].astype(np.float32), float(r.presence), r.roi, acquired, box)
