@@ -40,6 +40,8 @@ class QueryJob:
     limits: Limits = field(default_factory=Limits)
     reader_options: dict = field(default_factory=dict)
     num_shards: int = 0
+    model_dir: str | None = None
+    export_skeletons: str | None = None
 
 
 def load_weights(path: str | None, config):
@@ -65,7 +67,17 @@ def build_query_pipeline(p: beam.Pipeline, job: QueryJob, generation: str):
     normalization = tables.read_normalization(job.index)
     manifest = tables.read_manifest(job.index) or {}
     now = datetime.datetime.now(datetime.timezone.utc).replace(microsecond=0)
-    queries = p | "Queries" >> QueriesFromFiles(job.queries, load_labels(job.labels), job.limits, job.reader_options, now)
+    model_dir = None
+    try:
+        from mocap_retrieval.transforms.video import default_model_dir
+
+        model_dir = str(default_model_dir(job.model_dir))
+    except Exception:  # no model: video queries become error rows that say so
+        model_dir = job.model_dir
+    if job.export_skeletons and not FileSystems.exists(job.export_skeletons):
+        FileSystems.mkdirs(job.export_skeletons)
+    queries = p | "Queries" >> QueriesFromFiles(job.queries, load_labels(job.labels), job.limits, job.reader_options, now,
+                                                model_dir=model_dir, export_skeletons=job.export_skeletons)
     ranked = queries | "Rank" >> RankQueries(
         tables.current_files(job.index, "signatures"),
         tables.table_rows(job.index, "signatures"),

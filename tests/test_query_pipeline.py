@@ -102,3 +102,37 @@ def test_real_mocap_queries_find_their_class(mocap_dir, tmp_path):
     assert len(res) == 15
     top1 = [r for r in res if r["rank"] == 1]
     assert all(r["clip_label"] == "kick" for r in top1), top1
+
+
+def test_video_and_keypoint_queries_with_bad_videos(shared_dir, small_index, tmp_path):
+    """Videos, a keypoint .npz and broken videos in one query batch: every file is a result or an error row."""
+    import cv2
+
+    q = tmp_path / "queries"
+    q.mkdir()
+    src = shared_dir / "data" / "video" / "real" / "tfjs_pose_squats.mp4"
+    os.symlink(src, q / "squats.mp4")
+    (q / "garbage.mp4").write_bytes(os.urandom(4096))
+    (q / "empty.avi").write_bytes(b"")
+    w = cv2.VideoWriter(str(q / "nobody.avi"), cv2.VideoWriter_fourcc(*"MJPG"), 30, (160, 120))
+    for i in range(60):
+        w.write(np.full((120, 160, 3), 40 + i, np.uint8))
+    w.release()
+    rng = np.random.default_rng(0)
+    t = np.arange(90)[:, None] / 30.0
+    base = np.array([[320, 100], [320, 160], [280, 160], [260, 220], [250, 280], [360, 160], [380, 220], [390, 280],
+                     [320, 300], [300, 300], [300, 380], [300, 460], [340, 300], [340, 380], [340, 460],
+                     [315, 95], [325, 95], [310, 100], [330, 100], [290, 470], [295, 470], [300, 470], [350, 470], [345, 470], [340, 470]], float)  # fmt: skip
+    kp = base[None] + 20 * np.sin(2 * np.pi * t[..., None] + rng.uniform(0, 6, size=(1, 25, 1)))
+    np.savez(q / "openpose_like.npz", keypoints=kp.astype(np.float32), layout="body25", fps=30.0, width=640, height=480)
+    job = QueryJob(index=str(small_index / "index"), queries=[str(q / "*")], output=str(tmp_path / "out"), top_k=3,
+                   export_skeletons=str(tmp_path / "bvh"))
+    run_query(job)
+    res = tables.read_table(str(tmp_path / "out"), "results").to_pylist()
+    err = {os.path.basename(r["source_path"]): r["error_kind"] for r in tables.read_table(str(tmp_path / "out"), "errors").to_pylist()}
+    got = {os.path.basename(r["query_path"]) for r in res}
+    assert got == {"squats.mp4", "openpose_like.npz"}, (got, err)
+    assert err == {"garbage.mp4": err["garbage.mp4"], "empty.avi": "empty", "nobody.avi": "no_motion"}
+    assert err["garbage.mp4"] in ("parse_error", "unsupported_format")
+    exported = sorted(os.listdir(tmp_path / "bvh"))
+    assert len(exported) == 2 and all(n.endswith(".bvh") for n in exported)

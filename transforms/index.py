@@ -118,9 +118,10 @@ def _read_file(path: str, limit: int) -> bytes:
 
 
 class _ExpandClipsFn(beam.DoFn):
-    def __init__(self, limits: Limits, indexed_at=None):
+    def __init__(self, limits: Limits, indexed_at=None, query_mode: bool = False):
         self.limits = limits
         self.indexed_at = indexed_at
+        self.query_mode = query_mode  # videos and keypoint archives are clips too
         self.files = Metrics.counter(NAMESPACE, "files")
         self.archives = Metrics.counter(NAMESPACE, "archives")
 
@@ -129,7 +130,11 @@ class _ExpandClipsFn(beam.DoFn):
 
     def process(self, f: FileInfo):
         self.files.inc()
-        if is_archive_name(f.path):
+        from .query_reader import VIDEO_SUFFIXES
+
+        if self.query_mode and f.path.lower().endswith(VIDEO_SUFFIXES):
+            yield ClipTask(source_path=f.path, container=f)
+        elif is_archive_name(f.path):
             self.archives.inc()
             yield from self._expand_archive(f)
         elif format_for_name(f.path) is None:
@@ -147,6 +152,12 @@ class _ExpandClipsFn(beam.DoFn):
             self.limits.check("archive bytes", f.size, f_limit)
             data = _read_file(f.path, f_limit)
             f = dataclasses.replace(f, sha256=hashlib.sha256(data).hexdigest())
+            if self.query_mode and f.path.lower().endswith(".zip"):
+                from .query_reader import is_keypoint_zip
+
+                if is_keypoint_zip(data):  # OpenPose frames: the whole archive is one query
+                    yield ClipTask(source_path=f.path, container=f, data=data)
+                    return
             members = list(archives.iter_members(data, f.path, self.limits))
         except MotionError as exc:
             yield (ERROR, error_row(_provenance(f), "archive", exc, self._now()))
@@ -178,13 +189,14 @@ def _archive_siblings(opener) -> Iterable[tuple[str, bytes]]:
 class ExpandClips(beam.PTransform):
     """FileInfo -> ClipTask per clip (archive members read in place) or an ("error", row)."""
 
-    def __init__(self, limits: Limits | None = None, indexed_at=None):
+    def __init__(self, limits: Limits | None = None, indexed_at=None, query_mode: bool = False):
         super().__init__()
         self.limits = limits or Limits()
         self.indexed_at = indexed_at
+        self.query_mode = query_mode
 
     def expand(self, files):
-        return files | "Expand" >> beam.ParDo(_ExpandClipsFn(self.limits, self.indexed_at))
+        return files | "Expand" >> beam.ParDo(_ExpandClipsFn(self.limits, self.indexed_at, self.query_mode))
 
 
 class _RecordingOpener:
@@ -236,13 +248,45 @@ def _NOW() -> datetime.datetime:
 
 
 class _IndexClipFn(beam.DoFn):
-    def __init__(self, labels: dict[str, LabelInfo] | None, limits: Limits, reader_options: dict, indexed_at):
+    def __init__(self, labels: dict[str, LabelInfo] | None, limits: Limits, reader_options: dict, indexed_at,
+                 query_mode: bool = False, model_dir: str | None = None, export_skeletons: str | None = None):
         self.labels = labels or {}
         self.limits = limits
         self.reader_options = dict(reader_options or {})
         self.indexed_at = indexed_at
+        self.query_mode = query_mode
+        self.model_dir = model_dir
+        self.export_skeletons = export_skeletons
         self.clips = Metrics.counter(NAMESPACE, "clips")
         self.errors = Metrics.counter(NAMESPACE, "errors")
+        self._reader = None
+
+    def setup(self):
+        if self.query_mode:
+            # One pose/lifter session per worker process, shared by its threads.
+            from apache_beam.utils.shared import Shared
+
+            from .query_reader import QueryMotionReader
+
+            self._shared = Shared()
+            self._reader = self._shared.acquire(lambda: QueryMotionReader(self.model_dir), tag=f"query-reader-{self.model_dir}")
+
+    def _read(self, data: bytes, name: str, opener):
+        if self._reader is not None:
+            return self._reader.read(data, name, limits=self.limits, open_sibling=opener, **self.reader_options)
+        return read_motion_bytes(data, name, limits=self.limits, open_sibling=opener, **self.reader_options)
+
+    def _export(self, motion) -> None:
+        """Writes a reconstructed (video / keypoint) animation as BVH for Blender and friends."""
+        if not self.export_skeletons or motion.format not in ("video", "keypoints"):
+            return
+        from .video.bvh_export import motion_to_bvh
+
+        stem = posixpath.splitext(posixpath.basename(motion.source))[0]
+        digest = hashlib.sha256(motion.source.encode()).hexdigest()[:8]
+        path = FileSystems.join(self.export_skeletons, f"{stem}-{digest}.bvh")
+        with FileSystems.create(path) as f:
+            f.write(motion_to_bvh(motion).encode("utf-8"))
 
     def _error(self, prov: Provenance, stage: str, exc: MotionError):
         self.errors.inc()
@@ -273,7 +317,7 @@ class _IndexClipFn(beam.DoFn):
             return
         opener = _RecordingOpener(task, self.limits)
         try:
-            motion = read_motion_bytes(data, task.source_path, limits=self.limits, open_sibling=opener, **self.reader_options)
+            motion = self._read(data, task.source_path, opener)
         except MotionError as exc:
             yield self._error(prov, "read", exc)
             return
@@ -285,6 +329,10 @@ class _IndexClipFn(beam.DoFn):
             content_hash=content_hash(data, [b for _, b, _ in opener.read]),
             dependencies=tuple(d for _, _, d in opener.read),
         )
+        try:
+            self._export(motion)
+        except Exception as exc:  # an export problem must not lose the query's results
+            log.warning("could not export %s as BVH: %s", task.source_path, exc)
         try:
             row = signature_row(motion, prov, lookup_label(self.labels, task.source_path), self.indexed_at or _NOW())
         except MotionError as exc:
@@ -305,42 +353,55 @@ class IndexClips(beam.PTransform):
     {"bvh_units": "cm"}.
     """
 
-    def __init__(self, labels=None, limits: Limits | None = None, reader_options=None, indexed_at=None):
+    def __init__(self, labels=None, limits: Limits | None = None, reader_options=None, indexed_at=None,
+                 query_mode: bool = False, model_dir: str | None = None, export_skeletons: str | None = None):
         super().__init__()
         self.labels = labels
         self.limits = limits or Limits()
         self.reader_options = reader_options or {}
         self.indexed_at = indexed_at
+        self.query_mode, self.model_dir, self.export_skeletons = query_mode, model_dir, export_skeletons
 
     def expand(self, tasks):
-        return tasks | "Index" >> beam.ParDo(_IndexClipFn(self.labels, self.limits, self.reader_options, self.indexed_at))
+        return tasks | "Index" >> beam.ParDo(
+            _IndexClipFn(self.labels, self.limits, self.reader_options, self.indexed_at, self.query_mode, self.model_dir, self.export_skeletons)
+        )
 
 
 class IndexMotionFiles(beam.PTransform):
-    """File patterns -> ("signature", row) | ("error", row), every matched file accounted for."""
+    """File patterns -> ("signature", row) | ("error", row), every matched file accounted for.
 
-    def __init__(self, patterns, labels=None, limits=None, reader_options=None, indexed_at=None):
+    query_mode: also read videos (BlazePose) and 2D keypoint files (lifted), with the models in
+    `model_dir`; `export_skeletons`: a directory where those reconstructions are written as BVH.
+    """
+
+    def __init__(self, patterns, labels=None, limits=None, reader_options=None, indexed_at=None,
+                 query_mode: bool = False, model_dir: str | None = None, export_skeletons: str | None = None):
         super().__init__()
         self.patterns = list(patterns)
         self.labels, self.limits, self.reader_options, self.indexed_at = labels, limits or Limits(), reader_options, indexed_at
+        self.query_mode, self.model_dir, self.export_skeletons = query_mode, model_dir, export_skeletons
 
     def expand(self, pbegin):
         files = pbegin | "MatchFiles" >> MatchInputFiles(self.patterns)
-        return files | "FromFiles" >> _IndexFiles(self.labels, self.limits, self.reader_options, self.indexed_at)
+        return files | "FromFiles" >> _IndexFiles(self.labels, self.limits, self.reader_options, self.indexed_at,
+                                                  self.query_mode, self.model_dir, self.export_skeletons)
 
 
 class _IndexFiles(beam.PTransform):
-    def __init__(self, labels, limits, reader_options, indexed_at):
+    def __init__(self, labels, limits, reader_options, indexed_at, query_mode=False, model_dir=None, export_skeletons=None):
         super().__init__()
         self.labels, self.limits, self.reader_options, self.indexed_at = labels, limits, reader_options, indexed_at
+        self.query_mode, self.model_dir, self.export_skeletons = query_mode, model_dir, export_skeletons
 
     def expand(self, files):
         return (
             files
-            | "ExpandClips" >> ExpandClips(self.limits, self.indexed_at)
+            | "ExpandClips" >> ExpandClips(self.limits, self.indexed_at, self.query_mode)
             # Archive members come out of one DoFn call: spread them over workers.
             | "Spread" >> beam.Reshuffle()
-            | "IndexClips" >> IndexClips(self.labels, self.limits, self.reader_options, self.indexed_at)
+            | "IndexClips" >> IndexClips(self.labels, self.limits, self.reader_options, self.indexed_at,
+                                         self.query_mode, self.model_dir, self.export_skeletons)
         )
 
 

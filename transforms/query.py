@@ -60,15 +60,20 @@ def query_from_row(row: dict) -> Query:
 
 
 class QueriesFromFiles(beam.PTransform):
-    """Query files (any format the index reads) -> Query, or ("error", row) for unreadable ones."""
+    """Query files (MoCap of any format the index reads, videos, 2D keypoint files) -> Query, or
+    ("error", row) for unreadable ones (no person, too short, unsupported codec, ...)."""
 
-    def __init__(self, patterns, labels=None, limits=None, reader_options=None, indexed_at=None):
+    def __init__(self, patterns, labels=None, limits=None, reader_options=None, indexed_at=None, model_dir=None, export_skeletons=None):
         super().__init__()
         self.patterns = list(patterns)
         self.labels, self.limits, self.reader_options, self.indexed_at = labels, limits, reader_options, indexed_at
+        self.model_dir, self.export_skeletons = model_dir, export_skeletons
 
     def expand(self, pbegin):
-        rows = pbegin | "SignQueries" >> IndexMotionFiles(self.patterns, self.labels, self.limits, self.reader_options, self.indexed_at)
+        rows = pbegin | "SignQueries" >> IndexMotionFiles(
+            self.patterns, self.labels, self.limits, self.reader_options, self.indexed_at,
+            query_mode=True, model_dir=self.model_dir, export_skeletons=self.export_skeletons,
+        )
         return rows | "ToQuery" >> beam.Map(lambda kr: query_from_row(kr[1]) if kr[0] == SIGNATURE else (ERROR, dict(kr[1], stage="query:" + kr[1]["stage"])))
 
 
