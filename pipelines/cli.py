@@ -202,7 +202,42 @@ def _sample(args, options) -> int:
     index_dir = workdir / "index"
     summary = run_index(IndexJob(inputs=inputs, output=str(index_dir), labels=labels), options)
     print(f"index: {summary['signatures']} signatures, {summary['errors']} error rows in {summary['seconds']} s -> {index_dir}")
+
+    from . import tables
+    from .query import QueryJob, print_top, run_query
+
+    # MoCap as query: three sample clips, themselves excluded from their rankings.
+    mocap_queries = [str(Path(data["clips"]).parent / f"humanoid3d_{m}.txt") for m in ("walk", "run", "punch")]
+    out = workdir / "results-mocap"
+    q = run_query(QueryJob(index=str(index_dir), queries=mocap_queries, output=str(out), labels=labels, top_k=5, exclude_self=True), options)
+    print(f"\nMoCap queries: {q['queries']} queries, {q['results']} result rows in {q['seconds']} s -> {out}")
+    print_top(tables.read_table(str(out), "results"), 5)
+
+    # Video as query: the walking video from the sports2d wheel.
+    if data["video"]:
+        model_dir = _model_dir_or_fetch(workdir)
+        out = workdir / "results-video"
+        q = run_query(QueryJob(index=str(index_dir), queries=[data["video"]], output=str(out), top_k=5, model_dir=model_dir,
+                               export_skeletons=str(workdir / "skeletons")), options)
+        print(f"\nvideo query: {q['results']} result rows, {q['errors']} error rows in {q['seconds']} s -> {out}")
+        print_top(tables.read_table(str(out), "results"), 5)
+        for e in tables.read_table(str(out), "errors").to_pylist():
+            print(f"  error: {e['source_path']}: {e['error_kind']}: {e['message']}")
+        print(f"\nthe reconstructed skeleton of the video, as BVH: {workdir / 'skeletons'}")
     return 0
+
+
+def _model_dir_or_fetch(workdir) -> str:
+    """The pose model: ../shared/models or the user cache; fetched from PyPI when absent."""
+    from mocap_retrieval.transforms.video import default_model_dir, fetch_models
+    from mocap_retrieval.transforms.video.models import landmark_model_path
+
+    try:
+        landmark_model_path(default_model_dir())
+        return str(default_model_dir())
+    except Exception:
+        print("no pose model found: fetching BlazePose from the mediapipe wheel on PyPI (once; a few minutes)", file=sys.stderr)
+        return str(fetch_models())
 
 
 if __name__ == "__main__":
