@@ -57,8 +57,6 @@ def load_weights(path: str | None, config):
 
 
 def build_query_pipeline(p: beam.Pipeline, job: QueryJob, generation: str):
-    from apache_beam.io.parquetio import WriteToParquet
-
     from mocap_retrieval.schemas import ERROR_SCHEMA, RESULT_SCHEMA, schema_with_metadata
 
     if not tables.current_files(job.index, "signatures"):
@@ -91,21 +89,17 @@ def build_query_pipeline(p: beam.Pipeline, job: QueryJob, generation: str):
         force_mode=job.force_mode,
         index_token=manifest.get("generation", job.index),
     )
+    from mocap_retrieval.transforms.sinks import TableSpec, WriteTables
+
     stage = tables.staging_dir(job.output, generation)
     res_schema = schema_with_metadata(RESULT_SCHEMA, "results", config=config.name)
     err_schema = schema_with_metadata(ERROR_SCHEMA, "errors")
-    (
-        ranked
-        | "Results" >> beam.Filter(lambda kr: kr[0] == RESULT)
-        | "ResultRow" >> beam.Map(lambda kr: kr[1])
-        | "WriteResults" >> WriteToParquet(FileSystems.join(stage, f"results-{generation}"), res_schema, file_name_suffix=".parquet", num_shards=job.num_shards)
-    )
-    (
-        ranked
-        | "Errors" >> beam.Filter(lambda kr: kr[0] == ERROR)
-        | "ErrorRow" >> beam.Map(lambda kr: {k: kr[1].get(k) for k in err_schema.names})
-        | "WriteErrors" >> WriteToParquet(FileSystems.join(stage, f"errors-{generation}"), err_schema, file_name_suffix=".parquet", num_shards=job.num_shards)
-    )
+    # One terminal write stage for both tables (complete on runners that compute only the last transform).
+    specs = {
+        RESULT: TableSpec("results", res_schema, sort_by=("query_path", "rank")),
+        ERROR: TableSpec("errors", err_schema, sort_by=("source_path", "stage", "error_kind", "message")),
+    }
+    ranked | "Write" >> WriteTables(stage, specs, generation=generation, num_shards=job.num_shards)
     return ranked
 
 

@@ -3,7 +3,8 @@
     D(S, S') = sum_l W[l] * D_F(S, S', l),   l = 1..22 (index 0..21 here)
 
 - Index 0 (the shape function `s`): the histogram term D_H(h, h') = 1 / sum_b min(h_b, h'_b) - 1.
-  The "- 1" makes D_H(h, h) = 0, so D(S, S) = 0. The intersection is floored at
+  The "- 1" makes D_H(h, h) = 0, so D(S, S) = 0 (histograms are renormalised to sum 1 in float64
+  first, and D_H is clipped at 0 against rounding). The intersection is floored at
   `HISTOGRAM_MIN_INTERSECTION` (1e-3), i.e. D_H is capped at 999 for disjoint histograms: finite,
   so rankings stay defined, and far above every other term's typical size.
 - Index 1..21: (1/P) sum_i |f_i[l] - f'_c(i)[l]| + (1/P') sum_j |f'_j[l] - f_c'(j)[l]|, on features
@@ -11,11 +12,14 @@
 - Registration (layout "registered", rows in ascending s): j_i is the row of S' whose s is closest
   to s_i; c(i) the row j of S' in [j_i - w, j_i + w] (clipped to 0..P'-1) that minimises the
   registration cost sum_{l>=1} W[l] |f_i[l] - f'_j[l]| / sigma_l; c'(j) the same the other way.
-  Ties: j_i is the lowest row index among the equally close rows; c(i) the lowest row index among
-  equal costs. Because sum_l W[l] D_F(l) equals the mean of those minimal costs (both directions),
+  Ties in j_i: rows of S' with equal s are common (the MST weight floor makes many s equal; the
+  paper configuration of a CMU BVH clip has runs of 119 rows with equal s). Of the equally close
+  rows (the run of the lowest such row) j_i is the one at the same relative position as row i in
+  its own run of equal s in S (`_tie_position`): identical signatures then map row to row, so
+  D(S, S) = 0. (Taking simply the lowest row made D(S, S) ~ 14 on real paper signatures, since
+  a window of 2w+1 rows cannot cover a run of 119.) Ties in c(i): the lowest row index among equal
+  costs. Because sum_l W[l] D_F(l) equals the mean of those minimal costs (both directions),
   the distance needs no second gather; `feature_distances` returns the per-feature split.
-  Caveat: rows with equal s (common with the MST weight floor) that form a run longer than w+1
-  can make D(S, S) > 0 for the paper configuration, since j_i is the first row of the run.
 - registration=False (layout "canonical": the same 120 name-ordered pairs in every signature):
   c(i) = i, so D_F(l) = (2/P) sum_p |f_q[p, l] - f_k[p, l]| / sigma_l (FINDINGS.md, "best
   combination", step 5); the histogram term is off there.
@@ -71,8 +75,9 @@ __all__ = [
 
 HISTOGRAM_MIN_INTERSECTION = 1e-3  # D_H <= 1 / 1e-3 - 1 = 999
 NORMALIZATION_FORMAT_VERSION = "mocap-normalization/1"
+S_ORDER_TOLERANCE = 1e-6  # larger inversions of s in a registered signature are an error
 SCALE_FLOOR = 1e-9  # a feature whose std over the index is below this gets scale 1 (see feature_scale)
-_CHUNK_ELEMENTS = 1 << 18  # elements of the largest float64 temporary per chunk (4 MiB)
+_CHUNK_ELEMENTS = 1 << 18  # elements of the largest temporary per chunk (2 MiB in float64)
 
 
 def package_version() -> str:
@@ -184,9 +189,20 @@ class PackedSignatures:
         if len(bins) == 1 and bins.pop() > 0:
             hists = np.stack([np.asarray(s.histogram, dtype=np.float32) for s in signatures])
         configs = {s.config for s in signatures}
-        packed = cls(feats, offsets, hists, layout, configs.pop() if len(configs) == 1 else "")
-        packed._validate()
-        return packed
+        return cls(feats, offsets, hists, layout, configs.pop() if len(configs) == 1 else "")
+
+    def __post_init__(self):
+        # Also run for direct construction (e.g. from Parquet columns in store.py): the batched
+        # search relies on ascending s within each clip, so that is checked (and tiny float32
+        # inversions repaired) here, once per index.
+        self.features = np.asarray(self.features, dtype=np.float32)
+        self.offsets = np.asarray(self.offsets, dtype=np.int64)
+        if self.features.ndim != 2 or self.features.shape[1] != N_FEATURES:
+            raise ValueError(f"features must be [R, {N_FEATURES}]")
+        if self.offsets.ndim != 1 or self.offsets.size < 2 or self.offsets[0] != 0 \
+                or self.offsets[-1] != self.features.shape[0] or np.any(np.diff(self.offsets) < 1):
+            raise ValueError("offsets must rise from 0 to the row count, at least one row per clip")
+        self._validate()
 
     def __getstate__(self):  # caches are derived: do not ship them to Beam workers
         state = dict(self.__dict__)
@@ -203,8 +219,17 @@ class PackedSignatures:
             d = np.diff(self.features[:, 0])
             inner = np.ones(d.shape, dtype=bool)
             inner[self.offsets[1:-1] - 1] = False  # differences across clip boundaries
-            if np.any(d[inner] < 0):
-                raise ValueError("registered signatures must have rows in ascending s")
+            bad = np.flatnonzero(inner & (d < 0))
+            if bad.size:
+                if np.min(d[bad]) < -S_ORDER_TOLERANCE:
+                    raise ValueError("registered signatures must have rows in ascending s")
+                # The signature sorts by s rounded to 1e-9, so float32 s may invert by ~1e-9:
+                # make s non-decreasing (running max) in the clips concerned (a loop over those only).
+                feats = self.features if self.features.flags.writeable else self.features.copy()
+                for k in np.unique(np.searchsorted(self.offsets, bad, side="right") - 1):
+                    a, b = self.offsets[k], self.offsets[k + 1]
+                    feats[a:b, 0] = np.maximum.accumulate(feats[a:b, 0])
+                self.features = feats
         else:
             raise ValueError(f"unknown layout {self.layout!r}")
 
@@ -245,6 +270,14 @@ class PackedSignatures:
             self._cache["keys"] = (clip << 32) | _float_keys(self.features[:, 0])
         return self._cache["keys"]
 
+    def _runs(self) -> tuple[np.ndarray, np.ndarray]:
+        """Per row: rank inside its clip's run of equal s, and that run's length."""
+        if "runs" not in self._cache:
+            keys = self._keys()
+            first = np.searchsorted(keys, keys, side="left")
+            self._cache["runs"] = (np.arange(keys.size) - first, np.searchsorted(keys, keys, side="right") - first)
+        return self._cache["runs"]
+
     def _s64(self) -> np.ndarray:
         if "s64" not in self._cache:
             self._cache["s64"] = self.features[:, 0].astype(np.float64)
@@ -270,14 +303,14 @@ class PackedSignatures:
             self._cache[key] = hit
         return hit[1]
 
-    def _weighted(self, active: np.ndarray, mult: np.ndarray) -> np.ndarray:
-        """Rows [R, len(active)] float64 of features[:, active] * mult (mult = W / sigma)."""
-        key = ("w", active.tobytes(), mult.tobytes())
+    def _weighted(self, active: np.ndarray, mult: np.ndarray, dtype=np.float64) -> np.ndarray:
+        """Rows [R, len(active)] of features[:, active] * mult (mult = W / sigma), in `dtype`."""
+        key = ("w", active.tobytes(), mult.tobytes(), np.dtype(dtype).str)
         hit = self._cache.get(key)
         if hit is None:
             for k in [k for k in list(self._cache) if isinstance(k, tuple) and k[0] == "w"]:
                 self._cache.pop(k, None)  # keep one weighting: an index serves one configuration at a time
-            hit = self.features[:, active].astype(np.float64) * mult
+            hit = (self.features[:, active].astype(np.float64) * mult).astype(dtype, copy=False)
             self._cache[key] = hit
         return hit
 
@@ -287,13 +320,18 @@ class PackedSignatures:
 
 
 def histogram_distance(h: np.ndarray, hists: np.ndarray) -> np.ndarray:
-    """D_H = 1 / max(sum_b min(h_b, h'_b), 1e-3) - 1, for one h against hists [N, B] (or [B])."""
+    """D_H = 1 / max(sum_b min(h_b, h'_b), 1e-3) - 1, for one h against hists [N, B] (or [B]);
+    each histogram renormalised to sum 1 first."""
     h = np.asarray(h, dtype=np.float64)
     hists = np.asarray(hists, dtype=np.float64)
     if hists.shape[-1] != h.shape[-1]:
         raise ValueError("histograms have different bin counts")
+    # renormalised to sum 1 in float64 (stored float32 sums are 1 +- 1e-7): D_H(h, h) = 0
+    h = h / max(float(h.sum()), 1e-300)
+    hists = hists / np.maximum(hists.sum(axis=-1, keepdims=True), 1e-300)
     inter = np.minimum(hists, h).sum(axis=-1)
-    return 1.0 / np.maximum(inter, HISTOGRAM_MIN_INTERSECTION) - 1.0
+    # clipped at 0: float32 histograms may sum to 1 + 1e-7, which must not give D_H < 0
+    return np.maximum(1.0 / np.maximum(inter, HISTOGRAM_MIN_INTERSECTION) - 1.0, 0.0)
 
 
 def _nearest_first(sorted_s: np.ndarray, pos: np.ndarray, lo_bound: np.ndarray, hi_bound: np.ndarray,
@@ -323,11 +361,22 @@ def _split_weights(weights, scale, histogram: bool):
     return w, sigma, active, mult, w_hist
 
 
-def _query_arrays(query: Signature, active, mult):
+def _precision(precision: str):
+    if precision not in ("float64", "float32"):
+        raise ValueError("precision must be 'float64' or 'float32'")
+    return np.float64 if precision == "float64" else np.float32
+
+
+def _query_arrays(query: Signature, active, mult, dtype=np.float64):
     qf = np.asarray(query.features)
     if qf.ndim != 2 or qf.shape[1] != N_FEATURES or qf.shape[0] < 1:
         raise ValueError(f"query features must be [P>=1, {N_FEATURES}]")
-    return qf[:, active].astype(np.float64) * mult, qf[:, 0].astype(np.float32).astype(np.float64)
+    qs = qf[:, 0].astype(np.float32)
+    if qs.size > 1 and np.any(np.diff(qs) < 0):
+        if np.min(np.diff(qs)) >= -S_ORDER_TOLERANCE:
+            qs = np.maximum.accumulate(qs)  # tiny inversions from sorting by rounded s, as above
+        # larger inversions: left as they are; the registered path rejects them
+    return (qf[:, active].astype(np.float64) * mult).astype(dtype, copy=False), qs.astype(np.float64)
 
 
 def _chunks(n: int, per_clip_elements: int):
@@ -347,17 +396,34 @@ def _window_min(rows_win: np.ndarray, start: np.ndarray, span: np.ndarray, other
     block -= other[..., None, :]
     np.abs(block, out=block)
     cost = np.einsum("...tl->...t", block)
-    cost[np.arange(cost.shape[-1]) > span[..., None]] = np.inf
+    width = cost.shape[-1]
+    short = span < width - 1  # windows clipped at a signature's end: only those need the mask
+    if short.any():
+        sel = np.nonzero(short)
+        part = cost[sel]
+        part[np.arange(width)[None, :] > span[sel][:, None]] = np.inf
+        cost[sel] = part
     if want_args:
         off = np.argmin(cost, axis=-1)
         return np.take_along_axis(cost, off[..., None], axis=-1)[..., 0], off
-    return cost.min(axis=-1), None
+    best = cost[..., 0].copy()
+    for k in range(1, width):  # elementwise minimum over the short last axis: faster than .min(-1)
+        np.minimum(best, cost[..., k], out=best)
+    return best, None
 
 
 def _padded_windows(rows: np.ndarray, w: int) -> np.ndarray:
     """[R, 2w+1, L] view: window k holds rows k..k+2w (rows padded with 2w zero rows)."""
     pad = np.concatenate([rows, np.zeros((2 * w, rows.shape[1]), dtype=rows.dtype)], axis=0)
     return np.lib.stride_tricks.sliding_window_view(pad, 2 * w + 1, axis=0).transpose(0, 2, 1)
+
+
+def _tie_position(first: np.ndarray, stop: np.ndarray, rank: np.ndarray, run: np.ndarray) -> np.ndarray:
+    """j_i when several rows of S' are equally close in s (a run first..stop-1 of equal s): the
+    row at the same relative position as row i inside its own run of equal s in S (rank of
+    `run` rows), cell-centred: first + floor((rank + 1/2) * n' / n), exact in integers. A row
+    with a unique s lands in the middle of the run; identical signatures map row to row."""
+    return first + ((2 * rank + 1) * (stop - first)) // (2 * run)
 
 
 def _registered_core(qw, qs, packed: PackedSignatures, xw, window: int, want_args: bool):
@@ -382,18 +448,26 @@ def _registered_core(qw, qs, packed: PackedSignatures, xw, window: int, want_arg
     c2 = np.empty(packed.features.shape[0], dtype=np.int64) if want_args else None
     xwin = packed._windows(xw, w)
     qwin = _padded_windows(qw, w)
+    q_first_row = np.searchsorted(qs, qs, side="left")
+    q_rank = np.arange(P) - q_first_row  # rank of each query row inside its run of equal s
+    q_run = np.searchsorted(qs, qs, side="right") - q_first_row
+    x_rank, x_run = packed._runs()
     # ---- direction 1: each query row against a window of every clip ----
-    first_of = lambda g: np.searchsorted(keys, keys[g], side="left")  # noqa: E731
     for a, b in _chunks(n, P * width * max(L, 1)):
         clips = np.arange(a, b, dtype=np.int64)
         off = offsets[a:b][None, :]  # [1, C]
         end = offsets[a + 1 : b + 1][None, :]
-        pos = np.searchsorted(keys, (clips[None, :] << 32) | qkeys[:, None], side="left")  # [P, C]
-        j = _nearest_first(s_all, pos, off, end, qs[:, None], first_of)  # global row
+        ra = int(offsets[a])
+        local = keys[ra : int(offsets[b])]  # binary searches stay inside the chunk (cache-resident)
+        pos = np.searchsorted(local, (clips[None, :] << 32) | qkeys[:, None], side="left") + ra  # [P, C]
+        first_of = lambda g: np.searchsorted(local, keys[g], side="left") + ra  # noqa: E731
+        j = _nearest_first(s_all, pos, off, end, qs[:, None], first_of)  # first row of the tied run
+        stop = np.searchsorted(local, keys[j], side="right") + ra
+        j = _tie_position(j, stop, q_rank[:, None], q_run[:, None])
         lo = np.maximum(j - w, off)
         span = np.minimum(j + w, end - 1) - lo
         best, arg = _window_min(xwin, lo, span, qw[:, None, :], want_args)
-        m1[a:b] = best.mean(axis=0)
+        m1[a:b] = best.mean(axis=0, dtype=np.float64)
         if want_args:
             c1[:, a:b] = lo + arg
     # ---- direction 2: each clip row against a window of the query ----
@@ -404,10 +478,11 @@ def _registered_core(qw, qs, packed: PackedSignatures, xw, window: int, want_arg
         s = s_all[ra:rb]
         pos = np.searchsorted(qs, s, side="left")
         i = _nearest_first(qs, pos, 0, P, s, q_first)
+        i = _tie_position(i, np.searchsorted(qs, qs[i], side="right"), x_rank[ra:rb], x_run[ra:rb])
         lo = np.maximum(i - w, 0)
         span = np.minimum(i + w, P - 1) - lo
         best, arg = _window_min(qwin, lo, span, xw[ra:rb], want_args)
-        m2[a:b] = np.add.reduceat(best, offsets[a:b] - ra) / sizes[a:b]
+        m2[a:b] = np.add.reduceat(best.astype(np.float64, copy=False), offsets[a:b] - ra) / sizes[a:b]
         if want_args:
             c2[ra:rb] = lo + arg
     return m1, m2, c1, c2
@@ -425,7 +500,7 @@ def _canonical_core(qw, packed: PackedSignatures, xw) -> np.ndarray:
     x3 = xw.reshape(n, P * qw.shape[1])
     q = qw.reshape(-1)
     for a, b in _chunks(n, q.size):
-        out[a:b] = np.abs(x3[a:b] - q).sum(axis=1)
+        out[a:b] = np.abs(x3[a:b] - q).sum(axis=1, dtype=np.float64)
     return out * (2.0 / P)
 
 
@@ -438,11 +513,16 @@ def distances(
     window: int = 7,
     histogram: bool = True,
     registration: bool = True,
+    precision: str = "float64",
 ) -> np.ndarray:
-    """D(query, clip k) for every clip of `packed`, float64 [N]. See the module docstring."""
+    """D(query, clip k) for every clip of `packed`, float64 [N]. See the module docstring.
+
+    precision: "float64" (default) or "float32" for the per-row costs (sums stay float64);
+    float32 is about twice as fast on the registered path, relative error ~1e-6."""
     w, sigma, active, mult, w_hist = _split_weights(weights, scale, histogram)
-    qw, qs = _query_arrays(query, active, mult)
-    xw = packed._weighted(active, mult)
+    dtype = _precision(precision)
+    qw, qs = _query_arrays(query, active, mult, dtype)
+    xw = packed._weighted(active, mult, dtype)
     if registration:
         if packed.layout != "registered":
             raise ValueError("registration needs the registered layout (rows in ascending s)")
@@ -656,9 +736,11 @@ class RetrievalConfig:
     fallback_window: int = 7
     fallback_histogram: bool = False
     fallback_registration: bool = True
+    precision: str = "float64"  # per-row cost arithmetic, see distances()
     notes: str = ""
 
     def __post_init__(self):
+        _precision(self.precision)
         _check_weights(self.weights)
         if self.fallback_weights is not None:
             _check_weights(self.fallback_weights)
@@ -669,12 +751,12 @@ class RetrievalConfig:
 
     def primary_kwargs(self) -> dict:
         return dict(weights=self.weights, window=self.window, histogram=self.histogram,
-                    registration=self.registration)
+                    registration=self.registration, precision=self.precision)
 
     def fallback_kwargs(self) -> dict:
         return dict(weights=self.fallback_weights if self.fallback_weights is not None else self.weights,
                     window=self.fallback_window, histogram=self.fallback_histogram,
-                    registration=self.fallback_registration)
+                    registration=self.fallback_registration, precision=self.precision)
 
     def to_dict(self) -> dict:
         return _jsonable(self.__dict__)
