@@ -154,19 +154,23 @@ def run_evaluate(job: QueryJob, pipeline_options: PipelineOptions | None = None)
     results = tables.read_table(job.output, "results").to_pylist()
     index = tables.read_table(job.index, "signatures").select(["clip_id", "source_path", "label", "dataset"]).to_pylist()
     labels = load_labels(job.labels) or {}
-    rankings: dict[str, list[str]] = {}
-    query_labels: dict[str, str] = {}
+    by_query: dict[str, list[dict]] = {}
     for r in sorted(results, key=lambda r: (r["query_path"], r["rank"])):
-        rankings.setdefault(r["query_path"], []).append(r["clip_path"])
-        if r["query_label"]:
-            query_labels[r["query_path"]] = r["query_label"]
-    rankings = {q: v for q, v in rankings.items() if q in query_labels}
+        by_query.setdefault(r["query_path"], []).append(r)
     clip_labels = {r["source_path"]: r["label"] for r in index}
     clip_sources = {r["source_path"]: r["dataset"] for r in index}
     import posixpath
 
-    query_sources = {q: (labels.get(posixpath.basename(q)) or None) and labels[posixpath.basename(q)].dataset for q in rankings}
-    metrics = evaluate_rankings(rankings, query_labels, clip_labels, clip_sources=clip_sources, query_sources=query_sources)
+    queries = sorted(q for q, rows in by_query.items() if rows[0]["query_label"])
+    rankings = [[r["clip_path"] for r in by_query[q]] for q in queries]
+    query_labels = [by_query[q][0]["query_label"] for q in queries]
+    # The ranking holds every clip left after the exclusions, so R is counted on it.
+    n_relevant = [sum(clip_labels.get(c) == lab for c in rk) for rk, lab in zip(rankings, query_labels)]
+    query_sources = [getattr(labels.get(posixpath.basename(q)), "dataset", None) for q in queries]
+    metrics = evaluate_rankings(
+        rankings, query_labels, clip_labels, clip_sources=clip_sources, query_sources=query_sources,
+        query_ids=queries, distances=[[r["distance"] for r in by_query[q]] for q in queries], n_relevant=n_relevant,
+    )
     metrics["config"] = job.config
     metrics["index"] = job.index
     metrics["exclusions"] = {"exclude_self": job.exclude_self, "exclude_same_performer": job.exclude_same_performer}
