@@ -168,3 +168,29 @@ def test_real_files_of_every_format(mocap_dir, tmp_path):
     assert {"bvh", "c3d", "trc"} <= set(formats), (formats, err.to_pylist())
     assert all(r["label"] for r in sig.to_pylist() if r["format"] in ("bvh", "trc"))
     assert set(err.column("error_kind").to_pylist()) <= {"not_a_clip"}
+
+
+def test_hostile_files_become_error_rows(clip_dir, tmp_path):
+    """A path-traversal zip, a zip bomb and a BVH declaring 10^9 frames: error rows, the rest indexed."""
+    import io
+    import zipfile
+
+    with zipfile.ZipFile(clip_dir / "evil.zip", "w") as z:
+        z.writestr("../escape.bvh", b"HIERARCHY")
+        buf = io.BytesIO()
+        np.save(buf, random_walk_clip(seed=5))
+        z.writestr("good/inside.npy", buf.getvalue())
+    with zipfile.ZipFile(clip_dir / "bomb.zip", "w", compression=zipfile.ZIP_DEFLATED) as z:
+        z.writestr("bomb.npy", b"\0" * (64 * 2**20))  # 64 MiB of zeros, ~64 KiB compressed
+    (clip_dir / "huge.bvh").write_text(
+        "HIERARCHY\nROOT Hips\n{\n OFFSET 0 0 0\n CHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation\n"
+        " End Site\n {\n  OFFSET 0 1 0\n }\n}\nMOTION\nFrames: 1000000000\nFrame Time: 0.0083333\n0 0 0 0 0 0\n"
+    )
+    t = time.perf_counter()
+    sig, err = _run([str(clip_dir / "**")], tmp_path / "idx", "--max-file-bytes", str(8 * 2**20))
+    assert time.perf_counter() - t < 120
+    kinds = {os.path.basename(r["source_path"]): r["error_kind"] for r in err.to_pylist()}
+    assert kinds["escape.bvh"] == "unsafe_archive"
+    assert kinds["bomb.npy"] in ("limit_exceeded", "unsafe_archive")
+    assert kinds["huge.bvh"] in ("limit_exceeded", "truncated")
+    assert any(r["source_path"].endswith("evil.zip/good/inside.npy") for r in sig.to_pylist())
