@@ -126,7 +126,7 @@ def test_video_and_keypoint_queries_with_bad_videos(shared_dir, small_index, tmp
     kp = base[None] + 20 * np.sin(2 * np.pi * t[..., None] + rng.uniform(0, 6, size=(1, 25, 1)))
     np.savez(q / "openpose_like.npz", keypoints=kp.astype(np.float32), layout="body25", fps=30.0, width=640, height=480)
     job = QueryJob(index=str(small_index / "index"), queries=[str(q / "*")], output=str(tmp_path / "out"), top_k=3,
-                   export_skeletons=str(tmp_path / "bvh"))
+                   export_skeletons=str(tmp_path / "bvh"), model_dir=str(shared_dir / "models"))
     run_query(job)
     res = tables.read_table(str(tmp_path / "out"), "results").to_pylist()
     err = {os.path.basename(r["source_path"]): r["error_kind"] for r in tables.read_table(str(tmp_path / "out"), "errors").to_pylist()}

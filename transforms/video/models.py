@@ -99,9 +99,11 @@ def default_model_dir(explicit: str | os.PathLike | None = None) -> Path:
     env = os.environ.get(ENV_VAR)
     if env:
         return Path(env)
-    shared = _repo_shared_models()
-    if (shared / LANDMARK_FULL).is_file():
-        return shared
+    # ../shared/models beside the source tree (editable installs), or beside the working
+    # directory (a checkout run from its root, as the tests and CI do, with a regular install).
+    for shared in (_repo_shared_models(), Path.cwd().parent / "shared" / "models"):
+        if (shared / LANDMARK_FULL).is_file():
+            return shared
     return user_cache_dir()
 
 
