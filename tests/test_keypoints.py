@@ -182,7 +182,7 @@ def test_bad_keypoint_files(tmp_path, lifter):
     (tmp_path / "empty").mkdir()
     (tmp_path / "garbage.npz").write_bytes(b"PK\x03\x04garbage")
     short = np.tile(layout_array(list(BODY), project(body_sequence(10)[1]), _COCO17)[:, :, :2], (1, 1, 1))
-    np.savez(tmp_path / "short.npz", keypoints=short, layout="coco17")  # 10 frames = 0.33 s
+    np.savez(tmp_path / "short.npz", keypoints=short[:6], layout="coco17")  # 6 frames: under the 8-frame minimum
     cases = {
         "bad": "parse_error", "none": "no_motion", "wrong": "parse_error", "nokp.npz": "parse_error",
         "empty": "empty", "garbage.npz": "parse_error", "short.npz": "no_motion", "x.csv": "unsupported_format",

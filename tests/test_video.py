@@ -132,7 +132,7 @@ def test_too_short_video(tmp_path, real_dir, estimator):
     write_video(tmp_path / "short.avi", small, fps=5.0)  # 0.8 s, a person in every frame
     with pytest.raises(MotionError) as e:
         estimator.motion_from_video(tmp_path / "short.avi")
-    assert e.value.kind == "no_motion" and "need >= 1 s" in e.value.message
+    assert e.value.kind == "no_motion" and "need >= 8 frames" in e.value.message
 
 
 # ---------------------------------------------------------------- HOG

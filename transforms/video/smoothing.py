@@ -4,8 +4,11 @@ Gaps: a frame without a confident person (None, or NaN) is a gap. Gaps up to `ma
 (0.5 s) are filled by linear interpolation per coordinate; leading/trailing gaps are trimmed;
 a longer interior gap is also interpolated but only when the clip still has enough valid frames
 (it is rare: tracking re-acquires on the next frame). The clip fails with
-MotionError("no_motion") when fewer than `min_valid_s` (1 s) of valid frames, or fewer than
-`min_valid_fraction` (50 %) of the sampled frames, have a person.
+MotionError("no_motion") when fewer than `MIN_VALID_FRAMES` (8, the signature's minimum)
+frames, or fewer than `min_valid_fraction` (50 %) of the sampled frames, have a person, or when
+the valid frames span less than `min_valid_s` (1 s) of a clip that is itself longer than that.
+A short clip tracked throughout is kept: "too little left" is judged against what the clip has
+(rendered HDM05 jumps last 0.7-0.9 s, and their MoCap originals have signatures).
 
 Smoothing: a Gaussian over time (scipy.ndimage.gaussian_filter1d, mode "nearest") with
 `sigma_frames` = 1.0 at the sampled rate by default: light on purpose, because the retrieval
@@ -72,6 +75,9 @@ def smooth(x: np.ndarray, sigma_frames: float) -> np.ndarray:
     return np.asarray(x, np.float64)
 
 
+MIN_VALID_FRAMES = 8  # = signature.MIN_FRAMES: fewer frames give no usable second derivatives
+
+
 def poses_to_motion(
     world: np.ndarray,
     valid: np.ndarray,
@@ -95,11 +101,12 @@ def poses_to_motion(
     n, nv = len(valid), int(valid.sum())
     if n == 0:
         raise MotionError("empty", f"{source}: no frames")
-    if nv / fps < min_valid_s or nv < max(2, min_valid_fraction * n):
+    need_s = min(min_valid_s, n / fps)
+    if nv < MIN_VALID_FRAMES or nv < min_valid_fraction * n or nv / fps < need_s - 1e-9:
         raise MotionError(
             "no_motion",
-            f"{source}: a person was found in {nv} of {n} frames ({nv / fps:.2f} s); need >= {min_valid_s:g} s "
-            f"and >= {min_valid_fraction:.0%} of the frames",
+            f"{source}: a person was found in {nv} of {n} frames ({nv / fps:.2f} s); need >= {MIN_VALID_FRAMES} frames, "
+            f">= {min_valid_fraction:.0%} of the frames and >= {need_s:.2f} s",
         )
     max_gap = int(round(max_gap_s * fps))
     xs, _, stats = fill_gaps(world, valid, max_gap)

@@ -1,0 +1,139 @@
+"""Small shared helpers for the bench scripts (not part of the package).
+
+- `cache_dir(arg)`: the bench cache (``--cache``; default ``~/.cache/mocap-retrieval/bench``),
+  never inside the repository.
+- `cached_video_poses(est, path, cache)`: per-video BlazePose outputs (`VideoPoses`) stored as
+  .npz, keyed on the file (name, size, mtime), the model file and the estimator options, so a
+  re-run (or a diagnosis with other Motion options) never decodes / runs the model again.
+- `cached_motion(path, cache)`: a MoCap file's `Motion` as .npz, keyed on file size and mtime.
+- `average_precision`, `macro_map`: METHOD.md section 4 AP and the macro (per-class) MAP.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import sys
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+DEFAULT_CACHE = Path(os.path.expanduser("~/.cache/mocap-retrieval/bench"))
+
+
+def default_shared() -> Path:
+    for cand in (REPO.parent / "shared", Path("/work/shared")):
+        if (cand / "data").is_dir():
+            return cand
+    return REPO.parent / "shared"
+
+
+def cache_dir(arg: str | None) -> Path:
+    p = Path(arg).expanduser().resolve() if arg else DEFAULT_CACHE
+    try:
+        p.relative_to(REPO)
+    except ValueError:
+        pass
+    else:
+        sys.exit(f"--cache {p} is inside the repository; choose a directory outside it")
+    p.mkdir(parents=True, exist_ok=True)
+    return p
+
+
+def _file_key(path) -> str:
+    st = os.stat(path)
+    return f"{os.path.basename(path)}|{st.st_size}|{int(st.st_mtime)}"
+
+
+def _digest(*parts) -> str:
+    return hashlib.sha1("||".join(str(p) for p in parts).encode()).hexdigest()[:16]
+
+
+# ------------------------------------------------------------------------------------------------
+# Videos
+
+
+def cached_video_poses(est, path, cache: Path):
+    """`est.poses_from_video(path)`, cached as npz (returns (VideoPoses, from_cache))."""
+    from mocap_retrieval.transforms.video import VideoPoses
+
+    o = est.options
+    opts = {k: v for k, v in o.__dict__.items() if k in ("target_fps", "presence_threshold", "refine_heatmap",
+                                                          "hog_max_side", "first_frames")}
+    model = _file_key(est.model_path) if est.model_path and os.path.exists(est.model_path) else est.model_path
+    key = _digest(_file_key(path), model, json.dumps(opts, sort_keys=True), "poses/1")
+    d = cache / "video_poses"
+    d.mkdir(parents=True, exist_ok=True)
+    f = d / f"{Path(path).stem}-{key}.npz"
+    if f.exists():
+        z = np.load(f, allow_pickle=False)
+        meta = json.loads(str(z["meta"]))
+        return VideoPoses(z["image"], z["world"], z["presence"], z["valid"], meta["fps"], meta["width"],
+                          meta["height"], meta["source"], tuple(meta["notes"]), meta["timings"],
+                          meta["detections"]), True  # fmt: skip
+    vp = est.poses_from_video(path)
+    meta = dict(fps=vp.fps, width=vp.width, height=vp.height, source=vp.source, notes=list(vp.notes),
+                timings=vp.timings, detections=vp.detections)  # fmt: skip
+    tmp = f.with_suffix(".tmp.npz")
+    np.savez_compressed(tmp, image=vp.image, world=vp.world, presence=vp.presence, valid=vp.valid,
+                        meta=np.asarray(json.dumps(meta)))  # fmt: skip
+    os.replace(tmp, f)
+    return vp, False
+
+
+# ------------------------------------------------------------------------------------------------
+# MoCap
+
+
+def cached_motion(path, cache: Path):
+    """`read_motion(path)` cached as npz (positions, fps, names, root, up axis)."""
+    from mocap_retrieval.transforms.motion import Motion
+    from mocap_retrieval.transforms.readers import read_motion
+
+    key = _digest(_file_key(path), "motion/1")
+    d = cache / "motions"
+    d.mkdir(parents=True, exist_ok=True)
+    f = d / f"{Path(path).stem}-{key}.npz"
+    if f.exists():
+        z = np.load(f, allow_pickle=False)
+        meta = json.loads(str(z["meta"]))
+        return Motion(positions=z["positions"], fps=meta["fps"], joint_names=tuple(meta["joint_names"]),
+                      root=meta["root"], parents=None if meta["parents"] is None else tuple(meta["parents"]),
+                      source=meta["source"], format=meta["format"], up_axis=meta["up_axis"],
+                      unit_scale=meta["unit_scale"], notes=tuple(meta["notes"]))  # fmt: skip
+    m = read_motion(path)
+    meta = dict(fps=m.fps, joint_names=list(m.joint_names), root=m.root,
+                parents=None if m.parents is None else list(m.parents), source=m.source, format=m.format,
+                up_axis=m.up_axis, unit_scale=m.unit_scale, notes=list(m.notes))  # fmt: skip
+    tmp = f.with_suffix(".tmp.npz")
+    np.savez_compressed(tmp, positions=m.positions, meta=np.asarray(json.dumps(meta)))
+    os.replace(tmp, f)
+    return m
+
+
+# ------------------------------------------------------------------------------------------------
+# Metrics (METHOD.md section 4)
+
+
+def average_precision(ranked_labels, label, n_relevant: int | None = None) -> float | None:
+    """AP = (1/R) sum_j I_j R_j / j; R = n_relevant (the relevant clips in the index; default:
+    those in the ranking, i.e. a complete ranking). None if R == 0."""
+    rel = np.asarray([x == label for x in ranked_labels], dtype=bool)
+    R = int(rel.sum()) if n_relevant is None else int(n_relevant)
+    if R == 0:
+        return None
+    hits = np.cumsum(rel)
+    j = np.arange(1, len(rel) + 1)
+    return float((rel * hits / j).sum() / R)
+
+
+def macro_map(aps: list[tuple[str, float]]) -> tuple[float, dict]:
+    """[(label, AP)] -> (mean over classes of the class mean AP, {label: class MAP})."""
+    by: dict[str, list[float]] = {}
+    for lab, ap in aps:
+        if ap is not None:
+            by.setdefault(lab, []).append(ap)
+    per = {k: float(np.mean(v)) for k, v in sorted(by.items())}
+    return (float(np.mean(list(per.values()))) if per else float("nan")), per
