@@ -42,6 +42,7 @@ class QueryJob:
     num_shards: int = 0
     model_dir: str | None = None
     export_skeletons: str | None = None
+    shortlist: int | None = None  # K of the coarse stage (transforms/coarse.py); None = exact search
 
 
 def load_weights(path: str | None, config):
@@ -65,13 +66,9 @@ def build_query_pipeline(p: beam.Pipeline, job: QueryJob, generation: str):
     normalization = tables.read_normalization(job.index)
     manifest = tables.read_manifest(job.index) or {}
     now = datetime.datetime.now(datetime.timezone.utc).replace(microsecond=0)
-    model_dir = None
-    try:
-        from mocap_retrieval.transforms.video import default_model_dir
-
-        model_dir = str(default_model_dir(job.model_dir))
-    except Exception:  # no model: video queries become error rows that say so
-        model_dir = job.model_dir
+    # Resolved on each worker (explicit dir, else $MOCAP_RETRIEVAL_MODEL_DIR, ../shared/models,
+    # the user cache): the launcher's own paths need not exist on a distributed worker.
+    model_dir = job.model_dir
     if job.export_skeletons and not FileSystems.exists(job.export_skeletons):
         FileSystems.mkdirs(job.export_skeletons)
     queries = p | "Queries" >> QueriesFromFiles(job.queries, load_labels(job.labels), job.limits, job.reader_options, now,
@@ -88,6 +85,7 @@ def build_query_pipeline(p: beam.Pipeline, job: QueryJob, generation: str):
         indexed_at=now,
         force_mode=job.force_mode,
         index_token=manifest.get("generation", job.index),
+        shortlist=job.shortlist,
     )
     from mocap_retrieval.transforms.sinks import TableSpec, WriteTables
 
