@@ -78,12 +78,26 @@ class SignatureConfig:
     weight_floor_m: float = 1e-4
     histogram_bins: int = 20
     pair_chunk_elements: int = 1_000_000  # frames x pairs per chunk; bounds peak memory
+    # Body-size normalisation of the root-centred positions (speeds, accelerations, distances
+    # then come in body sizes, not metres): "none"; "limbs": median over frames of the summed
+    # lengths of the canonical segments (canonical layout only, else as "gyration");
+    # "gyration": median over frames of the RMS distance of the points to their centroid
+    # (needs no joint names).
+    body_scale: str = "none"
+    # Canonical layout only: the canonical point names kept (None: all 16).
+    points: tuple[str, ...] | None = None
+    # Canonical layout only: drop the pairs that are (nearly) rigid on every skeleton (bones,
+    # shoulder and hip girdles): their distance statistics measure the skeleton's definition and
+    # the sensor's noise (Kinect bone lengths jitter), not the motion.
+    drop_rigid_pairs: bool = False
 
     def __post_init__(self):
         if self.layout not in ("registered", "canonical"):
             raise ValueError(f"layout must be 'registered' or 'canonical', not {self.layout!r}")
         if self.d_location not in ("mean", "cv"):
             raise ValueError(f"d_location must be 'mean' or 'cv', not {self.d_location!r}")
+        if self.body_scale not in ("none", "limbs", "gyration"):
+            raise ValueError(f"body_scale must be 'none', 'limbs' or 'gyration', not {self.body_scale!r}")
 
 
 SIGNATURE_CONFIGS: dict[str, SignatureConfig] = {
@@ -146,7 +160,7 @@ def _fill_nan(x: np.ndarray) -> np.ndarray:
 
 
 def prepare_positions(
-    positions: np.ndarray, fps: float, config: SignatureConfig, root: int | None
+    positions: np.ndarray, fps: float, config: SignatureConfig, root: int | None, canonical: bool = False
 ) -> tuple[np.ndarray, float]:
     """Float64 positions after resampling, smoothing and root-centring; returns (X, fps)."""
     x = np.asarray(positions, dtype=np.float64)
@@ -156,7 +170,29 @@ def prepare_positions(
     if config.smooth_sigma_frames > 0 and x.shape[0] > 1:
         x = gaussian_filter1d(x, config.smooth_sigma_frames, axis=0, mode="nearest")
     centre = x[:, root : root + 1, :] if root is not None else x.mean(axis=1, keepdims=True)
-    return x - centre, fps
+    x = x - centre
+    if config.body_scale != "none":
+        x = x / body_size(x, config.body_scale if canonical else "gyration")
+    return x, fps
+
+
+# Segments of the canonical points (CANONICAL_POINTS order) summed by body_size("limbs").
+_CANONICAL_SEGMENTS = ((0, 1), (1, 2), (2, 3), (4, 5), (5, 6), (7, 8), (8, 9), (10, 11), (11, 12), (13, 14), (14, 15))
+# Nearly rigid on every skeleton: the segments, plus the shoulder girdle and the hip girdle.
+_RIGID_PAIRS = _CANONICAL_SEGMENTS + ((2, 4), (2, 7), (4, 7), (0, 10), (0, 13), (10, 13))
+BODY_SIZE_FLOOR = 1e-3  # metres; a degenerate clip keeps its scale instead of exploding
+
+
+def body_size(x: np.ndarray, method: str) -> float:
+    """A robust body size of positions x [F, J, 3] (median over frames, floored)."""
+    if method == "limbs":
+        seg = np.array(_CANONICAL_SEGMENTS)
+        size = np.linalg.norm(x[:, seg[:, 0]] - x[:, seg[:, 1]], axis=-1).sum(axis=1)
+    else:
+        c = x - x.mean(axis=1, keepdims=True)
+        size = np.sqrt((c * c).sum(axis=-1).mean(axis=1))
+    v = float(np.median(size))
+    return v if np.isfinite(v) and v > BODY_SIZE_FLOOR else 1.0
 
 
 def _pair_statistics(x: np.ndarray, fps: float, pairs: np.ndarray, chunk_elements: int) -> np.ndarray:
@@ -284,8 +320,16 @@ def compute_signature(motion: Motion, config: str | SignatureConfig = "paper") -
         points = canonical_points(motion.joint_names, positions)
         if points is None:
             raise MotionError("unsupported_format", "joint names do not identify the 16 canonical body points")
-        x, fps = prepare_positions(points, motion.fps, cfg, root=0)  # canonical point 0 is the pelvis
-        return _signature_from_points(x, fps, CANONICAL_POINTS, cfg, _canonical_pairs())
+        x, fps = prepare_positions(points, motion.fps, cfg, root=0, canonical=True)  # point 0: pelvis
+        names = CANONICAL_POINTS
+        if cfg.points is not None:
+            keep = [CANONICAL_POINTS.index(n) for n in cfg.points]
+            x, names = x[:, keep], tuple(cfg.points)
+        pairs = _canonical_pairs(len(names))
+        if cfg.drop_rigid_pairs:
+            rigid = {frozenset((CANONICAL_POINTS[a], CANONICAL_POINTS[b])) for a, b in _RIGID_PAIRS}
+            pairs = pairs[[frozenset((names[a], names[b])) not in rigid for a, b in pairs]]
+        return _signature_from_points(x, fps, names, cfg, pairs)
     x, fps = prepare_positions(positions, motion.fps, cfg, motion.root)
     if x.shape[0] < MIN_FRAMES:
         raise MotionError("no_motion", f"{x.shape[0]} frames after resampling; need {MIN_FRAMES}")
@@ -303,14 +347,10 @@ def compute_signatures(motion: Motion, configs=("paper", "generic", "canonical")
     return out
 
 
-_CANONICAL_PAIRS = None
+_CANONICAL_PAIRS: dict = {}
 
 
-def _canonical_pairs() -> np.ndarray:
-    global _CANONICAL_PAIRS
-    if _CANONICAL_PAIRS is None:
-        from .canonical import CANONICAL_POINTS
-
-        n = len(CANONICAL_POINTS)
-        _CANONICAL_PAIRS = np.stack(np.triu_indices(n, k=1), axis=1).astype(np.int32)
-    return _CANONICAL_PAIRS
+def _canonical_pairs(n: int = 16) -> np.ndarray:
+    if n not in _CANONICAL_PAIRS:
+        _CANONICAL_PAIRS[n] = np.stack(np.triu_indices(n, k=1), axis=1).astype(np.int32)
+    return _CANONICAL_PAIRS[n]

@@ -1,0 +1,402 @@
+"""Retrieval quality of the "paper" and "default" configurations on ../shared/data/mocap.
+
+Protocols (labels: the manifest's `label`; performer: its `performer` column; source: `source`):
+
+- (a) P1: HDM05 leave-one-actor-out among bd, bk, dg: queries = one actor's labelled clips,
+  index = the other two actors' labelled clips; macro MAP (mean over classes of the class MAP)
+  and P@10 per fold, averaged over the 3 folds.
+- (b) P2: cross-source leave-one-performer-out: each performer's labelled clips (CMU subject,
+  HDM05 actor, UTD subject, Bandai set, DeepMimic) queried against all labelled clips of the
+  other performers; queries whose class is absent from their fold's index have no AP and are
+  left out. Macro MAP pooled over all folds' queries (per class, then over classes); P@10 mean
+  over queries.
+- (c) for (b): the mean share of each query's top 10 that comes from its own source, next to
+  a label-only oracle (all same-label clips first, ties broken by a seeded random order, then
+  the rest in random order) and a random ranking (its expectation: the own-source fraction of
+  the query's index).
+
+In every fold the per-feature scale (and the default config's generic->canonical calibration)
+comes from that fold's index only (`fit_normalization` on the fold's `RetrievalIndex`), and the
+ranking is the product's own `rank` path. Weights: the paper config with its weights (all 1);
+the default config with DEFAULT_WEIGHTS as shipped and with weights fitted NESTED: per fold,
+`fit_weights` on that fold's index clips only (groups = performers; leave-one-performer-out
+inside the index), never on the fold's queries. The default's canonical signature is also
+reported name-free ("generic", registered, w = 7), i.e. what a skeleton without usable joint
+names gets.
+
+    python bench/retrieval_quality.py [--cache DIR] [--shared DIR] [--no-nested] [--experiments]
+
+``--experiments`` prints the variant table of the quality study (signature / distance
+variants, see EXPERIMENTS below) instead of the final table. Signatures are cached under
+--cache (default ~/.cache/mocap-retrieval/bench), keyed by SIGNATURE_FORMAT_VERSION, the
+signature configuration and the file.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from collections import defaultdict
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _clips import cached_signatures, read_manifest  # noqa: E402
+from _common import cache_dir, default_shared  # noqa: E402
+
+HDM = ("hdm05_bd", "hdm05_bk", "hdm05_dg")
+SIG_CONFIGS = ("paper", "generic", "canonical")
+
+
+# ------------------------------------------------------------------------------------------------
+# Data
+
+
+class Data:
+    def __init__(self, shared: Path, cache: Path, log=print):
+        self.shared, self.cache, self.log = shared, cache, log
+        self.rows = read_manifest(shared)
+        self.labels = np.array([r["label"] for r in self.rows], dtype=object)
+        self.performers = np.array([r["performer"] for r in self.rows], dtype=object)
+        self.sources = np.array([r["source"] for r in self.rows], dtype=object)
+        self._sigs: dict = {}
+
+    def sigs(self, config):
+        from mocap_retrieval.transforms.signature import _resolve
+
+        cfg = _resolve(config)
+        key = repr(cfg)
+        if key not in self._sigs:
+            t = time.perf_counter()
+            self._sigs[key] = cached_signatures(self.shared, self.rows, self.cache, cfg, log=self.log)
+            dt = time.perf_counter() - t
+            if dt > 5:
+                self.log(f"  signatures {cfg.name}: {dt:.0f} s")
+        return self._sigs[key]
+
+
+def folds_p1(data: Data):
+    hdm = np.isin(data.performers, HDM)
+    for a in HDM:
+        yield a, np.flatnonzero(hdm & (data.performers == a)), np.flatnonzero(hdm & (data.performers != a))
+
+
+def folds_p2(data: Data):
+    for p in sorted(set(data.performers.tolist())):
+        yield p, np.flatnonzero(data.performers == p), np.flatnonzero(data.performers != p)
+
+
+# ------------------------------------------------------------------------------------------------
+# Scoring one fold
+
+
+def _macro(aps, labels):
+    by = defaultdict(list)
+    for a, l in zip(aps, labels):
+        by[l].append(a)
+    return float(np.mean([np.mean(v) for v in by.values()])) if by else float("nan")
+
+
+class FoldResult:
+    def __init__(self):
+        self.aps, self.labels, self.p10, self.own, self.oracle_own, self.random_own = [], [], [], [], [], []
+        self.query_perf = []
+
+
+def score_fold(d: np.ndarray, q: np.ndarray, idx: np.ndarray, data: Data, res: FoldResult, rng) -> None:
+    """d [len(q), len(idx)] distances; appends AP, P@10 and top-10 source shares of every query
+    that has a relevant clip in the index."""
+    labels, sources = data.labels, data.sources
+    for r, qi in enumerate(q):
+        rel = labels[idx] == labels[qi]
+        R = int(rel.sum())
+        if R == 0:
+            continue
+        dd = np.where(np.isnan(d[r]), np.inf, d[r])
+        order = np.argsort(dd, kind="stable")
+        hits = np.flatnonzero(rel[order])
+        res.aps.append(float(np.sum(np.arange(1, hits.size + 1) / (hits + 1)) / R))
+        res.labels.append(labels[qi])
+        res.p10.append(float(rel[order[:10]].mean()))
+        same = sources[idx] == sources[qi]
+        res.own.append(float(same[order[:10]].mean()))
+        res.random_own.append(float(same.mean()))
+        key = rng.random(idx.size)
+        oracle = np.lexsort((key, ~rel))  # relevant first, each group in a seeded random order
+        res.oracle_own.append(float(same[oracle[:10]].mean()))
+        res.query_perf.append(data.performers[qi])
+
+
+def summarise(folds: list[FoldResult], pooled: bool) -> dict:
+    if pooled:
+        aps = [a for f in folds for a in f.aps]
+        labs = [l for f in folds for l in f.labels]
+        mmap = _macro(aps, labs)
+        p10 = float(np.mean([p for f in folds for p in f.p10]))
+    else:
+        mmap = float(np.mean([_macro(f.aps, f.labels) for f in folds if f.aps]))
+        p10 = float(np.mean([np.mean(f.p10) for f in folds if f.p10]))
+    own = [x for f in folds for x in f.own]
+    return {
+        "macro_map": mmap, "p10": p10, "n_queries": sum(len(f.aps) for f in folds),
+        "n_classes": len({l for f in folds for l in f.labels}),
+        "own": float(np.mean(own)) if own else float("nan"),
+        "oracle_own": float(np.mean([x for f in folds for x in f.oracle_own])) if own else float("nan"),
+        "random_own": float(np.mean([x for f in folds for x in f.random_own])) if own else float("nan"),
+    }
+
+
+def summarise_subset(folds: list[FoldResult], performers) -> float:
+    """Pooled macro MAP over the queries of the given performers only."""
+    aps, labs = [], []
+    for f in folds:
+        for a, l, p in zip(f.aps, f.labels, f.query_perf):
+            if p in performers:
+                aps.append(a)
+                labs.append(l)
+    return _macro(aps, labs)
+
+
+# ------------------------------------------------------------------------------------------------
+# The product path: RetrievalIndex + fit_normalization + rank, per fold
+
+
+def product_distances(data: Data, config, q, idx, sig_configs=SIG_CONFIGS, max_calibration_clips=100):
+    from mocap_retrieval.transforms.distance import RetrievalIndex, clip_distances, fit_normalization, resolve_config
+    from mocap_retrieval.transforms.signature import Signature
+
+    cfg = resolve_config(config)
+    all_sigs = {c: data.sigs(c) for c in sig_configs}
+
+    def clip(i):
+        return {c: (s[i] if isinstance(s[i], Signature) else None) for c, s in all_sigs.items()}
+
+    index = RetrievalIndex.from_signatures([clip(i) for i in idx])
+    norm = fit_normalization(index, configs=(cfg,), max_calibration_clips=max_calibration_clips)
+    index = RetrievalIndex(index.n, index.packed, index.members, norm)
+    return np.stack([clip_distances(clip(i), index, cfg) for i in q])
+
+
+# ------------------------------------------------------------------------------------------------
+# Canonical planes: D_F(l) between all clip pairs, exact for the unregistered layout
+
+
+def canonical_planes(sigs) -> np.ndarray:
+    """[22, N, N] float32, plane l = (2/P) sum_p |f_a[p, l] - f_b[p, l]| (unscaled); plane 0 zero."""
+    from scipy.spatial.distance import cdist
+
+    feats = np.stack([np.asarray(s.features, dtype=np.float64) for s in sigs])  # [N, P, 22]
+    n, P, L = feats.shape
+    out = np.zeros((L, n, n), dtype=np.float32)
+    for l in range(1, L):
+        out[l] = cdist(feats[:, :, l], feats[:, :, l], "cityblock") * (2.0 / P)
+    return out
+
+
+def planes_distances(planes, feats, q, idx, weights):
+    """D for queries q against index idx with the fold's std scale (index rows only)."""
+    sigma = feats[idx].reshape(-1, feats.shape[-1]).astype(np.float64).std(axis=0)
+    sigma = np.where(sigma > 1e-9, sigma, 1.0)
+    coef = np.asarray(weights, dtype=np.float64) / sigma
+    coef[0] = 0.0
+    block = planes[:, q][:, :, idx]
+    return np.tensordot(coef.astype(np.float32), block, axes=(0, 0))
+
+
+def nested_fit(sigs, planes, data: Data, idx, cfg, grid, rounds):
+    from mocap_retrieval.transforms.weights import fit_weights
+
+    sub = planes[:, idx][:, :, idx]
+    res = fit_weights([sigs[i] for i in idx], list(data.labels[idx]), list(data.performers[idx]), cfg,
+                      grid=grid, rounds=rounds, planes=sub)
+    return np.asarray(res["weights"])
+
+
+# ------------------------------------------------------------------------------------------------
+# Final table
+
+
+def run_final(data: Data, nested: bool, grid, rounds, log=print, full=False):
+    from mocap_retrieval.transforms.distance import DEFAULT_WEIGHTS, RETRIEVAL_CONFIGS
+    from mocap_retrieval.transforms.signature import Signature
+
+    default = RETRIEVAL_CONFIGS["default"]
+    name_free = replace(default, name="default-namefree", signature="generic", weights=default.fallback_weights
+                        or default.weights, window=default.fallback_window, histogram=default.fallback_histogram,
+                        registration=default.fallback_registration, fallback=None)  # fmt: skip
+    canon = data.sigs("canonical")
+    have_canon = all(isinstance(s, Signature) for s in canon)
+    planes = feats = None
+    if nested and have_canon:
+        t = time.perf_counter()
+        planes = canonical_planes(canon)
+        feats = np.stack([s.features for s in canon])
+        log(f"  canonical planes {planes.shape}: {time.perf_counter() - t:.1f} s")
+    variants = [("paper", "paper weights", RETRIEVAL_CONFIGS["paper"]),
+                ("default", "DEFAULT_WEIGHTS", default),
+                ("default", "nested fit", "nested"),
+                ("default, name-free (generic)", "DEFAULT_WEIGHTS", name_free)]  # fmt: skip
+    table = []
+    for proto, folds_fn, pooled in (("(a) P1 HDM05 LOAO", folds_p1, False), ("(b) P2 cross-source LOPO", folds_p2, True)):
+        for cname, wname, cfg in variants:
+            if cfg == "nested" and (not nested or planes is None):
+                continue
+            if cname.startswith("default, name-free") and proto.startswith("(b)") and not full:
+                continue  # registered, ~1 s per query against 900 clips: P1 only unless --full
+            t = time.perf_counter()
+            rng = np.random.default_rng(0)
+            results = []
+            for g, q, idx in folds_fn(data):
+                fr = FoldResult()
+                if cfg == "nested":
+                    w = nested_fit(canon, planes, data, idx, default, grid, rounds)
+                    d = planes_distances(planes, feats, q, idx, w)
+                    # the product path with those weights (checks the planes against rank())
+                    d2 = product_distances(data, replace(default.with_weights(w), fallback=None), q[:3], idx,
+                                           sig_configs=("canonical",))
+                    assert np.allclose(d[:3], d2, rtol=1e-4, atol=1e-6), "planes and rank() disagree"
+                else:
+                    d = product_distances(data, cfg, q, idx)
+                score_fold(d, q, idx, data, fr, rng)
+                results.append(fr)
+            s = summarise(results, pooled)
+            s.update(protocol=proto, config=cname, weights=wname, seconds=time.perf_counter() - t)
+            table.append(s)
+            log(f"  {proto:26s} {cname:30s} {wname:16s} MAP {s['macro_map']:.3f}  P@10 {s['p10']:.3f}  "
+                f"own {s['own']:.2f}  ({s['seconds']:.0f} s)", flush=True)
+    return table
+
+
+def print_table(table, out=sys.stdout):
+    out.write("\n| protocol | config | weights | macro MAP | P@10 | own-source top10 | label-only oracle | random | queries | classes |\n")
+    out.write("|---|---|---|---|---|---|---|---|---|---|\n")
+    for s in table:
+        own = (f"{s['own']:.3f} | {s['oracle_own']:.3f} | {s['random_own']:.3f}" if s["protocol"].startswith("(b)")
+               else "- | - | -")
+        out.write(f"| {s['protocol']} | {s['config']} | {s['weights']} | {s['macro_map']:.3f} | {s['p10']:.3f} | "
+                  f"{own} | {s['n_queries']} | {s['n_classes']} |\n")
+
+
+# ------------------------------------------------------------------------------------------------
+# Experiments (the quality study): canonical-layout variants scored with exact planes
+
+
+SPLIT_A = ("bandai1", "utd_1", "utd_5", "hdm05_bd", "hdm05_dg", "cmu01", "cmu05", "cmu07")
+
+
+def experiments(log=print):
+    from mocap_retrieval.transforms.signature import SIGNATURE_CONFIGS
+
+    base = SIGNATURE_CONFIGS["canonical"]
+    no_spine = tuple(n for n in base_points() if n not in ("spine", "neck"))
+    return [
+        ("canonical sigma6 (shipped)", base),
+        ("sigma 3", replace(base, smooth_sigma_frames=3.0)),
+        ("sigma 9", replace(base, smooth_sigma_frames=9.0)),
+        ("body scale: limbs", replace(base, body_scale="limbs")),
+        ("body scale: gyration", replace(base, body_scale="gyration")),
+        ("limbs + no spine/neck points", replace(base, body_scale="limbs", points=no_spine)),
+        ("limbs + sigma 9", replace(base, body_scale="limbs", smooth_sigma_frames=9.0)),
+    ]
+
+
+def base_points():
+    from mocap_retrieval.transforms.canonical import CANONICAL_POINTS
+
+    return CANONICAL_POINTS
+
+
+def run_experiments(data: Data, variants, grid, rounds, nested=True, log=print):
+    """Every variant with DEFAULT_WEIGHTS and with nested weights. Nested here: P1 per fold on
+    the fold's two index actors; P2 by 2-fold cross-fitting over performers (weights fitted,
+    leave-one-performer-out, on the clips of split A's performers score the queries of split
+    B's performers, and vice versa): the weights never see the queries they score."""
+    from mocap_retrieval.transforms.distance import DEFAULT_WEIGHTS, RETRIEVAL_CONFIGS
+
+    default = RETRIEVAL_CONFIGS["default"]
+    perfs = set(data.performers.tolist())
+    halves = (set(SPLIT_A), perfs - set(SPLIT_A))
+    rows = []
+    for name, scfg in variants:
+        sigs = data.sigs(scfg)
+        bad = [i for i, s in enumerate(sigs) if isinstance(s, Exception)]
+        if bad:
+            log(f"  {name}: {len(bad)} clips without signature; skipped variant")
+            continue
+        planes = canonical_planes(sigs)
+        feats = np.stack([s.features for s in sigs])
+        wsets = [("DEFAULT_WEIGHTS", np.asarray(DEFAULT_WEIGHTS))] + ([("nested", None)] if nested else [])
+        for wname, w0 in wsets:
+            out = {"variant": name, "weights": wname}
+            t = time.perf_counter()
+            cross = {}
+            if w0 is None:  # P2 cross-fitting: weights for the queries of each half
+                for h, other in ((0, 1), (1, 0)):
+                    train = np.flatnonzero(np.isin(data.performers, list(halves[other])))
+                    cross[h] = nested_fit(sigs, planes, data, train, default, grid, rounds)
+            for proto, folds_fn, pooled in (("P1", folds_p1, False), ("P2", folds_p2, True)):
+                rng = np.random.default_rng(0)
+                results = []
+                for g, q, idx in folds_fn(data):
+                    if w0 is not None:
+                        w = w0
+                    elif proto == "P1":
+                        w = nested_fit(sigs, planes, data, idx, default, grid, rounds)
+                    else:
+                        w = cross[0 if g in halves[0] else 1]
+                    fr = FoldResult()
+                    score_fold(planes_distances(planes, feats, q, idx, w), q, idx, data, fr, rng)
+                    results.append(fr)
+                s = summarise(results, pooled)
+                out[proto] = s
+                if proto == "P2":
+                    out["P2_A"] = summarise_subset(results, halves[0])
+                    out["P2_B"] = summarise_subset(results, halves[1])
+            out["seconds"] = time.perf_counter() - t
+            rows.append(out)
+            log(f"  {out['variant']:42s} {wname:15s} P1 {out['P1']['macro_map']:.3f}  P2 {out['P2']['macro_map']:.3f} "
+                f"(A {out['P2_A']:.3f} B {out['P2_B']:.3f})  own {out['P2']['own']:.2f}  ({out['seconds']:.0f} s)", flush=True)
+    return rows
+
+
+def print_experiments(rows, out=sys.stdout):
+    out.write("\n| variant | weights | P1 MAP | P2 MAP | P2 MAP split A | P2 MAP split B | P2 own-source top10 |\n")
+    out.write("|---|---|---|---|---|---|---|\n")
+    for r in rows:
+        out.write(f"| {r['variant']} | {r['weights']} | {r['P1']['macro_map']:.3f} | {r['P2']['macro_map']:.3f} | "
+                  f"{r['P2_A']:.3f} | {r['P2_B']:.3f} | {r['P2']['own']:.3f} |\n")
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--cache", default=None)
+    ap.add_argument("--shared", default=None)
+    ap.add_argument("--no-nested", action="store_true", help="skip the nested weight fits")
+    ap.add_argument("--rounds", type=int, default=2)
+    ap.add_argument("--experiments", action="store_true")
+    ap.add_argument("--full", action="store_true", help="also the name-free (generic) default on protocol (b)")
+    args = ap.parse_args(argv)
+    from mocap_retrieval.transforms.signature import SIGNATURE_FORMAT_VERSION
+    from mocap_retrieval.transforms.weights import DEFAULT_GRID
+
+    shared = Path(args.shared) if args.shared else default_shared()
+    cache = cache_dir(args.cache)
+    data = Data(shared, cache)
+    print(f"retrieval quality: {len(data.rows)} labelled clips, {len(set(data.performers))} performers, "
+          f"{len(set(data.labels))} classes; signatures {SIGNATURE_FORMAT_VERSION}; cache {cache}")
+    t = time.perf_counter()
+    if args.experiments:
+        rows = run_experiments(data, experiments(), DEFAULT_GRID, args.rounds, nested=not args.no_nested)
+        print_experiments(rows)
+    else:
+        table = run_final(data, not args.no_nested, DEFAULT_GRID, args.rounds, full=args.full)
+        print_table(table)
+    print(f"\ntotal {time.perf_counter() - t:.0f} s")
+
+
+if __name__ == "__main__":
+    main()
