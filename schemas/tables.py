@@ -20,6 +20,7 @@ __all__ = [
     "RESULT_SCHEMA",
     "SIGNATURE_CONFIG_NAMES",
     "TABLE_FORMAT_VERSION",
+    "COARSE_FORMAT_VERSION",
     "signature_columns",
     "beam_row_type",
     "schema_with_metadata",
@@ -29,6 +30,9 @@ __all__ = [
 ]
 
 TABLE_FORMAT_VERSION = "mocap-tables/1"
+# Layout of the `coarse_vector` column (transforms/coarse.py); stored in that field's metadata
+# ("version"), so a reader recomputes the vectors from the signatures when it differs.
+COARSE_FORMAT_VERSION = "mocap-coarse/1"
 
 # One group of columns per signature configuration (see transforms/signature.py).
 SIGNATURE_CONFIG_NAMES = ("paper", "generic", "canonical")
@@ -73,6 +77,11 @@ SIGNATURE_SCHEMA = pa.schema(
         pa.field("signature_version", pa.string(), nullable=False),
         *[f for c in SIGNATURE_CONFIG_NAMES for f in signature_columns(c)],
         pa.field("time_indexed", pa.timestamp("us", tz="UTC"), nullable=False),
+        pa.field("coarse_vector", pa.list_(pa.float32()), nullable=True, metadata={
+            "doc": "fixed-length summary of the signatures for the coarse search stage (transforms/coarse.py); "
+                   "null in tables written before it (then computed when the index is loaded)",
+            "version": COARSE_FORMAT_VERSION,
+        }),
     ]
 )
 

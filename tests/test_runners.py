@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 from apache_beam.options.pipeline_options import PipelineOptions
 
-from conftest import RUNNERS, random_walk_clip, write_trc
+from conftest import RUNNERS, SHARED, random_walk_clip, write_trc
 from mocap_retrieval.pipelines import tables
 from mocap_retrieval.pipelines.cli import main as cli_main
 from mocap_retrieval.transforms.index import IndexMotionFiles, WriteIndexTables
@@ -139,11 +139,49 @@ def index_incremental_argv(archive: Path, out: Path) -> list[str]:
     return ["index", "--incremental", "--input", str(archive / "a" / "**"), "--input", str(archive / "b" / "**"), "--output", str(out), "--indexed-at", later]
 
 
+LIFTER = SHARED / "models" / "lifter"
+HAS_LIFTER = LIFTER.is_dir() and any(LIFTER.glob("*.onnx"))
+NO_LIFTER = f"no lifter model at {LIFTER} (../shared absent): the keypoint query is left out of the query job"
+
+
+def _keypoint_query(path: Path) -> None:
+    """A synthetic OpenPose-style BODY_25 2D track (as in test_query_pipeline.py)."""
+    rng = np.random.default_rng(0)
+    t = np.arange(90)[:, None] / 30.0
+    base = np.array([[320, 100], [320, 160], [280, 160], [260, 220], [250, 280], [360, 160], [380, 220], [390, 280],
+                     [320, 300], [300, 300], [300, 380], [300, 460], [340, 300], [340, 380], [340, 460],
+                     [315, 95], [325, 95], [310, 100], [330, 100], [290, 470], [295, 470], [300, 470], [350, 470], [345, 470], [340, 470]], float)  # fmt: skip
+    kp = base[None] + 20 * np.sin(2 * np.pi * t[..., None] + rng.uniform(0, 6, size=(1, 25, 1)))
+    np.savez(path, keypoints=kp.astype(np.float32), layout="body25", fps=30.0, width=640, height=480)
+
+
+def query_argv(archive: Path, out: Path) -> list[str]:
+    """MoCap queries (the 4 clips of folder a) and, where the lifter model is
+    there, a 2D keypoint .npz, against the index of the whole archive; sharded (3 clips per
+    shard: Reshuffle, side input, CombinePerKey, CoGroupByKey) with the coarse stage (K=2 < shard)."""
+    idx = archive.parent / "query-index"
+    if not idx.exists():
+        run_cli_job(index_argv(archive, idx), [], str(idx))
+    # (no non-clip query files: a query's error rows carry the time of the run, the query CLI has no --indexed-at)
+    argv = ["query", "--index", str(idx), "--queries", str(archive / "a" / "*.npy"), "--queries", str(archive / "a" / "*.trc"), "--output", str(out),
+            "--top-k", "3", "--shard-size", "3", "--shortlist", "2"]
+    if HAS_LIFTER:
+        kp = archive.parent / "keypoint-queries"
+        if not kp.exists():
+            kp.mkdir()
+            _keypoint_query(kp / "openpose_like.npz")
+        argv += ["--queries", str(kp / "*.npz")]
+    return argv
+
+
+QUERY_COUNTS = {"results": 3 * (4 + HAS_LIFTER), "errors": 0}
+
 # job name -> (argv builder(archive, output dir), output tables, expected row counts).
 # The lead adds "query" here; every runner in RUNNER_ARGS then runs it too.
 JOBS = {
     "index": (index_argv, ("signatures", "errors"), EXPECTED_COUNTS),
     "index-incremental": (index_incremental_argv, ("signatures", "errors"), EXPECTED_COUNTS),
+    "query": (query_argv, ("results", "errors"), QUERY_COUNTS),
 }
 
 
@@ -254,6 +292,17 @@ def test_failure_on_a_side_branch_fails_the_job(runner, archive, beam_args_for, 
 
     with pytest.raises(Exception, match="deliberate failure on walk_a1.npy"):
         _run_pipeline(archive, tmp_path / "stage", beam_args_for(runner), build)
+
+
+def test_query_reference_has_mocap_and_keypoint_queries(reference):
+    rows = reference["query"]["results"]
+    names = {os.path.basename(r["query_path"]) for r in rows}
+    assert {"walk_a0.npy", "walk_a1.npy", "walk_a2.npy", "kinect_0.trc"} <= names
+    top = {os.path.basename(r["query_path"]): r for r in rows if r["rank"] == 1}
+    assert top["walk_a0.npy"]["clip_path"].endswith("walk_a0.npy") and top["walk_a0.npy"]["distance"] == 0.0
+    if not HAS_LIFTER:
+        pytest.skip(NO_LIFTER)
+    assert "openpose_like.npz" in names
 
 
 def test_incremental_reference_reuses_and_adds(reference):

@@ -13,6 +13,11 @@ Two ways to score, with identical results (ties broken by clip id, then clip pat
   combine merges the shard lists. No worker holds more than one shard of the index.
 
 Exclusions for evaluation (`exclude_self`, `exclude_same_performer`) are applied before top K.
+
+Coarse stage (`shortlist=K`, transforms/coarse.py): a cheap distance on fixed-length vectors
+stored with the table picks K candidates per shard (per scoring group), exact distances are
+computed on those only. Results equal exact search whenever the true top-k is inside every
+shard's shortlist (always when K >= the shard's clips).
 """
 
 from __future__ import annotations
@@ -77,21 +82,49 @@ class QueriesFromFiles(beam.PTransform):
         return rows | "ToQuery" >> beam.Map(lambda kr: query_from_row(kr[1]) if kr[0] == SIGNATURE else (ERROR, dict(kr[1], stage="query:" + kr[1]["stage"])))
 
 
-def _candidates(stored, q: Query, config, k: int | None, exclude_self: bool, exclude_same_performer: bool) -> list[tuple]:
-    """[(distance, clip_id, clip_path, clip_label)] best first, at most k (all if k is None)."""
+def _candidates(stored, q: Query, config, k: int | None, exclude_self: bool, exclude_same_performer: bool,
+                shortlist: int | None = None) -> list[tuple]:
+    """[(distance, clip_id, clip_path, clip_label)] best first, at most k (all if k is None).
+
+    shortlist: K of the coarse stage (transforms/coarse.py): exact distances only for the K
+    candidates (per scoring group) nearest by the coarse distance; None = exact on every clip."""
     if len(stored) == 0:
         return []
-    d = clip_distances(q.signatures, stored.index, config)
-    keep = np.isfinite(d)
+    keep = np.ones(len(stored), dtype=bool)
     if exclude_self:
         keep &= (stored.clip_ids != q.clip_id) & (stored.paths != q.query_path)
     if exclude_same_performer and q.performer:
         keep &= stored.performers != q.performer
+    if shortlist is not None and shortlist > 0:
+        from .coarse import shortlist as coarse_shortlist
+        from .coarse import subset_index
+
+        picked = coarse_shortlist(q.signatures, stored.index, stored.coarse, config, int(shortlist), keep,
+                                  min_per_group=k if k is not None else int(shortlist))
+        if picked.size >= np.count_nonzero(keep):  # every candidate is in: score them as exact search does
+            d = clip_distances(q.signatures, stored.index, config)
+        else:  # (the same distances, up to the last bit: the batched arithmetic depends on the batch)
+            d = np.full(len(stored), np.inf)
+            if picked.size:
+                d[picked] = clip_distances(q.signatures, subset_index(stored.index, picked), config)
+    else:
+        d = clip_distances(q.signatures, stored.index, config)
+    keep &= np.isfinite(d)
     idx = np.flatnonzero(keep)
-    order = idx[np.lexsort((stored.paths[idx], stored.clip_ids[idx], d[idx]))]
-    if k is not None:
-        order = order[:k]
+    # StoredIndex rows are sorted by (clip_id, source_path): position order is the tie-break
+    order = idx[_ascending(d[idx], k)]
     return [(float(d[i]), stored.clip_ids[i], stored.paths[i], stored.labels[i]) for i in order]
+
+
+def _ascending(d: np.ndarray, k: int | None) -> np.ndarray:
+    """Positions into d by ascending value, ties by position; the first k (all if None)."""
+    if k is not None and k < d.size:
+        if k <= 0:
+            return np.zeros(0, np.int64)
+        part = np.argpartition(d, k - 1)[:k]
+        cand = np.flatnonzero(d <= d[part].max())  # every tie of the k-th value
+        return cand[np.lexsort((cand, d[cand]))][:k]
+    return np.lexsort((np.arange(d.size), d))
 
 
 def _result_rows(q: Query, candidates: list[tuple], config_name: str):
@@ -124,7 +157,9 @@ class _RankWholeIndexFn(beam.DoFn):
     """Ranks each query against the whole index, loaded once per worker (`Shared`) straight
     from the Parquet files into numpy (no per-row Python objects)."""
 
-    def __init__(self, files, normalization, config, top_k, exclude_self, exclude_same_performer, indexed_at, index_token):
+    def __init__(self, files, normalization, config, top_k, exclude_self, exclude_same_performer, indexed_at, index_token,
+                 shortlist=None):
+        self.shortlist = shortlist
         self.files = list(files)
         self.normalization = normalization
         self.index_token = index_token
@@ -151,7 +186,8 @@ class _RankWholeIndexFn(beam.DoFn):
         if self._stored is None:  # one copy per worker process, shared by its threads
             self._stored = self._shared.acquire(self._load, tag=f"mocap-index-{self.index_token}")
         try:
-            cands = _candidates(self._stored.value, q, self.config, self.top_k, self.exclude_self, self.exclude_same_performer)
+            cands = _candidates(self._stored.value, q, self.config, self.top_k, self.exclude_self, self.exclude_same_performer,
+                                self.shortlist)
         except ValueError as exc:
             yield _query_error(q, MotionError("unsupported_format", str(exc)), self.indexed_at)
             return
@@ -169,7 +205,8 @@ class _Holder:
 class _ScoreShardFn(beam.DoFn):
     """One index shard (a row range of one Parquet file) against every query."""
 
-    def __init__(self, normalization, config, top_k, exclude_self, exclude_same_performer):
+    def __init__(self, normalization, config, top_k, exclude_self, exclude_same_performer, shortlist=None):
+        self.shortlist = shortlist
         self.normalization = normalization
         self.config = resolve_config(config)
         self.top_k = top_k
@@ -184,7 +221,8 @@ class _ScoreShardFn(beam.DoFn):
         Metrics.counter(NAMESPACE, "shards").inc()
         for q in queries:
             try:
-                cands = _candidates(stored, q, self.config, self.top_k, self.exclude_self, self.exclude_same_performer)
+                cands = _candidates(stored, q, self.config, self.top_k, self.exclude_self, self.exclude_same_performer,
+                                    self.shortlist)
             except ValueError:
                 cands = None  # the query has no comparable signature; reported once, below
             yield ((q.query_id, q.query_path), cands)
@@ -215,13 +253,16 @@ class RankQueries(beam.PTransform):
 
     index_files: the signature table's Parquet files; index_size: its number of rows (from
     the footers), which picks whole-index or sharded scoring; shard_size: most clips per shard
-    (and the whole-index threshold).
+    (and the whole-index threshold); shortlist: K of the coarse stage (None: exact on every clip).
+    Sharded, each shard takes its own K candidates and exact distances on them, and the merge
+    keeps the top K: with K >= shard_size the results are those of exact search.
     """
 
     def __init__(self, index_files, index_size: int, normalization=None, config="default", top_k: int | None = 10,
                  shard_size: int = 20_000, exclude_self=False, exclude_same_performer=False, indexed_at=None,
-                 force_mode: str | None = None, index_token: str = ""):
+                 force_mode: str | None = None, index_token: str = "", shortlist: int | None = None):
         super().__init__()
+        self.shortlist = int(shortlist) if shortlist else None
         self.index_token = index_token
         self.index_files = list(index_files)
         self.index_size = int(index_size)
@@ -239,7 +280,7 @@ class RankQueries(beam.PTransform):
         if self.mode == "whole_index":
             ranked = queries | "RankWholeIndex" >> beam.ParDo(
                 _RankWholeIndexFn(self.index_files, self.normalization, self.config, self.top_k, self.exclude_self,
-                                  self.exclude_same_performer, self.indexed_at, self.index_token)
+                                  self.exclude_same_performer, self.indexed_at, self.index_token, self.shortlist)
             )
         else:
             from apache_beam.io.filesystems import FileSystems
@@ -249,7 +290,8 @@ class RankQueries(beam.PTransform):
             specs = shard_specs(self.index_files, self.shard_size, FileSystems.open)
             shards = items.pipeline | "ShardSpecs" >> beam.Create(specs) | "SpreadShards" >> beam.Reshuffle()
             per_shard = shards | "ScoreShards" >> beam.ParDo(
-                _ScoreShardFn(self.normalization, self.config, self.top_k, self.exclude_self, self.exclude_same_performer),
+                _ScoreShardFn(self.normalization, self.config, self.top_k, self.exclude_self, self.exclude_same_performer,
+                              self.shortlist),
                 beam.pvalue.AsList(queries),
             )
             merged = per_shard | "MergeTopK" >> beam.CombinePerKey(_MergeTopK(self.top_k))

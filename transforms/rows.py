@@ -112,8 +112,10 @@ def clip_id_for(content_hash_hex: str) -> str:
     return "clip-" + content_hash_hex[:24]
 
 
-def _flat(sig: Signature) -> tuple[int, list[float], list[float]]:
-    return sig.rows, sig.features.reshape(-1).tolist(), sig.histogram.tolist()
+def _flat(sig: Signature) -> tuple[int, np.ndarray, np.ndarray]:
+    # numpy, not Python lists: Beam pickles an array as one buffer between stages (a list of
+    # 10k floats is coded float by float), and pyarrow writes either as list<float32>.
+    return sig.rows, np.ascontiguousarray(sig.features, dtype=np.float32).reshape(-1), np.asarray(sig.histogram, dtype=np.float32)
 
 
 def signature_row(
@@ -162,6 +164,9 @@ def signature_row(
         else:
             err = f"{sig.kind}: {sig.message}" if isinstance(sig, MotionError) else "not computed"
             row.update({f"{c}_rows": None, f"{c}_features": None, f"{c}_histogram": None, f"{c}_error": err})
+    from .coarse import coarse_vector
+
+    row["coarse_vector"] = coarse_vector({c: s for c, s in sigs.items() if c in SIGNATURE_CONFIG_NAMES})
     return row
 
 

@@ -18,9 +18,10 @@ import pyarrow.parquet as pq
 from .distance import PackedSignatures, RetrievalIndex
 from .signature import N_FEATURES
 
-__all__ = ["ShardSpec", "shard_specs", "read_shard", "read_tables", "StoredIndex", "META_COLUMNS"]
+__all__ = ["ShardSpec", "shard_specs", "read_shard", "read_tables", "StoredIndex", "META_COLUMNS", "stored_coarse"]
 
 META_COLUMNS = ("clip_id", "source_path", "label", "performer", "dataset")
+COARSE_COLUMN = "coarse_vector"
 _CONFIGS = ("paper", "generic", "canonical")
 
 
@@ -54,7 +55,7 @@ def _columns(configs) -> list[str]:
     cols = list(META_COLUMNS)
     for c in configs:
         cols += [f"{c}_rows", f"{c}_features", f"{c}_histogram"]
-    return cols
+    return cols + [COARSE_COLUMN]
 
 
 def read_shard(spec: ShardSpec, open_file: Callable = _open, configs=_CONFIGS) -> pa.Table:
@@ -126,6 +127,64 @@ class StoredIndex:
         perf = table.column("performer").to_pylist() if "performer" in table.column_names else [None] * table.num_rows
         self.performers = np.array([p or "" for p in perf], dtype=object)
         self.index = RetrievalIndex(table.num_rows, packed, members, normalization, list(self.clip_ids))
+        self._stored_coarse = stored_coarse(table)
+        self._coarse = None
 
     def __len__(self) -> int:
         return self.index.n
+
+    @property
+    def coarse(self):
+        """The CoarseIndex (transforms/coarse.py): the stored `coarse_vector`s where the table has
+        them in the current layout, computed from the signatures for the other clips."""
+        if self._coarse is None:
+            self._coarse = _coarse_index(self.index, self._stored_coarse)
+            self._stored_coarse = None
+        return self._coarse
+
+
+def stored_coarse(table: pa.Table) -> dict | None:
+    """{config: [n, length] float32 (NaN rows where absent)} of the stored coarse vectors, or None
+    when the table has no such column, one of another layout version, or lengths that do not fit."""
+    from .coarse import COARSE_LAYOUT, COARSE_VERSION, split_coarse
+
+    if COARSE_COLUMN not in table.column_names or table.num_rows == 0:
+        return None
+    meta = table.schema.field(COARSE_COLUMN).metadata or {}
+    if meta.get(b"version", b"").decode() != COARSE_VERSION:
+        return None
+    col = table.column(COARSE_COLUMN).combine_chunks()
+    present = {}
+    for c, _ in COARSE_LAYOUT:
+        name = f"{c}_rows"
+        present[c] = (pc.is_valid(table.column(name)).to_numpy(zero_copy_only=False) if name in table.column_names
+                      else np.zeros(table.num_rows, bool))
+    valid = pc.is_valid(col).to_numpy(zero_copy_only=False)
+    anyp = np.any(np.stack(list(present.values())), axis=0)
+    if not np.array_equal(valid, anyp):  # some rows lack the vector (e.g. reused from an older table)
+        for c in present:
+            present[c] = present[c] & valid
+    offsets = col.offsets.to_numpy(zero_copy_only=False).astype(np.int64)
+    flat = col.values.to_numpy(zero_copy_only=False).astype(np.float32, copy=False)
+    return split_coarse(flat, offsets, present) if offsets.size else None  # raw offsets into .values (slices too)
+
+
+def _coarse_index(index: RetrievalIndex, stored: np.ndarray | None):
+    from .coarse import COARSE_BINS, CoarseIndex, coarse_segment
+
+    segments = stored or {}
+    out = {}
+    for c, p in index.packed.items():
+        members = index.members[c]
+        if c in segments:
+            seg = np.array(segments[c][members], dtype=np.float32)
+            missing = np.flatnonzero(~np.all(np.isfinite(seg), axis=1))
+        else:
+            seg, missing = None, np.arange(members.size)
+        if missing.size == members.size:
+            seg = coarse_segment(p.features, p.offsets, p.layout, COARSE_BINS[c])
+        elif missing.size:
+            sub = p.subset(missing)
+            seg[missing] = coarse_segment(sub.features, sub.offsets, sub.layout, COARSE_BINS[c])
+        out[c] = seg
+    return CoarseIndex(out)
