@@ -530,7 +530,11 @@ class WriteIndexTables(beam.PTransform):
     def expand(self, rows):
         from .sinks import TableSpec, WriteTables
 
-        sig_schema = schema_with_metadata(SIGNATURE_SCHEMA, "signatures", signature_version=SIGNATURE_FORMAT_VERSION)
+        from ..schemas.tables import COARSE_FORMAT_VERSION
+
+        sig_schema = schema_with_metadata(
+            SIGNATURE_SCHEMA, "signatures", signature_version=SIGNATURE_FORMAT_VERSION, coarse_version=COARSE_FORMAT_VERSION
+        )
         err_schema = schema_with_metadata(ERROR_SCHEMA, "errors", signature_version=SIGNATURE_FORMAT_VERSION)
         specs = {
             SIGNATURE: TableSpec("signatures", sig_schema, sort_by=("source_path", "clip_id")),
