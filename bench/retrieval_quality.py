@@ -197,14 +197,35 @@ def canonical_planes(sigs) -> np.ndarray:
     return out
 
 
-def planes_distances(planes, feats, q, idx, weights):
-    """D for queries q against index idx with the fold's std scale (index rows only)."""
+def mirror_planes(sigs) -> np.ndarray:
+    """As canonical_planes, with the first clip of each pair left/right mirrored (rows permuted by
+    `mirror_permutation`): plane l [a, b] = (2/P) sum_p |f_a[m(p), l] - f_b[p, l]| (symmetric,
+    since the permutation is an involution)."""
+    from scipy.spatial.distance import cdist
+
+    from mocap_retrieval.transforms.distance import mirror_permutation
+
+    perm = mirror_permutation(sigs[0])
+    feats = np.stack([np.asarray(s.features, dtype=np.float64) for s in sigs])  # [N, P, 22]
+    n, P, L = feats.shape
+    out = np.zeros((L, n, n), dtype=np.float32)
+    for l in range(1, L):
+        out[l] = cdist(feats[:, perm, l], feats[:, :, l], "cityblock") * (2.0 / P)
+    return out
+
+
+def planes_distances(planes, feats, q, idx, weights, mplanes=None):
+    """D for queries q against index idx with the fold's std scale (index rows only); with
+    mplanes (mirror_planes) the minimum over the query and its left/right mirror."""
     sigma = feats[idx].reshape(-1, feats.shape[-1]).astype(np.float64).std(axis=0)
     sigma = np.where(sigma > 1e-9, sigma, 1.0)
     coef = np.asarray(weights, dtype=np.float64) / sigma
     coef[0] = 0.0
     block = planes[:, q][:, :, idx]
-    return np.tensordot(coef.astype(np.float32), block, axes=(0, 0))
+    d = np.tensordot(coef.astype(np.float32), block, axes=(0, 0))
+    if mplanes is not None:
+        d = np.minimum(d, np.tensordot(coef.astype(np.float32), mplanes[:, q][:, :, idx], axes=(0, 0)))
+    return d
 
 
 def nested_fit(sigs, planes, data: Data, idx, cfg, grid, rounds):
@@ -220,11 +241,16 @@ def nested_fit(sigs, planes, data: Data, idx, cfg, grid, rounds):
 # Final table
 
 
-def run_final(data: Data, nested: bool, grid, rounds, log=print, full=False):
+def run_final(data: Data, nested: bool, grid, rounds, log=print, full=False, mirror=False, paper=True):
+    """mirror: also the default config with `mirror` toggled (RetrievalConfig.mirror), with
+    DEFAULT_WEIGHTS and with the SAME nested weights per fold as the shipped setting (the weight
+    fit itself scores without mirror); paper=False skips the paper config."""
     from mocap_retrieval.transforms.distance import DEFAULT_WEIGHTS, RETRIEVAL_CONFIGS
     from mocap_retrieval.transforms.signature import Signature
 
     default = RETRIEVAL_CONFIGS["default"]
+    toggled = replace(default, mirror=not default.mirror)
+    tag = f"default, mirror {'on' if toggled.mirror else 'off'}"
     name_free = replace(default, name="default-namefree", signature="generic", weights=default.fallback_weights
                         or default.weights, window=default.fallback_window, histogram=default.fallback_histogram,
                         registration=default.fallback_registration, fallback=None)  # fmt: skip
@@ -236,14 +262,20 @@ def run_final(data: Data, nested: bool, grid, rounds, log=print, full=False):
         planes = canonical_planes(canon)
         feats = np.stack([s.features for s in canon])
         log(f"  canonical planes {planes.shape}: {time.perf_counter() - t:.1f} s")
+    mplanes = mirror_planes(canon) if (mirror and planes is not None) else None
     variants = [("paper", "paper weights", RETRIEVAL_CONFIGS["paper"]),
                 ("default", "DEFAULT_WEIGHTS", default),
                 ("default", "nested fit", "nested"),
                 ("default, name-free (generic)", "DEFAULT_WEIGHTS", name_free)]  # fmt: skip
+    if not paper:
+        variants = variants[1:]
+    if mirror:
+        variants[-1:-1] = [(tag, "DEFAULT_WEIGHTS", toggled), (tag, "nested fit (same W)", "nested-toggled")]
+    fitted: dict = {}  # (protocol, fold) -> nested weights, shared by both mirror settings
     table = []
     for proto, folds_fn, pooled in (("(a) P1 HDM05 LOAO", folds_p1, False), ("(b) P2 cross-source LOPO", folds_p2, True)):
         for cname, wname, cfg in variants:
-            if cfg == "nested" and (not nested or planes is None):
+            if isinstance(cfg, str) and (not nested or planes is None):
                 continue
             if cname.startswith("default, name-free") and proto.startswith("(b)") and not full:
                 continue  # registered, ~1 s per query against 900 clips: P1 only unless --full
@@ -252,11 +284,14 @@ def run_final(data: Data, nested: bool, grid, rounds, log=print, full=False):
             results = []
             for g, q, idx in folds_fn(data):
                 fr = FoldResult()
-                if cfg == "nested":
-                    w = nested_fit(canon, planes, data, idx, default, grid, rounds)
-                    d = planes_distances(planes, feats, q, idx, w)
+                if isinstance(cfg, str):
+                    use = toggled if cfg == "nested-toggled" else default
+                    if (proto, g) not in fitted:
+                        fitted[(proto, g)] = nested_fit(canon, planes, data, idx, default, grid, rounds)
+                    w = fitted[(proto, g)]
+                    d = planes_distances(planes, feats, q, idx, w, mplanes if use.mirror else None)
                     # the product path with those weights (checks the planes against rank())
-                    d2 = product_distances(data, replace(default.with_weights(w), fallback=None), q[:3], idx,
+                    d2 = product_distances(data, replace(use.with_weights(w), fallback=None), q[:3], idx,
                                            sig_configs=("canonical",))
                     assert np.allclose(d[:3], d2, rtol=1e-4, atol=1e-6), "planes and rank() disagree"
                 else:
@@ -310,11 +345,13 @@ def base_points():
     return CANONICAL_POINTS
 
 
-def run_experiments(data: Data, variants, grid, rounds, nested=True, log=print):
+def run_experiments(data: Data, variants, grid, rounds, nested=True, log=print, mirror=False):
     """Every variant with DEFAULT_WEIGHTS and with nested weights. Nested here: P1 per fold on
     the fold's two index actors; P2 by 2-fold cross-fitting over performers (weights fitted,
     leave-one-performer-out, on the clips of split A's performers score the queries of split
-    B's performers, and vice versa): the weights never see the queries they score."""
+    B's performers, and vice versa): the weights never see the queries they score. mirror: every
+    weight set also scored with the left/right mirror minimum (RetrievalConfig.mirror; the same
+    weights, fitted without it)."""
     from mocap_retrieval.transforms.distance import DEFAULT_WEIGHTS, RETRIEVAL_CONFIGS
 
     default = RETRIEVAL_CONFIGS["default"]
@@ -329,15 +366,19 @@ def run_experiments(data: Data, variants, grid, rounds, nested=True, log=print):
             continue
         planes = canonical_planes(sigs)
         feats = np.stack([s.features for s in sigs])
+        mplanes = mirror_planes(sigs) if mirror else None
         wsets = [("DEFAULT_WEIGHTS", np.asarray(DEFAULT_WEIGHTS))] + ([("nested", None)] if nested else [])
-        for wname, w0 in wsets:
-            out = {"variant": name, "weights": wname}
+        fitted: dict = {}
+        for (wname, w0), mir in [(ws, m) for ws in wsets for m in ((False, True) if mirror else (False,))]:
+            out = {"variant": name + (" + mirror" if mir else ""), "weights": wname}
             t = time.perf_counter()
             cross = {}
             if w0 is None:  # P2 cross-fitting: weights for the queries of each half
                 for h, other in ((0, 1), (1, 0)):
-                    train = np.flatnonzero(np.isin(data.performers, list(halves[other])))
-                    cross[h] = nested_fit(sigs, planes, data, train, default, grid, rounds)
+                    if ("P2", h) not in fitted:
+                        train = np.flatnonzero(np.isin(data.performers, list(halves[other])))
+                        fitted[("P2", h)] = nested_fit(sigs, planes, data, train, default, grid, rounds)
+                    cross[h] = fitted[("P2", h)]
             for proto, folds_fn, pooled in (("P1", folds_p1, False), ("P2", folds_p2, True)):
                 rng = np.random.default_rng(0)
                 results = []
@@ -345,11 +386,14 @@ def run_experiments(data: Data, variants, grid, rounds, nested=True, log=print):
                     if w0 is not None:
                         w = w0
                     elif proto == "P1":
-                        w = nested_fit(sigs, planes, data, idx, default, grid, rounds)
+                        if ("P1", g) not in fitted:
+                            fitted[("P1", g)] = nested_fit(sigs, planes, data, idx, default, grid, rounds)
+                        w = fitted[("P1", g)]
                     else:
                         w = cross[0 if g in halves[0] else 1]
                     fr = FoldResult()
-                    score_fold(planes_distances(planes, feats, q, idx, w), q, idx, data, fr, rng)
+                    score_fold(planes_distances(planes, feats, q, idx, w, mplanes if mir else None), q, idx, data,
+                               fr, rng)
                     results.append(fr)
                 s = summarise(results, pooled)
                 out[proto] = s
@@ -379,6 +423,9 @@ def main(argv=None):
     ap.add_argument("--rounds", type=int, default=2)
     ap.add_argument("--experiments", action="store_true")
     ap.add_argument("--full", action="store_true", help="also the name-free (generic) default on protocol (b)")
+    ap.add_argument("--mirror", action="store_true",
+                    help="also the default config with RetrievalConfig.mirror toggled (final table and --experiments)")
+    ap.add_argument("--no-paper", action="store_true", help="skip the paper config in the final table")
     args = ap.parse_args(argv)
     from mocap_retrieval.transforms.signature import SIGNATURE_FORMAT_VERSION
     from mocap_retrieval.transforms.weights import DEFAULT_GRID
@@ -390,10 +437,13 @@ def main(argv=None):
           f"{len(set(data.labels))} classes; signatures {SIGNATURE_FORMAT_VERSION}; cache {cache}")
     t = time.perf_counter()
     if args.experiments:
-        rows = run_experiments(data, experiments(), DEFAULT_GRID, args.rounds, nested=not args.no_nested)
+        variants = experiments()[:1] if args.mirror else experiments()  # --mirror: the shipped variant only
+        rows = run_experiments(data, variants, DEFAULT_GRID, args.rounds, nested=not args.no_nested,
+                               mirror=args.mirror)
         print_experiments(rows)
     else:
-        table = run_final(data, not args.no_nested, DEFAULT_GRID, args.rounds, full=args.full)
+        table = run_final(data, not args.no_nested, DEFAULT_GRID, args.rounds, full=args.full, mirror=args.mirror,
+                          paper=not args.no_paper)
         print_table(table)
     print(f"\ntotal {time.perf_counter() - t:.0f} s")
 

@@ -42,8 +42,27 @@ from _common import average_precision, cache_dir, cached_motion, cached_video_po
 
 ACTORS = ("bd", "bk", "dg")
 VIEWS = ("front", "back", "left", "right")
-CONFIGS = ("paper", "default")
+CONFIGS = ["paper", "default"]  # --mirror appends the default config with RetrievalConfig.mirror toggled
 SIG_CONFIGS = ("paper", "generic", "canonical")
+_EXTRA_CONFIGS: dict = {}  # name -> RetrievalConfig for bench-only variants (--mirror)
+
+
+def _cfg(name):
+    return _EXTRA_CONFIGS.get(name, name)
+
+
+def add_mirror_variant() -> str:
+    """Register the default config with `mirror` toggled as an extra column; returns its name."""
+    from dataclasses import replace
+
+    from mocap_retrieval.transforms.distance import RETRIEVAL_CONFIGS
+
+    d = RETRIEVAL_CONFIGS["default"]
+    t = replace(d, name=f"default-mirror-{'on' if not d.mirror else 'off'}", mirror=not d.mirror)
+    _EXTRA_CONFIGS[t.name] = t
+    if t.name not in CONFIGS:
+        CONFIGS.append(t.name)
+    return t.name
 
 
 def load_mocap(shared: Path, cache: Path):
@@ -63,7 +82,7 @@ def load_mocap(shared: Path, cache: Path):
     return out
 
 
-def load_videos(shared: Path, cache: Path, views, limit, log=print):
+def load_videos(shared: Path, cache: Path, views, limit, log=print, options=None):
     from mocap_retrieval.transforms.motion import MotionError
     from mocap_retrieval.transforms.signature import compute_signatures
     from mocap_retrieval.transforms.video import VideoPoseEstimator
@@ -81,7 +100,7 @@ def load_videos(shared: Path, cache: Path, views, limit, log=print):
             continue
         per[(actor, r["view"])] += 1
         chosen.append((r, actor))
-    est = VideoPoseEstimator()
+    est = VideoPoseEstimator(options=options)
     out = []
     t0, frames, fresh_frames, fresh_s = time.perf_counter(), 0, 0, 0.0
     for i, (r, actor) in enumerate(chosen):
@@ -117,7 +136,7 @@ class Fold:
         self.clips = [c for c in mocap if c["actor"] != actor]
         sigs = [{k: v for k, v in c["sigs"].items() if not isinstance(v, Exception)} for c in self.clips]
         self.labels = [c["label"] for c in self.clips]
-        self.norm = fit_normalization(RetrievalIndex.from_signatures(sigs), configs=CONFIGS)
+        self.norm = fit_normalization(RetrievalIndex.from_signatures(sigs), configs=[_cfg(c) for c in CONFIGS])
         self.index = RetrievalIndex.from_signatures(sigs, normalization=self.norm)
 
     def ap(self, sigs, label, config) -> float:
@@ -125,7 +144,7 @@ class Fold:
 
         q = {k: v for k, v in sigs.items() if not isinstance(v, Exception)}
         try:
-            order, d = rank(q, self.index, config)
+            order, d = rank(q, self.index, _cfg(config))
         except ValueError:  # no comparable signature: the query retrieves nothing
             return 0.0
         ranked = [self.labels[i] if np.isfinite(x) else None for i, x in zip(order, d)]
@@ -150,8 +169,9 @@ def fold_macro(results):
     return (float(np.mean(list(per_fold.values()))) if per_fold else float("nan")), per_fold, per_class
 
 
-def evaluate(folds, queries_by_set, configs=CONFIGS):
+def evaluate(folds, queries_by_set, configs=None):
     """queries_by_set: {set name: [query dict with actor, label, sigs]} -> {(set, config): (MAP, per fold, per class)}."""
+    configs = CONFIGS if configs is None else configs
     out = {}
     for name, qs in queries_by_set.items():
         for cfg in configs:
@@ -160,7 +180,8 @@ def evaluate(folds, queries_by_set, configs=CONFIGS):
     return out
 
 
-def print_table(title, table, sets, configs=CONFIGS):
+def print_table(title, table, sets, configs=None):
+    configs = CONFIGS if configs is None else configs
     print(f"\n{title}")
     head = f"{'queries':<26} {'n':>4}  " + "  ".join(f"{c + ' MAP':>11} {'(bd / bk / dg)':>22}" for c in configs)
     print(head)
@@ -370,7 +391,13 @@ def main(argv=None) -> int:
     ap.add_argument("--viewpoints", default=",".join(VIEWS))
     ap.add_argument("--diagnose", action="store_true", help="video vs source MoCap diagnosis (no tuning)")
     ap.add_argument("--json", default=None, help="write all numbers to this JSON file")
+    ap.add_argument("--lr-flip-ratio", type=float, default=None,
+                    help="VideoOptions.lr_flip_ratio (left/right flip repair, 0 = off; default: as shipped)")
+    ap.add_argument("--mirror", action="store_true",
+                    help="add a column: the default config with RetrievalConfig.mirror toggled")
     args = ap.parse_args(argv)
+    if args.mirror:
+        add_mirror_variant()
     shared, cache = Path(args.shared), cache_dir(args.cache)
     views = tuple(v.strip() for v in args.viewpoints.split(",") if v.strip())
     bad = set(views) - set(VIEWS)
@@ -383,7 +410,11 @@ def main(argv=None) -> int:
     counts = ", ".join(f"{a} {sum(c['actor'] == a for c in mocap)}" for a in ACTORS)
     print(f"mocap: {len(mocap)} labelled HDM05 clips ({counts}), "
           f"{len({c['label'] for c in mocap})} classes; signatures in {time.perf_counter() - t0:.1f} s")  # fmt: skip
-    videos = load_videos(shared, cache, views, args.limit)
+    from mocap_retrieval.transforms.video import VideoOptions
+
+    vopts = VideoOptions() if args.lr_flip_ratio is None else VideoOptions(lr_flip_ratio=args.lr_flip_ratio)
+    print(f"video options: lr_flip_ratio {vopts.lr_flip_ratio:g}")
+    videos = load_videos(shared, cache, views, args.limit, options=vopts)
     failed = [v["path"] for v in videos if isinstance(v["sigs"].get("canonical"), Exception)]
     folds = {a: Fold(a, mocap) for a in ACTORS}
     for a in ACTORS:
@@ -411,11 +442,12 @@ def main(argv=None) -> int:
     # per class, default config
     print("\nPer class MAP (all views; video = all views, mocap = source clips)")
     labels = sorted({v["label"] for v in videos})
-    print(f"{'class':<18} " + " ".join(f"{s:>14}" for s in ("video paper", "video default", "mocap paper", "mocap default")))
+    heads = [f"{k} {c}" for k in ("video", "mocap") for c in CONFIGS]
+    print(f"{'class':<18} " + " ".join(f"{s:>{max(14, len(s))}}" for s in heads))
     for lab in labels:
         cells = [table[(s, c)][2].get(lab, float("nan")) for s in ("video all views", "mocap source clips")
                  for c in CONFIGS]  # fmt: skip
-        print(f"{lab:<18} " + " ".join(f"{x:>14.4f}" for x in cells))
+        print(f"{lab:<18} " + " ".join(f"{x:>{max(14, len(h))}.4f}" for x, h in zip(cells, heads)))
 
     print("\nExact numbers:")
     for s in order:

@@ -365,3 +365,100 @@ def test_fit_weights_registered_runs():
     res = fit_weights(sigs, labels, groups, "paper", grid=(0, 1), rounds=1)
     assert res["registration_fixed"] and len(res["weights"]) == 22
     assert res["objective"] >= res["initial_objective"]
+
+
+# ---------------------------------------------------------------- mirror-invariant canonical matching
+
+_DEEPMIMIC_NAMES = ("root", "chest", "neck", "head",
+                    "left_shoulder", "left_elbow", "left_wrist", "right_shoulder", "right_elbow", "right_wrist",
+                    "left_hip", "left_knee", "left_ankle", "right_hip", "right_knee", "right_ankle")  # fmt: skip
+
+
+def _synthetic_motion(rng, frames=90):
+    from mocap_retrieval.transforms.motion import Motion
+
+    t = np.arange(frames)[:, None, None] / 30.0
+    base = rng.normal(size=(1, 16, 3)) * 0.4
+    amp, freq, phase = rng.normal(size=(1, 16, 3)) * 0.2, rng.uniform(0.3, 2.0, (1, 16, 3)), rng.uniform(0, 6, (1, 16, 3))
+    pos = (base + amp * np.sin(2 * np.pi * freq * t + phase)).astype(np.float32)
+    return Motion(positions=pos, fps=30.0, joint_names=_DEEPMIMIC_NAMES, root=0)
+
+
+def _mirrored_motion(m):
+    from dataclasses import replace as dc_replace
+
+    from mocap_retrieval.transforms.distance import _mirror_name
+
+    perm = [m.joint_names.index(_mirror_name(n)) for n in m.joint_names]
+    pos = np.array(m.positions)
+    pos[..., 0] *= -1  # reflection x -> -x, then left and right exchanged
+    return dc_replace(m, positions=pos[:, perm, :])
+
+
+def test_mirror_permutation_is_the_signature_of_the_mirrored_clip():
+    from mocap_retrieval.transforms.canonical import CANONICAL_POINTS
+    from mocap_retrieval.transforms.distance import mirror_permutation
+    from mocap_retrieval.transforms.signature import compute_signature
+
+    m = _synthetic_motion(np.random.default_rng(3))
+    a, b = compute_signature(m, "canonical"), compute_signature(_mirrored_motion(m), "canonical")
+    perm = mirror_permutation(a)
+    assert perm is not None and sorted(perm.tolist()) == list(range(120))
+    assert np.array_equal(perm[perm], np.arange(120))  # an involution
+    np.testing.assert_allclose(a.features[perm][:, 1:], b.features[:, 1:], rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(a.features[perm][:, 0], b.features[:, 0], atol=1e-6)
+    # a stored row (no names, no pairs) gets the same permutation from the 120-row layout
+    bare = Signature(a.features, a.histogram, np.zeros((120, 2), np.int32), (), "canonical", "canonical")
+    assert np.array_equal(mirror_permutation(bare), perm)
+    # pair (left_wrist, right_hip) -> (right_wrist, left_hip)
+    pairs = [tuple(p) for p in np.stack(np.triu_indices(16, k=1), axis=1).tolist()]
+    ix = CANONICAL_POINTS.index
+    r = pairs.index((ix("left_wrist"), ix("right_hip")))
+    assert pairs[perm[r]] == (ix("right_wrist"), ix("left_hip"))
+    # rows that cannot be mirrored: None (the distance then ignores mirror)
+    assert mirror_permutation(random_signature(np.random.default_rng(0), 100, layout="canonical")) is None
+
+
+def test_mirror_distance_is_min_of_both_orientations():
+    from mocap_retrieval.transforms.distance import mirror_permutation
+
+    rng = np.random.default_rng(5)
+    q = random_signature(rng, 120, layout="canonical")
+    clips = [random_signature(rng, 120, layout="canonical") for _ in range(5)]
+    perm = mirror_permutation(q)
+    clips.append(Signature(q.features[perm], q.histogram, q.pairs, (), "test", "canonical"))  # q mirrored
+    packed = PackedSignatures.from_signatures(clips)
+    sc = feature_scale(packed)
+    w = np.asarray(DEFAULT_WEIGHTS)
+    kw = dict(weights=w, scale=sc, histogram=False, registration=False)
+    plain = distances(q, packed, **kw)
+    qm = Signature(q.features[perm], q.histogram, q.pairs, (), "test", "canonical")
+    other = distances(qm, packed, **kw)
+    mir = distances(q, packed, mirror=True, **kw)
+    np.testing.assert_allclose(mir, np.minimum(plain, other), rtol=1e-12)
+    assert plain[-1] > 0 and mir[-1] == pytest.approx(0.0, abs=1e-9)
+    fd = feature_distances(q, packed, mirror=True, **kw)
+    np.testing.assert_allclose(fd @ w, mir, rtol=1e-9)
+    # registered signatures: mirror has no effect
+    rq = random_signature(rng, 30)
+    rp = PackedSignatures.from_signatures([random_signature(rng, 25) for _ in range(3)])
+    np.testing.assert_array_equal(distances(rq, rp, mirror=True), distances(rq, rp))
+
+
+def test_retrieval_config_mirror_through_rank():
+    from dataclasses import replace as dc_replace
+
+    rng = np.random.default_rng(7)
+    m = _synthetic_motion(rng)
+    from mocap_retrieval.transforms.signature import compute_signatures
+
+    q = compute_signatures(m, ("canonical", "generic"))
+    mirrored = compute_signatures(_mirrored_motion(m), ("canonical", "generic"))
+    others = [compute_signatures(_synthetic_motion(rng), ("canonical", "generic")) for _ in range(4)]
+    index = RetrievalIndex.from_signatures(others + [mirrored])
+    off = dc_replace(RETRIEVAL_CONFIGS["default"], mirror=False)
+    on = dc_replace(RETRIEVAL_CONFIGS["default"], mirror=True)
+    d_off, d_on = clip_distances(q, index, off), clip_distances(q, index, on)
+    assert np.all(d_on <= d_off + 1e-12)
+    assert d_on[-1] == pytest.approx(0.0, abs=1e-4) and d_off[-1] > 0.1
+    assert on.primary_kwargs()["mirror"] and not on.fallback_kwargs().get("mirror", False)

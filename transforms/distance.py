@@ -23,6 +23,15 @@
 - registration=False (layout "canonical": the same 120 name-ordered pairs in every signature):
   c(i) = i, so D_F(l) = (2/P) sum_p |f_q[p, l] - f_k[p, l]| / sigma_l (FINDINGS.md, "best
   combination", step 5); the histogram term is off there.
+- mirror=True (canonical layout only): D = min(D(q, k), D(mirror(q), k)), mirror(q) the query's
+  rows permuted by the left/right swap of the canonical points (`mirror_permutation`): pair
+  (i, j) -> (m(i), m(j)), as (min, max) in the canonical pair order. Every feature of a pair is
+  invariant under the reflection x -> -x and under the swap of the pair's two ends (magnitudes
+  of sums / differences / cross products; s is a tree path length), so the mirrored signature
+  is exactly a row permutation of the signature of the mirrored clip (tests/test_distance.py
+  checks it on a clip). Why: coarse labels merge left- and right-handed variants (HDM05
+  kickLFront / kickRFront are both "kick"), and video pose estimators confuse the body's left
+  and right on back views. Registered signatures (no names) are left as they are.
 - Weights must be >= 0 (features with W = 0 are skipped, which is exact). Retrieval returns clips
   in ascending D; equal distances keep index order (stable sort).
 
@@ -71,6 +80,7 @@ __all__ = [
     "rank",
     "clip_distances",
     "resolve_config",
+    "mirror_permutation",
 ]
 
 HISTOGRAM_MIN_INTERSECTION = 1e-3  # D_H <= 1 / 1e-3 - 1 = 999
@@ -504,6 +514,51 @@ def _canonical_core(qw, packed: PackedSignatures, xw) -> np.ndarray:
     return out * (2.0 / P)
 
 
+_MIRROR_CACHE: dict = {}
+
+
+def _mirror_name(name: str) -> str:
+    for a, b in (("left_", "right_"), ("right_", "left_")):
+        if name.startswith(a):
+            return b + name[len(a):]
+    return name
+
+
+def mirror_permutation(query: Signature) -> np.ndarray | None:
+    """Row permutation perm [P] with mirror(q) = q.features[perm] (see the module docstring), or
+    None when the rows cannot be mirrored (no point names and not the standard 120-pair layout, or
+    a point whose mirror is missing / a mirrored pair that is not a row).
+
+    Names: the signature's own `point_names` / `pairs` when it has them; a signature read back
+    from the table has neither, and then P = 120 means the 16 CANONICAL_POINTS in
+    np.triu_indices order (the only 120-row canonical layout, see signature.py)."""
+    names = tuple(query.point_names or ())
+    pairs = np.asarray(query.pairs) if query.pairs is not None else np.zeros((0, 2), np.int32)
+    P = int(np.asarray(query.features).shape[0])
+    if not names or pairs.shape != (P, 2):
+        from .canonical import CANONICAL_POINTS
+
+        n = len(CANONICAL_POINTS)
+        if P != n * (n - 1) // 2:
+            return None
+        names = CANONICAL_POINTS
+        pairs = np.stack(np.triu_indices(n, k=1), axis=1)
+    key = (names, pairs.tobytes())
+    if key in _MIRROR_CACHE:
+        return _MIRROR_CACHE[key]
+    pos = {nm: i for i, nm in enumerate(names)}
+    m = [pos.get(_mirror_name(nm)) for nm in names]
+    perm = None
+    if all(x is not None for x in m):
+        row = {(int(a), int(b)): r for r, (a, b) in enumerate(pairs)}
+        row.update({(b, a): r for (a, b), r in list(row.items())})
+        got = [row.get((m[int(a)], m[int(b)])) for a, b in pairs]
+        if all(g is not None for g in got):
+            perm = np.asarray(got, dtype=np.int64)
+    _MIRROR_CACHE[key] = perm
+    return perm
+
+
 def distances(
     query: Signature,
     packed: PackedSignatures,
@@ -514,11 +569,14 @@ def distances(
     histogram: bool = True,
     registration: bool = True,
     precision: str = "float64",
+    mirror: bool = False,
 ) -> np.ndarray:
     """D(query, clip k) for every clip of `packed`, float64 [N]. See the module docstring.
 
     precision: "float64" (default) or "float32" for the per-row costs (sums stay float64);
-    float32 is about twice as fast on the registered path, relative error ~1e-6."""
+    float32 is about twice as fast on the registered path, relative error ~1e-6.
+    mirror: canonical layout (registration=False) only: min over the query and its left/right
+    mirror (ignored for registered signatures, and where `mirror_permutation` is None)."""
     w, sigma, active, mult, w_hist = _split_weights(weights, scale, histogram)
     dtype = _precision(precision)
     qw, qs = _query_arrays(query, active, mult, dtype)
@@ -532,6 +590,9 @@ def distances(
         d = m1 + m2
     else:
         d = _canonical_core(qw, packed, xw)
+        perm = mirror_permutation(query) if mirror else None
+        if perm is not None:
+            np.minimum(d, _canonical_core(qw[perm], packed, xw), out=d)
     if w_hist > 0:
         d = d + w_hist * _hist_term(query, packed)
     return d
@@ -552,10 +613,12 @@ def feature_distances(
     window: int = 7,
     histogram: bool = True,
     registration: bool = True,
+    mirror: bool = False,
 ) -> np.ndarray:
     """Per-feature terms [N, 22]: column 0 = D_H (0 when histogram=False), column l = D_F(l) on
-    sigma-scaled features, with the registration chosen by `weights` (and `scale`).
-    distances(...) == feature_distances(...) @ weights (up to rounding)."""
+    sigma-scaled features, with the registration chosen by `weights` (and `scale`); with mirror
+    (canonical layout), per clip the terms of the orientation (query or its mirror) of lower
+    weighted total. distances(...) == feature_distances(...) @ weights (up to rounding)."""
     w, sigma, active, mult, w_hist = _split_weights(weights, scale, histogram)
     qf = np.asarray(query.features, dtype=np.float64) / sigma
     xf = packed._scaled(sigma)
@@ -582,8 +645,14 @@ def feature_distances(
         if packed.sizes[0] != P:
             raise ValueError("registration=False needs equal row counts")
         x3 = xf.reshape(n, P, N_FEATURES)
+        perm = mirror_permutation(query) if mirror else None
+        qm = qf[perm] if perm is not None else None
         for a, b in _chunks(n, P * N_FEATURES):
             out[a:b, 1:] = np.abs(x3[a:b, :, 1:] - qf[None, :, 1:]).sum(axis=1) * (2.0 / P)
+            if qm is not None:
+                alt = np.abs(x3[a:b, :, 1:] - qm[None, :, 1:]).sum(axis=1) * (2.0 / P)
+                better = alt @ w[1:] < out[a:b, 1:] @ w[1:]
+                out[a:b, 1:][better] = alt[better]
     if histogram and packed.histograms is not None:
         out[:, 0] = _hist_term(query, packed)
     return out
@@ -598,12 +667,13 @@ def signature_distance(
     window: int = 7,
     histogram: bool = True,
     registration: bool = True,
+    mirror: bool = False,
 ) -> float:
     """D(q, k) of METHOD.md section 3 (one pair; see `distances` for many)."""
     packed = PackedSignatures.from_signatures([k])
     return float(
         distances(q, packed, weights=weights, scale=scale, window=window, histogram=histogram,
-                  registration=registration)[0]
+                  registration=registration, mirror=mirror)[0]
     )
 
 
@@ -718,7 +788,9 @@ class RetrievalConfig:
 
     signature: the signature configuration compared (a column group of the signature table);
     weights: 22 values (index 0 weights D_H); window: registration half-width w; histogram: use
-    D_H; registration: False only for the canonical layout (c(i) = i).
+    D_H; registration: False only for the canonical layout (c(i) = i); mirror: canonical layout
+    only, D = min(D(q, k), D(mirror(q), k)) (module docstring; no effect on the registered
+    fallback, which has no point names).
     fallback: where the query or a clip lacks the primary signature, compare this signature
     configuration instead (with the fallback_* settings) and multiply its distance by the
     calibration factor stored in the normalization (key calibration[<config name>]), so both
@@ -737,6 +809,12 @@ class RetrievalConfig:
     fallback_histogram: bool = False
     fallback_registration: bool = True
     precision: str = "float64"  # per-row cost arithmetic, see distances()
+    # Off in "default": on the development data it lowered P1 (HDM05 leave-one-actor-out) macro
+    # MAP 0.944 -> 0.931 and P2 0.626 -> 0.625 (bench/retrieval_quality.py --mirror): each
+    # HDM05 class there has one handedness only (kick = kickLFront, grabHighR, ...) and UTD keeps
+    # swipe_left / swipe_right apart. Note: the coarse shortlist (coarse.py) bounds the unmirrored
+    # distance only, so a mirrored configuration needs exact search or a mirrored coarse stage.
+    mirror: bool = False
     notes: str = ""
 
     def __post_init__(self):
@@ -751,7 +829,8 @@ class RetrievalConfig:
 
     def primary_kwargs(self) -> dict:
         return dict(weights=self.weights, window=self.window, histogram=self.histogram,
-                    registration=self.registration, precision=self.precision)
+                    registration=self.registration, precision=self.precision,
+                    mirror=self.mirror and not self.registration)
 
     def fallback_kwargs(self) -> dict:
         return dict(weights=self.fallback_weights if self.fallback_weights is not None else self.weights,
@@ -935,10 +1014,11 @@ def fit_normalization(index: RetrievalIndex, configs: Iterable[str | RetrievalCo
 
 
 def normalization_from_tables(signature_files: Sequence[str], open_file=None, configs=("paper", "default"),
-                              max_calibration_clips: int = 100) -> dict:
+                              max_calibration_clips: int = 40) -> dict:
     """`fit_normalization` for a stored signature table of any size: per-feature scales stream
     over the Parquet files (sums of x and x^2, one file in memory at a time); the calibration uses
-    the first `max_calibration_clips` clips (by clip id) that have both signatures."""
+    the first `max_calibration_clips` clips (by clip id) that have both signatures (40 clips =
+    780 pairs: a stable median, and a few seconds of registered distances at index time)."""
     import pyarrow.compute as pc
     import pyarrow.parquet as pq
 

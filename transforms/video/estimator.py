@@ -35,6 +35,7 @@ class VideoOptions:
     target_fps: float = 30.0
     presence_threshold: float = 0.5
     sigma_frames: float = 1.0
+    lr_flip_ratio: float = 0.5  # smoothing.fix_left_right_flips threshold; 0 disables
     max_gap_s: float = 0.5
     min_valid_s: float = 1.0
     min_valid_fraction: float = 0.5
@@ -126,7 +127,7 @@ class VideoPoseEstimator:
         return poses_to_motion(
             vp.world, vp.valid, vp.fps, source=vp.source, sigma_frames=o.sigma_frames, max_gap_s=o.max_gap_s,
             min_valid_s=o.min_valid_s, min_valid_fraction=o.min_valid_fraction, joint_names=BLAZEPOSE_NAMES,
-            fmt="video", notes=notes,
+            fmt="video", notes=notes, lr_flip_ratio=o.lr_flip_ratio,
         )  # fmt: skip
 
     def motion_from_video(self, path, *, source: str | None = None) -> Motion:

@@ -15,6 +15,16 @@ Smoothing: a Gaussian over time (scipy.ndimage.gaussian_filter1d, mode "nearest"
 signature smooths again (configs generic/canonical, sigma 6 frames at 30 fps) before it
 differentiates; this pass only takes off BlazePose's frame-to-frame jitter. sigma 0 disables it.
 
+Left/right flips (`fix_left_right_flips`, before gap filling and smoothing): BlazePose now and
+then exchanges the labels of the body's left and right side for a few frames (back and side
+views mostly). Walking through the valid frames in order, a frame whose left/right-swapped
+landmarks are much closer to the previous valid (already corrected) frame than its own, i.e.
+sum_j |x_t[m(j)] - x_prev[j]| < `lr_flip_ratio` * sum_j |x_t[j] - x_prev[j]| (m: the left/right
+swap of the 33 names, Euclidean distances of world landmarks), is swapped back. A flip that
+lasts the whole clip is not seen (nothing to compare with); the first valid frame sets the
+labelling. Only names with a left_/right_ prefix are exchanged (BlazePose's 33; the lifter's
+Human3.6M names, transforms/video/lift.py, are left as they are). lr_flip_ratio 0 disables it.
+
 Axes of the output (world landmarks, `Motion.positions`): metres, origin at the hip centre of
 each frame (BlazePose world landmarks are hip-centred, so global translation is NOT recovered),
 x = image right, y = UP (MediaPipe's y-down negated), z = towards the camera (MediaPipe's z,
@@ -30,7 +40,8 @@ from scipy.ndimage import gaussian_filter1d
 
 from ..motion import Motion, MotionError
 
-__all__ = ["BLAZEPOSE_NAMES", "fill_gaps", "smooth", "poses_to_motion", "MEDIAPIPE_TO_Y_UP"]
+__all__ = ["BLAZEPOSE_NAMES", "fill_gaps", "smooth", "poses_to_motion", "MEDIAPIPE_TO_Y_UP", "left_right_permutation",
+           "fix_left_right_flips"]
 
 BLAZEPOSE_NAMES = (
     "nose", "left_eye_inner", "left_eye", "left_eye_outer", "right_eye_inner", "right_eye",
@@ -69,6 +80,41 @@ def fill_gaps(x: np.ndarray, valid: np.ndarray, max_gap: int) -> tuple[np.ndarra
     return xs, keep, {"longest_gap": longest, "filled": int((~v).sum()), "long_gaps": longest > max_gap}
 
 
+def left_right_permutation(names) -> np.ndarray:
+    """perm [J]: point j's mirror partner (left_* <-> right_*; others stay)."""
+    names = tuple(names)
+    pos = {n: i for i, n in enumerate(names)}
+    out = np.arange(len(names))
+    for i, n in enumerate(names):
+        for a, b in (("left_", "right_"), ("right_", "left_")):
+            if n.startswith(a) and (b + n[len(a):]) in pos:
+                out[i] = pos[b + n[len(a):]]
+    return out
+
+
+LR_FLIP_RATIO = 0.5  # "much closer": the swapped frame costs under half of the unswapped one
+
+
+def fix_left_right_flips(x: np.ndarray, valid: np.ndarray, names=BLAZEPOSE_NAMES,
+                         ratio: float = LR_FLIP_RATIO) -> tuple[np.ndarray, int]:
+    """x [F, J, 3], valid [F] -> (x with flipped frames swapped back, number of frames swapped).
+    See the module docstring; invalid frames are skipped (neither changed nor compared)."""
+    x = np.array(x, dtype=np.float64, copy=True)
+    perm = left_right_permutation(names)
+    if not ratio or ratio <= 0 or np.all(perm == np.arange(len(perm))):
+        return x, 0
+    swapped, prev = 0, None
+    for t in np.flatnonzero(np.asarray(valid, bool)):
+        if prev is not None:
+            keep = float(np.linalg.norm(x[t] - prev, axis=-1).sum())
+            flip = float(np.linalg.norm(x[t][perm] - prev, axis=-1).sum())
+            if flip < ratio * keep:
+                x[t] = x[t][perm]
+                swapped += 1
+        prev = x[t]
+    return x, swapped
+
+
 def smooth(x: np.ndarray, sigma_frames: float) -> np.ndarray:
     if sigma_frames and sigma_frames > 0 and len(x) > 1:
         return gaussian_filter1d(np.asarray(x, np.float64), float(sigma_frames), axis=0, mode="nearest")
@@ -94,8 +140,10 @@ def poses_to_motion(
     to_y_up: np.ndarray | None = MEDIAPIPE_TO_Y_UP,
     root: int | None = None,
     parents=None,
+    lr_flip_ratio: float = LR_FLIP_RATIO,
 ) -> Motion:
-    """world [F, J, 3] (NaN or anything where not valid), valid [F] -> Motion."""
+    """world [F, J, 3] (NaN or anything where not valid), valid [F] -> Motion.
+    lr_flip_ratio: `fix_left_right_flips` threshold (0: off)."""
     world = np.asarray(world, np.float64)
     valid = np.asarray(valid, bool) & np.isfinite(world).all(axis=(1, 2))
     n, nv = len(valid), int(valid.sum())
@@ -109,8 +157,12 @@ def poses_to_motion(
             f">= {min_valid_fraction:.0%} of the frames and >= {need_s:.2f} s",
         )
     max_gap = int(round(max_gap_s * fps))
-    xs, _, stats = fill_gaps(world, valid, max_gap)
     notes = list(notes)
+    if lr_flip_ratio and lr_flip_ratio > 0:
+        world, n_swapped = fix_left_right_flips(world, valid, joint_names, lr_flip_ratio)
+        if n_swapped:
+            notes.append(f"{n_swapped} frames with left/right swapped landmarks swapped back")
+    xs, _, stats = fill_gaps(world, valid, max_gap)
     if stats["filled"]:
         notes.append(f"{stats['filled']} frames without a person interpolated (longest gap {stats['longest_gap']} frames)")
     if stats.get("long_gaps"):
