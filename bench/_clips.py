@@ -45,29 +45,13 @@ def read_manifest(shared: Path, labelled_only: bool = True) -> list[dict]:
 
 
 def cached_motion(shared: Path, rel: str, cache: Path):
-    from mocap_retrieval.transforms.motion import Motion
+    from _common import motion_cached_as  # bench/ is on sys.path for every bench script
+
     from mocap_retrieval.transforms.readers import read_motion
 
     full = str(shared / "data/mocap" / rel)
     key = _digest(_file_key(_container(full)), rel, "motion/1")
-    d = cache / "motions"
-    d.mkdir(parents=True, exist_ok=True)
-    f = d / f"{Path(rel).stem}-{key}.npz"
-    if f.exists():
-        z = np.load(f, allow_pickle=False)
-        meta = json.loads(str(z["meta"]))
-        return Motion(positions=z["positions"], fps=meta["fps"], joint_names=tuple(meta["joint_names"]),
-                      root=meta["root"], parents=None if meta["parents"] is None else tuple(meta["parents"]),
-                      source=meta["source"], format=meta["format"], up_axis=meta["up_axis"],
-                      unit_scale=meta["unit_scale"], notes=tuple(meta["notes"]))  # fmt: skip
-    m = read_motion(full)
-    meta = dict(fps=m.fps, joint_names=list(m.joint_names), root=m.root,
-                parents=None if m.parents is None else list(m.parents), source=m.source, format=m.format,
-                up_axis=m.up_axis, unit_scale=m.unit_scale, notes=list(m.notes))  # fmt: skip
-    tmp = f.with_suffix(".tmp.npz")
-    np.savez_compressed(tmp, positions=m.positions, meta=np.asarray(json.dumps(meta)))
-    os.replace(tmp, f)
-    return m
+    return motion_cached_as(cache, Path(rel).stem, key, lambda: read_motion(full))
 
 
 def _config_key(cfg) -> str:

@@ -93,9 +93,16 @@ def cached_motion(path, cache: Path):
     from mocap_retrieval.transforms.readers import read_motion
 
     key = _digest(_file_key(path), "motion/1")
+    return motion_cached_as(cache, Path(path).stem, key, lambda: read_motion(path))
+
+
+def motion_cached_as(cache: Path, stem: str, key: str, read):
+    """The Motion cached in <cache>/motions/<stem>-<key>.npz, or read() once and stored there."""
+    from mocap_retrieval.transforms.motion import Motion
+
     d = cache / "motions"
     d.mkdir(parents=True, exist_ok=True)
-    f = d / f"{Path(path).stem}-{key}.npz"
+    f = d / f"{stem}-{key}.npz"
     if f.exists():
         z = np.load(f, allow_pickle=False)
         meta = json.loads(str(z["meta"]))
@@ -103,7 +110,7 @@ def cached_motion(path, cache: Path):
                       root=meta["root"], parents=None if meta["parents"] is None else tuple(meta["parents"]),
                       source=meta["source"], format=meta["format"], up_axis=meta["up_axis"],
                       unit_scale=meta["unit_scale"], notes=tuple(meta["notes"]))  # fmt: skip
-    m = read_motion(path)
+    m = read()
     meta = dict(fps=m.fps, joint_names=list(m.joint_names), root=m.root,
                 parents=None if m.parents is None else list(m.parents), source=m.source, format=m.format,
                 up_axis=m.up_axis, unit_scale=m.unit_scale, notes=list(m.notes))  # fmt: skip

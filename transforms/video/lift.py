@@ -62,15 +62,11 @@ class KeypointLifter:
     """ONE onnxruntime session of the lifter (single intra-op thread); reuse it."""
 
     def __init__(self, model_path=None, *, model_dir=None, intra_op_threads: int = 1):
-        import onnxruntime as ort
+        from .models import onnx_session
 
         path = Path(model_path) if model_path else lifter_model_path(model_dir)
         self.model_path = str(path)
-        opts = ort.SessionOptions()
-        opts.intra_op_num_threads = int(intra_op_threads)
-        opts.inter_op_num_threads = 1
-        opts.log_severity_level = 3
-        self.session = ort.InferenceSession(self.model_path, sess_options=opts, providers=["CPUExecutionProvider"])
+        self.session = onnx_session(self.model_path, intra_op_threads)
         self.input_name = self.session.get_inputs()[0].name
         shape = self.session.get_inputs()[0].shape
         self.batch = shape[0] if isinstance(shape[0], int) else None  # None: dynamic batch

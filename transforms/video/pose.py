@@ -68,14 +68,10 @@ class LandmarkModel:
     two threads were slower than one for this small model on the development machine)."""
 
     def __init__(self, model_path, *, intra_op_threads: int = 1):
-        import onnxruntime as ort
+        from .models import onnx_session
 
         self.model_path = str(model_path)
-        opts = ort.SessionOptions()
-        opts.intra_op_num_threads = int(intra_op_threads)
-        opts.inter_op_num_threads = 1
-        opts.log_severity_level = 3
-        self.session = ort.InferenceSession(self.model_path, sess_options=opts, providers=["CPUExecutionProvider"])
+        self.session = onnx_session(self.model_path, intra_op_threads)
         self.input_name = self.session.get_inputs()[0].name
         names = [o.name for o in self.session.get_outputs()]
         # Outputs as the contract names them (Identity, Identity_1, Identity_3, Identity_4).
