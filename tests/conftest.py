@@ -47,6 +47,22 @@ def write_trc(path: Path, positions: np.ndarray, fps: float = 30.0, names=None, 
     path.write_text("\n".join(lines) + "\n")
 
 
+# Kinect v1 joint names (a recognised skeleton family: clips get a canonical signature).
+KINECT = ["HipCenter", "Spine", "ShoulderCenter", "Head", "LShoulder", "LElbow", "LWrist", "LHand",
+          "RShoulder", "RElbow", "RWrist", "RHand", "LHip", "LKnee", "LAnkle", "LFoot", "RHip", "RKnee", "RAnkle", "RFoot"]  # fmt: skip
+
+
+def write_keypoint_query(path: Path) -> None:
+    """A synthetic OpenPose-style BODY_25 2D track, 90 frames at 30 fps, as a keypoint .npz query."""
+    rng = np.random.default_rng(0)
+    t = np.arange(90)[:, None] / 30.0
+    base = np.array([[320, 100], [320, 160], [280, 160], [260, 220], [250, 280], [360, 160], [380, 220], [390, 280],
+                     [320, 300], [300, 300], [300, 380], [300, 460], [340, 300], [340, 380], [340, 460],
+                     [315, 95], [325, 95], [310, 100], [330, 100], [290, 470], [295, 470], [300, 470], [350, 470], [345, 470], [340, 470]], float)  # fmt: skip
+    kp = base[None] + 20 * np.sin(2 * np.pi * t[..., None] + rng.uniform(0, 6, size=(1, 25, 1)))
+    np.savez(path, keypoints=kp.astype(np.float32), layout="body25", fps=30.0, width=640, height=480)
+
+
 @pytest.fixture
 def clip_dir(tmp_path) -> Path:
     """A small archive: 4 good clips in two formats, one garbage file, one non-clip file."""

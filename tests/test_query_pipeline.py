@@ -8,14 +8,12 @@ import numpy as np
 import pytest
 from apache_beam.options.pipeline_options import PipelineOptions
 
-from conftest import RUNNERS, random_walk_clip, write_trc
+from conftest import KINECT, RUNNERS, random_walk_clip, write_keypoint_query, write_trc
 from mocap_retrieval.pipelines import tables
 from mocap_retrieval.pipelines.index import IndexJob, run_index
 from mocap_retrieval.pipelines.query import QueryJob, run_query
 from mocap_retrieval.schemas import RESULT_SCHEMA
 
-KINECT = ["HipCenter", "Spine", "ShoulderCenter", "Head", "LShoulder", "LElbow", "LWrist", "LHand",
-          "RShoulder", "RElbow", "RWrist", "RHand", "LHip", "LKnee", "LAnkle", "LFoot", "RHip", "RKnee", "RAnkle", "RFoot"]  # fmt: skip
 
 
 @pytest.fixture(scope="module")
@@ -118,13 +116,7 @@ def test_video_and_keypoint_queries_with_bad_videos(shared_dir, small_index, tmp
     for i in range(60):
         w.write(np.full((120, 160, 3), 40 + i, np.uint8))
     w.release()
-    rng = np.random.default_rng(0)
-    t = np.arange(90)[:, None] / 30.0
-    base = np.array([[320, 100], [320, 160], [280, 160], [260, 220], [250, 280], [360, 160], [380, 220], [390, 280],
-                     [320, 300], [300, 300], [300, 380], [300, 460], [340, 300], [340, 380], [340, 460],
-                     [315, 95], [325, 95], [310, 100], [330, 100], [290, 470], [295, 470], [300, 470], [350, 470], [345, 470], [340, 470]], float)  # fmt: skip
-    kp = base[None] + 20 * np.sin(2 * np.pi * t[..., None] + rng.uniform(0, 6, size=(1, 25, 1)))
-    np.savez(q / "openpose_like.npz", keypoints=kp.astype(np.float32), layout="body25", fps=30.0, width=640, height=480)
+    write_keypoint_query(q / "openpose_like.npz")
     job = QueryJob(index=str(small_index / "index"), queries=[str(q / "*")], output=str(tmp_path / "out"), top_k=3,
                    export_skeletons=str(tmp_path / "bvh"), model_dir=str(shared_dir / "models"))
     run_query(job)

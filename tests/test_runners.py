@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 from apache_beam.options.pipeline_options import PipelineOptions
 
-from conftest import RUNNERS, SHARED, random_walk_clip, write_trc
+from conftest import RUNNERS, SHARED, random_walk_clip, write_keypoint_query, write_trc
 from mocap_retrieval.pipelines import tables
 from mocap_retrieval.pipelines.cli import main as cli_main
 from mocap_retrieval.transforms.index import IndexMotionFiles, WriteIndexTables
@@ -144,15 +144,6 @@ HAS_LIFTER = LIFTER.is_dir() and any(LIFTER.glob("*.onnx"))
 NO_LIFTER = f"no lifter model at {LIFTER} (../shared absent): the keypoint query is left out of the query job"
 
 
-def _keypoint_query(path: Path) -> None:
-    """A synthetic OpenPose-style BODY_25 2D track (as in test_query_pipeline.py)."""
-    rng = np.random.default_rng(0)
-    t = np.arange(90)[:, None] / 30.0
-    base = np.array([[320, 100], [320, 160], [280, 160], [260, 220], [250, 280], [360, 160], [380, 220], [390, 280],
-                     [320, 300], [300, 300], [300, 380], [300, 460], [340, 300], [340, 380], [340, 460],
-                     [315, 95], [325, 95], [310, 100], [330, 100], [290, 470], [295, 470], [300, 470], [350, 470], [345, 470], [340, 470]], float)  # fmt: skip
-    kp = base[None] + 20 * np.sin(2 * np.pi * t[..., None] + rng.uniform(0, 6, size=(1, 25, 1)))
-    np.savez(path, keypoints=kp.astype(np.float32), layout="body25", fps=30.0, width=640, height=480)
 
 
 def query_argv(archive: Path, out: Path) -> list[str]:
@@ -169,7 +160,7 @@ def query_argv(archive: Path, out: Path) -> list[str]:
         kp = archive.parent / "keypoint-queries"
         if not kp.exists():
             kp.mkdir()
-            _keypoint_query(kp / "openpose_like.npz")
+            write_keypoint_query(kp / "openpose_like.npz")
         argv += ["--queries", str(kp / "*.npz")]
     return argv
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from conftest import random_walk_clip, write_trc
+from conftest import KINECT, random_walk_clip, write_trc
 from mocap_retrieval.pipelines import tables
 from mocap_retrieval.pipelines.index import IndexJob, run_index
 from mocap_retrieval.pipelines.query import QueryJob, run_query
@@ -14,8 +14,6 @@ from mocap_retrieval.transforms.distance import distances, resolve_config
 from mocap_retrieval.transforms.query import _candidates, query_from_row
 from mocap_retrieval.transforms.store import StoredIndex, read_tables, stored_coarse
 
-KINECT = ["HipCenter", "Spine", "ShoulderCenter", "Head", "LShoulder", "LElbow", "LWrist", "LHand",
-          "RShoulder", "RElbow", "RWrist", "RHand", "LHip", "LKnee", "LAnkle", "LFoot", "RHip", "RKnee", "RAnkle", "RFoot"]  # fmt: skip
 
 
 @pytest.fixture(scope="module")

@@ -234,16 +234,11 @@ def shortlist(query_signatures: Mapping[str, object], index, coarse: CoarseIndex
     asked for), and contributes its clips with the smallest coarse distances (ties by position).
     With k >= the number of candidates every candidate is in. Raises ValueError if the query has
     no usable signature."""
-    from .distance import resolve_config
+    from .distance import query_signature_pair, resolve_config
 
     cfg = resolve_config(config)
     keep = np.ones(index.n, dtype=bool) if keep is None else keep
-    q_main = query_signatures.get(cfg.signature)
-    q_fb = query_signatures.get(cfg.fallback) if cfg.fallback else None
-    q_main = q_main if isinstance(q_main, Signature) else None
-    q_fb = q_fb if isinstance(q_fb, Signature) else None
-    if q_main is None and q_fb is None:
-        raise ValueError(f"the query has neither a {cfg.signature!r} nor a fallback signature")
+    q_main, q_fb = query_signature_pair(query_signatures, cfg)
     groups = []  # (query signature, config name, weights, histogram, members, rows of the group)
     if q_main is not None and cfg.signature in index.packed:
         members = index.members[cfg.signature]

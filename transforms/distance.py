@@ -926,6 +926,18 @@ class RetrievalIndex:
         return float(cal["factor"])
 
 
+def query_signature_pair(query_signatures: Mapping[str, Signature | None], cfg: RetrievalConfig):
+    """(primary, fallback) signatures of a query under `cfg` (None where absent); ValueError if
+    it has neither."""
+    q_main = query_signatures.get(cfg.signature)
+    q_fb = query_signatures.get(cfg.fallback) if cfg.fallback else None
+    q_main = q_main if isinstance(q_main, Signature) else None
+    q_fb = q_fb if isinstance(q_fb, Signature) else None
+    if q_main is None and q_fb is None:
+        raise ValueError(f"the query has neither a {cfg.signature!r} nor a fallback signature")
+    return q_main, q_fb
+
+
 def clip_distances(query_signatures: Mapping[str, Signature | None], index: RetrievalIndex,
                    config: str | RetrievalConfig = "default") -> np.ndarray:
     """D(query, clip) for every clip of the index, float64 [n]; +inf where no signature pair is
@@ -934,12 +946,7 @@ def clip_distances(query_signatures: Mapping[str, Signature | None], index: Retr
     Two packed sets and masks, no loop over clips."""
     cfg = resolve_config(config)
     out = np.full(index.n, np.inf)
-    q_main = query_signatures.get(cfg.signature)
-    q_fb = query_signatures.get(cfg.fallback) if cfg.fallback else None
-    q_main = q_main if isinstance(q_main, Signature) else None
-    q_fb = q_fb if isinstance(q_fb, Signature) else None
-    if q_main is None and q_fb is None:
-        raise ValueError(f"the query has neither a {cfg.signature!r} nor a fallback signature")
+    q_main, q_fb = query_signature_pair(query_signatures, cfg)
     if q_main is not None and cfg.signature in index.packed:
         members = index.members[cfg.signature]
         out[members] = distances(q_main, index.packed[cfg.signature], scale=index.scales[cfg.signature],
