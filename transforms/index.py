@@ -130,9 +130,9 @@ class _ExpandClipsFn(beam.DoFn):
 
     def process(self, f: FileInfo):
         self.files.inc()
-        from .query_reader import VIDEO_SUFFIXES
+        from .readers import is_video_name
 
-        if self.query_mode and f.path.lower().endswith(VIDEO_SUFFIXES):
+        if self.query_mode and is_video_name(f.path):
             yield ClipTask(source_path=f.path, container=f)
         elif is_archive_name(f.path):
             self.archives.inc()

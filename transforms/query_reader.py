@@ -15,15 +15,9 @@ import zipfile
 import numpy as np
 
 from .motion import Limits, Motion, MotionError
-from .readers import read_motion_bytes
+from .readers import is_video_name, read_motion_bytes
 
-__all__ = ["QueryMotionReader", "is_query_name", "VIDEO_SUFFIXES"]
-
-VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".gif", ".mpg", ".mpeg", ".wmv")
-
-
-def _is_video(name: str) -> bool:
-    return name.lower().endswith(VIDEO_SUFFIXES)
+__all__ = ["QueryMotionReader", "is_query_name"]
 
 
 def _is_keypoint_npz(data: bytes) -> bool:
@@ -47,7 +41,7 @@ def is_keypoint_zip(data: bytes) -> bool:
 def is_query_name(name: str) -> bool:
     from .readers import is_clip_name
 
-    return _is_video(name) or is_clip_name(name) or name.lower().endswith(".zip")
+    return is_video_name(name) or is_clip_name(name) or name.lower().endswith(".zip")
 
 
 class QueryMotionReader:
@@ -83,7 +77,7 @@ class QueryMotionReader:
 
     def read(self, data: bytes, name: str, *, limits: Limits | None = None, open_sibling=None, **options) -> Motion:
         limits = limits or Limits()
-        if _is_video(name):
+        if is_video_name(name):
             return self.estimator.motion_from_bytes(data, name)
         lower = name.lower()
         if lower.endswith(".npz") and _is_keypoint_npz(data):

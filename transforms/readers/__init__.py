@@ -15,6 +15,7 @@ from typing import Callable, Iterator
 
 from ..motion import Limits, Motion, MotionError
 from .base import ReadContext, local_sibling_opener
+from .formats import CLIP_FORMATS, VIDEO_EXTENSIONS, format_for_name, is_archive_name, is_clip_name, is_video_name
 
 __all__ = [
     "read_motion",
@@ -23,35 +24,10 @@ __all__ = [
     "is_archive_name",
     "is_clip_name",
     "CLIP_FORMATS",
+    "VIDEO_EXTENSIONS",
+    "is_video_name",
     "ReadContext",
 ]
-
-# Extension -> format. Skeleton-only and auxiliary files (.asf, .urdf) are not clips.
-_EXTENSIONS = {
-    ".bvh": "bvh",
-    ".amc": "amc",
-    ".c3d": "c3d",
-    ".trc": "trc",
-    ".npy": "npy",
-    ".npz": "npz",
-    ".txt": "deepmimic",  # DeepMimic motion JSON; other .txt content is a parse_error
-}
-_ARCHIVE_SUFFIXES = (".zip", ".tar", ".tar.gz", ".tgz")
-CLIP_FORMATS = tuple(sorted(set(_EXTENSIONS.values())))
-
-
-def format_for_name(name: str) -> str | None:
-    lower = name.lower()
-    return _EXTENSIONS.get(os.path.splitext(lower)[1])
-
-
-def is_archive_name(name: str) -> bool:
-    return name.lower().endswith(_ARCHIVE_SUFFIXES)
-
-
-def is_clip_name(name: str) -> bool:
-    return format_for_name(name) is not None
-
 
 def _reader(fmt: str):
     # Imported lazily so that one broken optional reader never blocks the others.

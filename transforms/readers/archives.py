@@ -58,7 +58,7 @@ from dataclasses import dataclass
 from typing import Callable, Iterator
 
 from ..motion import Limits, MotionError
-from . import is_archive_name, is_clip_name
+from .formats import is_archive_name, is_clip_name
 
 __all__ = [
     "split_archive_path",

@@ -31,14 +31,10 @@ import cv2
 import numpy as np
 
 from ..motion import MotionError
+from ..readers import VIDEO_EXTENSIONS, is_video_name
 
 __all__ = ["VideoLimits", "VideoFrames", "VideoStream", "VIDEO_EXTENSIONS", "is_video_name", "iter_frames", "decode_video", "decode_video_bytes"]
 
-VIDEO_EXTENSIONS = (".mp4", ".m4v", ".mov", ".avi", ".mkv", ".webm", ".mpg", ".mpeg", ".gif", ".wmv", ".flv", ".ogv")
-
-
-def is_video_name(name: str) -> bool:
-    return os.path.splitext(str(name).lower())[1] in VIDEO_EXTENSIONS
 
 
 @dataclass(frozen=True)

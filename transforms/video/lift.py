@@ -62,7 +62,7 @@ class KeypointLifter:
     """ONE onnxruntime session of the lifter (single intra-op thread); reuse it."""
 
     def __init__(self, model_path=None, *, model_dir=None, intra_op_threads: int = 1):
-        from .models import onnx_session
+        from .runtime import onnx_session
 
         path = Path(model_path) if model_path else lifter_model_path(model_dir)
         self.model_path = str(path)

@@ -82,17 +82,6 @@ class ModelNotFound(FileNotFoundError):
     pass
 
 
-def onnx_session(path, intra_op_threads: int = 1):
-    """An onnxruntime CPU session; one intra-op thread is faster than two for these small models."""
-    import onnxruntime as ort
-
-    opts = ort.SessionOptions()
-    opts.intra_op_num_threads = int(intra_op_threads)
-    opts.inter_op_num_threads = 1
-    opts.log_severity_level = 3
-    return ort.InferenceSession(str(path), sess_options=opts, providers=["CPUExecutionProvider"])
-
-
 def _repo_shared_models() -> Path:
     # transforms/video/models.py -> repo root is parents[2]; ../shared/models beside it.
     return Path(__file__).resolve().parents[2].parent / "shared" / "models"

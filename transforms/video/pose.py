@@ -68,7 +68,7 @@ class LandmarkModel:
     two threads were slower than one for this small model on the development machine)."""
 
     def __init__(self, model_path, *, intra_op_threads: int = 1):
-        from .models import onnx_session
+        from .runtime import onnx_session
 
         self.model_path = str(model_path)
         self.session = onnx_session(self.model_path, intra_op_threads)
