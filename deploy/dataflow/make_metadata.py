@@ -45,7 +45,11 @@ def _regexes(action: argparse.Action) -> list[str]:
 def metadata(command: str) -> dict:
     name, description = DESCRIPTIONS.get(command, (f"mocap-retrieval {command}", ""))
     params = []
+    seen = set()
     for opt, action in cli_options(command).items():
+        if id(action) in seen:  # the same option in its other spelling (--top-k / --top_k)
+            continue
+        seen.add(id(action))
         help_text = (action.help or "") % {"default": action.default} if action.help else HELP.get(opt, "")
         if isinstance(action, argparse._AppendAction):
             help_text += " (here: a comma-separated list)"
