@@ -40,6 +40,8 @@ __all__ = [
     "IndexMotionFiles",
     "IncrementalIndex",
     "WriteIndexTables",
+    "IndexFiles",
+    "file_info_from",
     "SIGNATURE",
     "ERROR",
 ]
@@ -260,15 +262,16 @@ class _IndexClipFn(beam.DoFn):
         self.clips = Metrics.counter(NAMESPACE, "clips")
         self.errors = Metrics.counter(NAMESPACE, "errors")
         self._reader = None
+        # Made here, not in setup(): the key travels with the pickled DoFn, so the copies of it
+        # on one process's threads share one pose/lifter session (as RunInference does).
+        from apache_beam.utils.shared import Shared
+
+        self._shared = Shared()
 
     def setup(self):
         if self.query_mode:
-            # One pose/lifter session per worker process, shared by its threads.
-            from apache_beam.utils.shared import Shared
-
             from .query_reader import QueryMotionReader
 
-            self._shared = Shared()
             self._reader = self._shared.acquire(lambda: QueryMotionReader(self.model_dir), tag=f"query-reader-{self.model_dir}")
 
     def _read(self, data: bytes, name: str, opener):
@@ -541,3 +544,109 @@ class WriteIndexTables(beam.PTransform):
             ERROR: TableSpec("errors", err_schema, sort_by=("source_path", "stage", "error_kind", "message")),
         }
         return rows | "WriteTables" >> WriteTables(self.directory, specs, generation=self.generation, num_shards=self.num_shards)
+
+
+# ---------------------------------------------------------------------------------------------
+# Composable, typed API: a PCollection of files in, typed signature and error rows out
+
+
+def file_info_from(element) -> FileInfo:
+    """A `FileInfo` from what a user's pipeline holds: Beam's `FileMetadata` (what
+    `fileio.MatchFiles` emits), a `fileio.ReadableFile`, a `FileInfo`, or a path string
+    (stat'ed through `FileSystems`). Raises MotionError("io_error") for a path that is not there."""
+    if isinstance(element, FileInfo):
+        return element
+    meta = getattr(element, "metadata", None)  # fileio.ReadableFile
+    if meta is not None and hasattr(meta, "size_in_bytes"):
+        element = meta
+    if hasattr(element, "size_in_bytes") and hasattr(element, "path"):
+        return FileInfo(path=element.path, size=int(element.size_in_bytes), mtime=float(element.last_updated_in_seconds or 0.0))
+    if isinstance(element, str):
+        try:
+            listed = FileSystems.match([element])[0].metadata_list
+        except Exception as exc:
+            raise MotionError("io_error", f"{element}: {exc}") from None
+        found = [m for m in listed if m.path == element] or listed[:1]
+        if not found:
+            raise MotionError("io_error", f"{element}: no such file")
+        return FileInfo(path=found[0].path, size=int(found[0].size_in_bytes), mtime=float(found[0].last_updated_in_seconds or 0.0))
+    raise TypeError(f"IndexFiles takes FileMetadata, ReadableFile, FileInfo or path strings, not {type(element).__name__}")
+
+
+class _ToFileInfoFn(beam.DoFn):
+    def __init__(self, indexed_at=None):
+        self.indexed_at = indexed_at
+
+    def process(self, element):
+        try:
+            yield file_info_from(element)
+        except MotionError as exc:
+            path = str(element)
+            prov = Provenance(source_path=path, container_path=path, container_size=0, container_mtime=0.0)
+            yield (ERROR, error_row(prov, "match", exc, self.indexed_at or _NOW()))
+
+
+def _to_typed_row(row_type):
+    fields = row_type._fields
+
+    def convert(row: dict):
+        return row_type(**{k: (v.tolist() if hasattr(v, "tolist") and not isinstance(v, (str, bytes)) else v) for k, v in ((f, row.get(f)) for f in fields)})
+
+    return convert
+
+
+class _SplitKindsFn(beam.DoFn):
+    def __init__(self, typed: bool):
+        self.typed = typed
+        self._convert = None
+
+    def setup(self):
+        from ..schemas import ErrorRow, SignatureRow
+
+        self._convert = {SIGNATURE: _to_typed_row(SignatureRow), ERROR: _to_typed_row(ErrorRow)}
+
+    def process(self, kind_row):
+        kind, row = kind_row
+        tag = "signatures" if kind == SIGNATURE else "errors"
+        if self.typed:
+            if self._convert is None:
+                self.setup()
+            row = self._convert[kind](row)
+        yield beam.pvalue.TaggedOutput(tag, row)
+
+
+class IndexFiles(beam.PTransform):
+    """Files -> typed signature rows and typed error rows (every input file ends up in one).
+
+    The composable form of the index job's core: a PCollection of Beam `FileMetadata` (as
+    `fileio.MatchFiles` emits), `fileio.ReadableFile`, `FileInfo` or path strings goes in; the
+    result has two outputs, like `RunInference.with_exception_handling()`:
+    `result.signatures` (`schemas.SignatureRow`, one per clip; archive members expanded) and
+    `result.errors` (`schemas.ErrorRow`). Use `as_pairs=True` for the single
+    ("signature" | "error", row dict) stream that the project's sinks write (one output for
+    runners that do not separate tagged outputs, e.g. the DaskRunner).
+
+    Args:
+      labels: {file name: LabelInfo} (`rows.parse_labels`), or None.
+      limits: input limits (`motion.Limits`).
+      reader_options: per-format reader options, e.g. {"bvh_units": "cm"}.
+      indexed_at: the `time_indexed` written into rows (fix it for byte-identical re-runs).
+      typed: rows as the schemas' NamedTuple row types (True) or as dicts (False).
+      as_pairs: return the single (kind, row dict) stream instead of two outputs.
+    """
+
+    def __init__(self, labels=None, limits: Limits | None = None, reader_options=None, indexed_at=None,
+                 typed: bool = True, as_pairs: bool = False):
+        super().__init__()
+        self.labels, self.limits, self.reader_options = labels, limits or Limits(), reader_options or {}
+        self.indexed_at, self.typed, self.as_pairs = indexed_at, typed, as_pairs
+
+    def expand(self, files):
+        infos = files | "ToFileInfo" >> beam.ParDo(_ToFileInfoFn(self.indexed_at))
+        found = infos | "Found" >> beam.Filter(lambda x: isinstance(x, FileInfo))
+        missing = infos | "Missing" >> beam.Filter(lambda x: not isinstance(x, FileInfo))
+        indexed = found | "Index" >> _IndexFiles(self.labels, self.limits, self.reader_options, self.indexed_at)
+        pairs = (indexed, missing) | "WithMissing" >> beam.Flatten()
+        if self.as_pairs:
+            return pairs
+        return pairs | "SplitKinds" >> beam.ParDo(_SplitKindsFn(self.typed)).with_outputs("signatures", "errors")

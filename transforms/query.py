@@ -34,7 +34,7 @@ from .index import ERROR, SIGNATURE, IndexMotionFiles
 from .motion import MotionError
 from .rows import Provenance, error_row, signature_from_row
 
-__all__ = ["Query", "QueriesFromFiles", "RankQueries", "RESULT", "query_from_row"]
+__all__ = ["Query", "QueriesFromFiles", "MotionsToQueries", "RankQueries", "RESULT", "query_from_row"]
 
 RESULT = "result"
 NAMESPACE = "mocap_retrieval.query"
@@ -167,15 +167,15 @@ class _RankWholeIndexFn(beam.DoFn):
         self.top_k = top_k
         self.exclude_self, self.exclude_same_performer = exclude_self, exclude_same_performer
         self.indexed_at = indexed_at
-        self._shared = None
-        self._stored = None
-
-    def setup(self):
+        # Made here, not in setup(): the handle's key is pickled with the DoFn, so every copy
+        # of it in one process (one per thread) shares one loaded index, as RunInference does.
         from apache_beam.utils.shared import Shared
 
         self._shared = Shared()
+        self._stored = None
 
     def _load(self):
+        Metrics.counter(NAMESPACE, "index_loads").inc()
         from apache_beam.io.filesystems import FileSystems
 
         from .store import StoredIndex, read_tables
@@ -318,3 +318,58 @@ class RankQueries(beam.PTransform):
 def _comparable(q: Query, config_name: str) -> bool:
     cfg = resolve_config(config_name)
     return any(q.signatures.get(c) is not None for c in (cfg.signature, cfg.fallback) if c)
+
+
+# ---------------------------------------------------------------------------------------------
+# Queries from motions a user's pipeline already holds (their own reader or pose estimator)
+
+
+def motion_content_hash(motion) -> str:
+    """A content hash of a Motion (positions, fps, joint names): equal motions give equal query ids."""
+    import hashlib
+
+    h = hashlib.sha256(np.ascontiguousarray(motion.positions, dtype=np.float32).tobytes())
+    h.update(repr((round(float(motion.fps), 6), tuple(motion.joint_names))).encode("utf-8"))
+    return h.hexdigest()
+
+
+class _MotionToQueryFn(beam.DoFn):
+    def __init__(self, labels, indexed_at):
+        self.labels = labels or {}
+        self.indexed_at = indexed_at
+
+    def process(self, motion):
+        from .rows import lookup_label, signature_row, utc_now
+
+        now = self.indexed_at or utc_now()
+        source = motion.source or "motion"
+        prov = Provenance(source, source, 0, 0.0, content_hash=motion_content_hash(motion))
+        try:
+            row = signature_row(motion, prov, lookup_label(self.labels, source), now)
+        except MotionError as exc:
+            yield (ERROR, error_row(prov, "query:signature", exc, now))
+            return
+        except Exception as exc:  # never crash the pipeline on one motion
+            yield (ERROR, error_row(prov, "query:signature", MotionError("internal_error", f"{type(exc).__name__}: {exc}"), now))
+            return
+        yield query_from_row(row)
+
+
+class MotionsToQueries(beam.PTransform):
+    """`Motion` objects -> `Query` (all signature configurations computed), or ("error", row)
+    for a motion no signature can be computed from. Feed the result to `RankQueries`.
+
+    For users with their own reader or pose estimator: anything that yields `Motion`
+    (positions [F, J, 3] in metres, fps, joint names) can be ranked against an index.
+
+    Args:
+      labels: {file name: LabelInfo} for query labels (matched on `motion.source`'s file name).
+      indexed_at: the time written into error rows (fix it for byte-identical re-runs).
+    """
+
+    def __init__(self, labels=None, indexed_at=None):
+        super().__init__()
+        self.labels, self.indexed_at = labels, indexed_at
+
+    def expand(self, motions):
+        return motions | "SignMotions" >> beam.ParDo(_MotionToQueryFn(self.labels, self.indexed_at))
