@@ -130,7 +130,7 @@ def landmark_model_path(model_dir=None, variant: str = "full") -> Path:
         return d / LANDMARK_FULL_TFLITE
     raise ModelNotFound(
         f"BlazePose {variant} model not found in {d} (set --model-dir or ${ENV_VAR}, "
-        "or run mocap_retrieval.transforms.video.models.fetch_models())"
+        "or run `mocap-retrieval models fetch`)"
     )
 
 
