@@ -40,6 +40,8 @@ logging.getLogger().addFilter(_NOISE_FILTER)
 
 from apache_beam.options.pipeline_options import PipelineOptions, _BeamArgumentParser  # noqa: E402
 
+from . import printing  # noqa: E402
+
 __all__ = ["main", "build_parser", "JobOptions", "IndexOptions", "QueryOptions", "EvaluateOptions",
            "FitWeightsOptions", "SampleOptions", "JOBS", "UsageError"]
 
@@ -135,8 +137,10 @@ def _add_limits(parser) -> None:
     g.add_argument("--max-compression-ratio", type=float, default=d.max_compression_ratio, help="per archive member (default %(default)s)")
 
 
-def _add_verbose(parser) -> None:
+def _add_verbose(parser, json_summary: bool = True) -> None:
     parser.add_argument("-v", "--verbose", action="store_true", default=argparse.SUPPRESS, help="log progress details; show the traceback of a failure")
+    if json_summary:
+        parser.add_argument("--json", action="store_true", help="print the job's summary as JSON on stdout instead of the readable tables")
 
 
 class IndexOptions(JobOptions):
@@ -223,7 +227,7 @@ class SampleOptions(JobOptions):
         parser.add_argument("--workdir", default="sample-run", metavar="DIR", help="everything is written here (default: %(default)s)")
         parser.add_argument("--shared", default=None, metavar="DIR", help="the shared data folder (default: ../shared when it exists)")
         parser.add_argument("--no-shared", action="store_true", help="use only the registry sample data")
-        _add_verbose(parser)
+        _add_verbose(parser, json_summary=False)
 
 
 JOBS: dict[str, type[JobOptions]] = {c.command: c for c in (IndexOptions, QueryOptions, EvaluateOptions, FitWeightsOptions, SampleOptions)}
@@ -270,8 +274,8 @@ def build_parser() -> argparse.ArgumentParser:
     mf.add_argument("--cache-dir", default=None, help="default: the user cache (~/.cache/mocap-retrieval/models)")
     mf.add_argument("--method", default="onnx", choices=["onnx", "tflite"], help="onnx: tf2onnx in a throw-away venv (default); tflite: run the .tflite with OpenCV")
     mf.add_argument("--force", action="store_true")
-    _add_verbose(mf)
-    _add_verbose(_BothSpellings(msub.add_parser("where", help="print the model directory queries would use")))
+    _add_verbose(mf, json_summary=False)
+    _add_verbose(_BothSpellings(msub.add_parser("where", help="print the model directory queries would use")), json_summary=False)
     return parser
 
 
@@ -552,8 +556,33 @@ def _print_summary(summary: dict) -> None:
     sys.stdout.write("\n")
 
 
+def _progress(message: str) -> None:
+    print(message, file=sys.stderr, flush=True)
+
+
+def _video_frames(paths: list[str]) -> int | None:
+    """Frames of the local video queries (read from the container header; None if unknown)."""
+    from mocap_retrieval.transforms.query_reader import VIDEO_SUFFIXES
+
+    total = 0
+    for p in paths:
+        if not p.lower().endswith(VIDEO_SUFFIXES):
+            continue
+        if not _is_local(p):
+            return None
+        import cv2
+
+        cap = cv2.VideoCapture(p)
+        n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT) or 0)
+        fps = cap.get(cv2.CAP_PROP_FPS) or 30.0
+        cap.release()
+        total += int(n * min(30.0, fps) / fps) if n > 0 else 0  # decoded at (at most) 30 fps
+    return total
+
+
 def _run(args, options: PipelineOptions) -> int:
-    preflight(args, options)
+    found = preflight(args, options)
+    as_json = getattr(args, "json", False)
     if args.command == "index":
         from .index import IndexJob, run_index
 
@@ -567,7 +596,12 @@ def _run(args, options: PipelineOptions) -> int:
             indexed_at=_iso_time("--indexed-at", args.indexed_at),
             num_shards=args.num_shards,
         )
-        _print_summary(run_index(job, options))
+        _progress(f"index: {len(found['inputs'])} files matched by --input; reading and indexing them ...")
+        summary = run_index(job, options)
+        if as_json:
+            _print_summary(summary)
+        else:
+            printing.print_index_summary(summary, sys.stdout)
         return 0
     if args.command in ("query", "evaluate"):
         from .query import QueryJob, run_evaluate, run_query
@@ -590,12 +624,26 @@ def _run(args, options: PipelineOptions) -> int:
             export_skeletons=args.export_skeletons,
             shortlist=getattr(args, "shortlist", None),
         )
-        _print_summary((run_query if args.command == "query" else run_evaluate)(job, options))
+        frames = _video_frames(found["queries"])
+        video = f", {frames} video frames to track (about {max(1, round(frames / 25))} s)" if frames else ""
+        _progress(f"{args.command}: {len(found['queries'])} query files matched by --queries{video}; ranking against {args.index} ...")
+        summary = (run_query if args.command == "query" else run_evaluate)(job, options)
+        if as_json:
+            _print_summary(summary)
+        elif args.command == "query":
+            printing.print_query_summary(summary, sys.stdout)
+        else:
+            printing.print_evaluate_summary(summary, sys.stdout)
         return 0
     if args.command == "fit-weights":
         from .fit import run_fit_weights
 
-        _print_summary(run_fit_weights(args.index, args.labels, args.output, args.config))
+        _progress(f"fit-weights: fitting on the labelled clips of {args.index} ...")
+        summary = run_fit_weights(args.index, args.labels, args.output, args.config)
+        if as_json:
+            _print_summary(summary)
+        else:
+            printing.print_fit_summary(summary, sys.stdout, args.output)
         return 0
     if args.command == "sample":
         return _sample(args, options)
@@ -603,6 +651,7 @@ def _run(args, options: PipelineOptions) -> int:
         from mocap_retrieval.transforms.video import default_model_dir, fetch_models
 
         if args.models_command == "fetch":
+            _progress(fetch_notice(args.cache_dir, args.method))
             print(fetch_models(args.cache_dir, method=args.method, force=args.force))
         else:
             print(default_model_dir())
@@ -610,11 +659,33 @@ def _run(args, options: PipelineOptions) -> int:
     raise UsageError(f"unknown command {args.command}")
 
 
+def fetch_notice(cache_dir=None, method: str = "onnx") -> str:
+    """What `models fetch` downloads, and how long it may take (said before it starts)."""
+    from mocap_retrieval.transforms.video.models import CONVERTER_REQUIREMENTS, MEDIAPIPE_WHEEL, user_cache_dir
+
+    where = cache_dir or user_cache_dir()
+    text = (f"fetching the BlazePose pose model: the official {MEDIAPIPE_WHEEL['requirement']} wheel from PyPI "
+            f"(pinned sha256; only the model file is kept)")
+    if method == "onnx":
+        text += (f", converted to ONNX with {' and '.join(CONVERTER_REQUIREMENTS)} in a throw-away virtual environment "
+                 "(about 600 MB of downloads); 2 to 5 minutes on a fresh machine")
+    return text + f"; once, cached in {where}"
+
+
+def _expectation(results: list[dict], expected: str, n_in_index: int, out) -> None:
+    """One line: how many of the top results have the expected label (computed, not assumed)."""
+    top = sorted(results, key=lambda r: r["rank"])[: max(1, min(n_in_index, 10))]
+    hits = sum(1 for r in top if r.get("clip_label") == expected)
+    out.write(f"  expected: {expected} clips first ({n_in_index} in the index); the top {len(top)} hold {hits} {expected} clips\n")
+
+
 def _sample(args, options) -> int:
     from pathlib import Path
 
+    from . import tables
     from .index import IndexJob, run_index
-    from .sample import fetch_sample_data, shared_inputs
+    from .query import QueryJob, run_query
+    from .sample import WALK_CROP, fetch_sample_data, shared_inputs
 
     workdir = Path(args.workdir).resolve()
     data = fetch_sample_data(workdir)
@@ -629,34 +700,40 @@ def _sample(args, options) -> int:
             out.write(Path(labels).read_text())
             out.write("".join(Path(manifest).read_text().splitlines(keepends=True)[1:]))
         labels = str(merged)
-        print(f"indexing the sample clips and {shared}/data/mocap", file=sys.stderr)
+        _progress(f"indexing the sample clips and {shared}/data/mocap ...")
     else:
-        print("indexing the sample clips (no ../shared found)", file=sys.stderr)
+        _progress("indexing the 20 sample clips (no ../shared found) ...")
     index_dir = workdir / "index"
     summary = run_index(IndexJob(inputs=inputs, output=str(index_dir), labels=labels), options)
-    print(f"index: {summary['signatures']} signatures, {summary['errors']} error rows in {summary['seconds']} s -> {index_dir}")
+    print(f"index: {summary['signatures']} clips, {summary['errors']} error rows in {summary['seconds']} s -> {printing.show_path(str(index_dir))}")
+    index_labels = [r["label"] for r in tables.read_table(str(index_dir), "signatures").select(["label"]).to_pylist()]
 
-    from . import tables
-    from .query import QueryJob, print_top, run_query
-
-    # MoCap as query: three sample clips, themselves excluded from their rankings.
-    mocap_queries = [str(Path(data["clips"]).parent / f"humanoid3d_{m}.txt") for m in ("walk", "run", "punch")]
+    # MoCap as query: the DeepMimic walk, ranked against the index without itself.
     out = workdir / "results-mocap"
-    q = run_query(QueryJob(index=str(index_dir), queries=mocap_queries, output=str(out), labels=labels, top_k=5, exclude_self=True), options)
-    print(f"\nMoCap queries: {q['queries']} queries, {q['results']} result rows in {q['seconds']} s -> {out}")
-    print_top(tables.read_table(str(out), "results"), 5)
+    _progress(f"\nMoCap query: {Path(data['mocap_query']).name} (a walk), against the index without itself ...")
+    q = run_query(QueryJob(index=str(index_dir), queries=[data["mocap_query"]], output=str(out), labels=labels, top_k=8,
+                           exclude_self=True), options)
+    results = tables.read_table(str(out), "results").to_pylist()
+    printing.print_rankings(results, sys.stdout, per_query=8)
+    _expectation(results, "walk", index_labels.count("walk") - 1, sys.stdout)
+    print(f"  ({q['seconds']} s; tables in {printing.show_path(str(out))})")
 
-    # Video as query: the walking video from the sports2d wheel.
+    # Video as query: the woman walking across the lawn in the sports2d demo.
     if data["video"]:
         model_dir = _model_dir_or_fetch(workdir)
         out = workdir / "results-video"
-        q = run_query(QueryJob(index=str(index_dir), queries=[data["video"]], output=str(out), top_k=5, model_dir=model_dir,
+        f0, f1 = WALK_CROP["frames"]
+        _progress(f"\nvideo query: {printing.show_path(data['video'])}: a woman walking from right to left across a lawn "
+                  f"(frames {f0}-{f1 - 1} of the sports2d demo, cropped to the lawn); tracking {f1 - f0} frames ...")
+        q = run_query(QueryJob(index=str(index_dir), queries=[data["video"]], output=str(out), top_k=8, model_dir=model_dir,
                                export_skeletons=str(workdir / "skeletons")), options)
-        print(f"\nvideo query: {q['results']} result rows, {q['errors']} error rows in {q['seconds']} s -> {out}")
-        print_top(tables.read_table(str(out), "results"), 5)
-        for e in tables.read_table(str(out), "errors").to_pylist():
-            print(f"  error: {e['source_path']}: {e['error_kind']}: {e['message']}")
-        print(f"\nthe reconstructed skeleton of the video, as BVH: {workdir / 'skeletons'}")
+        results = tables.read_table(str(out), "results").to_pylist()
+        printing.print_rankings(results, sys.stdout, per_query=8)
+        if results:
+            _expectation(results, "walk", index_labels.count("walk"), sys.stdout)
+        printing.print_errors(tables.read_table(str(out), "errors").to_pylist(), sys.stdout, what="query error")
+        print(f"  ({q['seconds']} s; tables in {printing.show_path(str(out))}; the reconstructed skeleton as BVH in "
+              f"{printing.show_path(str(workdir / 'skeletons'))})")
     return 0
 
 
@@ -671,10 +748,10 @@ def _model_dir_or_fetch(workdir) -> str:
     except Exception:
         import subprocess
 
-        print("no pose model found: fetching BlazePose from the mediapipe wheel on PyPI (once; a few minutes)", file=sys.stderr)
-        # In a child process: the conversion check loads TensorFlow-converted and OpenCV models
-        # whose native threads must not outlive this process's pipelines.
-        subprocess.run([sys.executable, "-m", "mocap_retrieval.pipelines.cli", "models", "fetch"], check=True)
+        _progress("no pose model found in " + str(default_model_dir()))
+        # In a child process (it says what it downloads): the conversion check loads TensorFlow-
+        # converted and OpenCV models whose native threads must not outlive this process's pipelines.
+        subprocess.run([sys.executable, "-m", "mocap_retrieval.pipelines.cli", "models", "fetch"], check=True, stdout=subprocess.DEVNULL)
         return str(default_model_dir())
 
 

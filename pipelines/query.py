@@ -169,6 +169,10 @@ def run_evaluate(job: QueryJob, pipeline_options: PipelineOptions | None = None)
         rankings, query_labels, clip_labels, clip_sources=clip_sources, query_sources=query_sources,
         query_ids=queries, distances=[[r["distance"] for r in by_query[q]] for q in queries], n_relevant=n_relevant,
     )
+    # What the report may show: P@n only for n every ranking can fill; the own-source share
+    # only when the index has more than one source.
+    metrics["ranking_length"] = min((len(rk) for rk in rankings), default=0)
+    metrics["n_sources"] = len({s for s in clip_sources.values() if s})
     metrics["config"] = job.config
     metrics["index"] = job.index
     metrics["exclusions"] = {"exclude_self": job.exclude_self, "exclude_same_performer": job.exclude_same_performer}

@@ -120,7 +120,9 @@ def test_a_failed_job_exits_1_with_one_line(world, monkeypatch, capsys):
     monkeypatch.setattr(index_job, "run_index", boom)
     rc = cli_main(["index", "--input", str(world / "clips" / "*.npy"), "--output", str(world / "o10")])
     err = capsys.readouterr().err
-    assert rc == 1 and err == "mocap-retrieval index: failed: OSError: disk full (--verbose shows the traceback)\n"
+    assert rc == 1 and "Traceback" not in err
+    assert err.splitlines()[-1] == "mocap-retrieval index: failed: OSError: disk full (--verbose shows the traceback)"
+    assert err.splitlines()[0].startswith("index: 6 files matched by --input")  # progress, then the failure
 
 
 def test_video_error_row_names_the_command(world, monkeypatch):

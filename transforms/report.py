@@ -140,32 +140,42 @@ def _heat(frac: float) -> str:
 
 
 def _confusion_svg(labels: Sequence[str], matrix: Sequence[Sequence[int]]) -> str:
-    n = len(labels)
-    if n == 0:
+    """Rows: query labels that have evaluated queries (rows without any are dropped); columns:
+    every label that is a row or some query's top-1 label."""
+    keep_rows = [i for i, row in enumerate(matrix) if sum(row)]
+    keep_cols = [j for j in range(len(labels)) if j in keep_rows or any(matrix[i][j] for i in keep_rows)]
+    if not keep_rows:
         return '<p class="muted">no evaluated queries</p>'
+    rows = [labels[i] for i in keep_rows]
+    cols = [labels[j] for j in keep_cols]
+    n = max(len(rows), len(cols))
     cell = max(10, min(30, int(720 / n)))
-    longest = max(len(str(l)) for l in labels)
+    longest = max(len(str(l)) for l in rows + cols)
     label_px = min(200, 7 * longest + 10)
     ml, mt = label_px, int(label_px * 0.9)
     # column labels are rotated -60 degrees: they reach right by about half their length
-    width, height = ml + cell * n + int(label_px * 0.55) + 10, mt + cell * n + 10
+    width, height = ml + cell * len(cols) + int(label_px * 0.55) + 10, mt + cell * len(rows) + 10
     fs = max(8, min(12, cell - 3))
     out = [f'<svg xmlns="http://www.w3.org/2000/svg" width="{width}" height="{height}" viewBox="0 0 {width} {height}"'
            f' role="img" aria-label="confusion matrix">', f'<rect width="{width}" height="{height}" fill="#ffffff"/>']
-    for i, lab in enumerate(labels):
+    for i, lab in enumerate(rows):
         y = mt + cell * i + cell / 2 + fs / 3
         out.append(f'<text x="{ml - 4}" y="{y:.1f}" font-size="{fs}" text-anchor="end" fill="#1f2933">{_e(lab)}</text>')
-        x = ml + cell * i + cell / 2 + fs / 3
+    for j, lab in enumerate(cols):
+        x = ml + cell * j + cell / 2 + fs / 3
         out.append(f'<text x="{x:.1f}" y="{mt - 4}" font-size="{fs}" text-anchor="start" fill="#1f2933"'
                    f' transform="rotate(-60 {x:.1f} {mt - 4})">{_e(lab)}</text>')
-    for i, row in enumerate(matrix):
+    for i, ri in enumerate(keep_rows):
+        row = matrix[ri]
         total = sum(row) or 1
-        for j, v in enumerate(row):
+        for j, cj in enumerate(keep_cols):
+            v = row[cj]
             x, y = ml + cell * j, mt + cell * i
+            diag = labels[ri] == labels[cj]
             colour = _heat(v / total) if v else "#ffffff"
-            stroke = "#c4453b" if i == j else "#e4e7eb"
+            stroke = "#c4453b" if diag else "#e4e7eb"
             out.append(f'<rect x="{x}" y="{y}" width="{cell}" height="{cell}" fill="{colour}" stroke="{stroke}"'
-                       f' stroke-width="{1.5 if i == j else 0.5}"><title>{_e(labels[i])} → {_e(labels[j])}: {v}'
+                       f' stroke-width="{1.5 if diag else 0.5}"><title>{_e(labels[ri])} → {_e(labels[cj])}: {v}'
                        f' ({v / total:.0%} of row)</title></rect>')
             if v and cell >= 16:
                 txt = "#ffffff" if v / total > 0.55 else "#1f2933"
@@ -173,6 +183,26 @@ def _confusion_svg(labels: Sequence[str], matrix: Sequence[Sequence[int]]) -> st
                            f' text-anchor="middle" fill="{txt}">{v}</text>')
     out.append("</svg>")
     return "".join(out)
+
+
+def fillable_n(metrics: Mapping) -> list[str]:
+    """The n of P@n that every ranking can fill (n <= the shortest ranking; without that
+    number, the index size), as the metrics' string keys in ascending order."""
+    fill = metrics.get("ranking_length")
+    if fill is None:
+        fill = metrics.get("n_index_clips")
+    pn = metrics.get("p_at_n") or {}
+    return [n for n in sorted(pn, key=int) if fill is None or int(n) <= int(fill)]
+
+
+def _several_sources(metrics: Mapping) -> bool:
+    own = metrics.get("own_source_top10") or {}
+    if own.get("mean") is None:
+        return False
+    n_src = metrics.get("n_sources")
+    if n_src is not None:
+        return int(n_src) > 1
+    return own.get("random_ranking") is not None and float(own["random_ranking"]) < 1.0
 
 
 def _card(value: str, key: str) -> str:
@@ -198,11 +228,12 @@ def render_report(metrics: Mapping, title: str = "Retrieval report", *, worst: i
              _card(_num(m.get("micro_map")), "micro MAP (mean over queries)"),
              _card(_num(m.get("top1_accuracy")), "top-1 accuracy")]
     pn = m.get("p_at_n") or {}
+    fillable = fillable_n(m)
     for n in ("5", "10"):
-        if n in pn:
+        if n in fillable:
             cards.append(_card(_num(pn[n]), f"P@{n}"))
     own = m.get("own_source_top10")
-    if own:
+    if own and _several_sources(m):
         cards.append(_card(_num(own.get("mean")), f"own-source share of top 10 (random {_num(own.get('random_ranking'))})"))
     parts.append('<h2 id="summary">Summary</h2><div class="cards">' + "".join(cards) + "</div>")
 
@@ -212,7 +243,7 @@ def render_report(metrics: Mapping, title: str = "Retrieval report", *, worst: i
     parts.append('<h2 id="pr">Precision–recall and precision at n</h2><div class="row">')
     parts.append('<div class="panel">' + _line_chart([("all queries", rec, pr.get("precision") or [], _PALETTE[0])],
                                                      title="11-point interpolated PR, all queries") + "</div>")
-    bars = [(f"P@{k}", v) for k, v in sorted(pn.items(), key=lambda kv: int(kv[0]))]
+    bars = [(f"P@{k}", pn[k]) for k in fillable]
     parts.append('<div class="panel">' + _bar_chart(bars, title="precision at n") + "</div></div>")
     per_class_pr = m.get("per_class_pr") or {}
     per_class_map = m.get("per_class_map") or {}
@@ -235,7 +266,7 @@ def render_report(metrics: Mapping, title: str = "Retrieval report", *, worst: i
     # ---- per class table
     per_class = m.get("per_class") or {}
     if per_class:
-        ns = sorted({k for v in per_class.values() for k in (v.get("p_at_n") or {})}, key=int)
+        ns = [k for k in sorted({k for v in per_class.values() for k in (v.get("p_at_n") or {})}, key=int) if k in fillable]
         head = "".join(f"<th>P@{_e(n)}</th>" for n in ns)
         parts.append('<h2 id="classes">Per class</h2><table><tr><th>class</th><th>queries</th><th>index clips</th>'
                      f'<th>MAP</th>{head}<th>top-1</th></tr>')
