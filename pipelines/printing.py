@@ -101,12 +101,13 @@ def left_out_reasons(summary: dict, metrics: dict) -> dict[str, int]:
         by_query.setdefault(r["query_path"], r.get("query_label"))
     for _, label in by_query.items():
         if not label:
-            reasons["no label for the query in --labels"] += 1
+            reasons["without a label in --labels"] += 1
     for q in metrics.get("excluded_queries") or []:
-        reasons["its class has no clip in the index" if q.get("reason") == "no relevant clip in the index" else str(q.get("reason"))] += 1
+        reasons["with no clip of their class in the index (after the exclusions)" if q.get("reason") == "no relevant clip in the index"
+                else f"({q.get('reason')})"] += 1
     errors = _read(summary["output"], "errors")
     if errors:
-        reasons["the query could not be read (see the query errors)"] += len({e.get("source_path") for e in errors})
+        reasons["that could not be read (see the query errors)"] += len({e.get("source_path") for e in errors})
     return dict(reasons)
 
 
@@ -124,7 +125,7 @@ def print_evaluate_summary(summary: dict, out, *, per_query: int = 5, max_querie
     n_left = sum(reasons.values())
     out.write(f"\nevaluated {n_eval} of {n_eval + n_left} queries")
     if reasons:
-        out.write("; left out: " + "; ".join(f"{n} because {why}" for why, n in sorted(reasons.items())))
+        out.write("; left out: " + "; ".join(f"{n} {why}" for why, n in sorted(reasons.items())))
     out.write("\n")
 
     def num(x):
