@@ -73,7 +73,9 @@ def _download(name: str, wheel_dir: Path) -> Path:
         if name == "pybullet":
             cmd += _PLATFORM_ARGS
         print(f"downloading {req} from PyPI ({_WHAT[name]}; once, kept in {wheel_dir}) ...", file=sys.stderr, flush=True)
-        subprocess.run(cmd, check=True)
+        proc = subprocess.run(cmd, capture_output=True, text=True)  # pip's own chatter only when it fails
+        if proc.returncode != 0:
+            raise RuntimeError(f"pip download {req} failed (exit {proc.returncode}): {proc.stderr.strip().splitlines()[-1:]}")
     from mocap_retrieval.transforms.video.models import _sha256
 
     got = _sha256(target)
