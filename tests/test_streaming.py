@@ -1,0 +1,178 @@
+"""Streaming transforms (transforms/streaming.py) on the DirectRunner in streaming mode, driven
+by Beam's TestStream: listings in bursts -> events -> rows -> one committed generation per window."""
+
+from __future__ import annotations
+
+import datetime
+import json
+import shutil
+
+import numpy as np
+import apache_beam as beam
+from apache_beam.options.pipeline_options import PipelineOptions, StandardOptions
+from apache_beam.testing.test_stream import TestStream as _TestStream
+from apache_beam.transforms.window import TimestampedValue
+
+from conftest import random_walk_clip
+from mocap_retrieval.pipelines import tables
+from mocap_retrieval.pipelines.index import IndexJob, run_index
+from mocap_retrieval.transforms.index import FileInfo
+from mocap_retrieval.transforms.streaming import (
+    DELETE, EVENT, UPSERT, FileEvent, SnapshotsToEvents, WatchIndex, gcs_notification_event, list_files, merge_window,
+    snapshot_events,
+)
+
+T = datetime.datetime(2026, 1, 2, 3, 4, 5, tzinfo=datetime.timezone.utc)
+SIG_KEY = ("source_path", "clip_id")
+
+
+def _sorted(rows, key=("source_path", "clip_id", "stage", "message")):
+    return sorted(rows, key=lambda r: tuple(str(r.get(k)) for k in key))
+
+
+def _streaming_options():
+    opts = PipelineOptions([])
+    opts.view_as(StandardOptions).streaming = True
+    return opts
+
+
+def _stream_of_listings(listings, commit_interval):
+    """TestStream: listing i at event time i*commit_interval + 1, the watermark past each window."""
+    ts = _TestStream()
+    for i, files in enumerate(listings):
+        t = i * commit_interval + 1
+        ts = ts.add_elements([TimestampedValue((float(t), files), t)]).advance_watermark_to((i + 1) * commit_interval)
+    return ts.advance_watermark_to_infinity()
+
+
+def _run_stream(out, listings, commit_interval=10.0):
+    log = out.parent / f"{out.name}-commits-{len(list(out.parent.glob(out.name + '-commits-*')))}.jsonl"
+    log.touch()
+
+    def record(summary, path=str(log)):
+        with open(path, "a") as f:
+            f.write(json.dumps(summary) + "\n")
+
+    with beam.Pipeline(options=_streaming_options()) as p:
+        (
+            p
+            | "Listings" >> _stream_of_listings(listings, commit_interval)
+            | "Events" >> SnapshotsToEvents(str(out))
+            | "Watch" >> WatchIndex(str(out), commit_interval, indexed_at=T)
+            | "Record" >> beam.Map(record)
+        )
+    summaries = [json.loads(line) for line in log.read_text().splitlines()]
+    return sorted(summaries, key=lambda s: s["window_end"])
+
+
+def _bursts(tmp_path):
+    src = tmp_path / "watched"
+    (src / "sub").mkdir(parents=True)
+    bursts = [
+        {"a0.npy": 0, "a1.npy": 1, "broken.bvh": None},
+        {"sub/b0.npy": 2, "sub/b1.npy": 3},
+        {"c0.npy": 4, "notes.csv": "csv"},
+    ]
+    return src, bursts
+
+
+def _land(src, burst):
+    for name, seed in burst.items():
+        path = src / name
+        if seed is None:
+            path.write_bytes(b"HIERARCHY\nROOT Hips\n{\n OFFSET 0 0")
+        elif seed == "csv":
+            path.write_text("path,label\n")
+        else:
+            np.save(path, random_walk_clip(seed=seed))
+
+
+def test_three_bursts_commit_per_window_and_equal_a_batch_index(tmp_path):
+    src, bursts = _bursts(tmp_path)
+    listings = []
+    for burst in bursts:  # a listing after each burst (what the poller sees)
+        _land(src, burst)
+        listings.append(list_files([str(src / "**")]))
+    out = tmp_path / "index"
+    summaries = _run_stream(out, listings)
+    # one commit per window, each holding exactly the files landed before its listing
+    assert [s["window_end"] for s in summaries] == [10.0, 20.0, 30.0]
+    assert [s["upserts"] for s in summaries] == [3, 2, 2]
+    assert [s["signatures"] + s["errors"] for s in summaries] == [3, 5, 7]
+    manifest = tables.read_manifest(str(out))
+    assert manifest["generation"] == summaries[-1]["generation"] and manifest["watch"]["window_end"] == 30.0
+    batch = tmp_path / "batch"
+    run_index(IndexJob(inputs=[str(src / "**")], output=str(batch), indexed_at=T))
+    for table in ("signatures", "errors"):
+        assert _sorted(tables.read_table(str(out), table).to_pylist()) == _sorted(tables.read_table(str(batch), table).to_pylist())
+    norm = {k: v for k, v in tables.read_normalization(str(out)).items() if k != "generation"}
+    assert norm == {k: v for k, v in tables.read_normalization(str(batch)).items() if k != "generation"}
+
+
+def test_vanished_and_changed_files_and_restart_resumes(tmp_path):
+    src, bursts = _bursts(tmp_path)
+    _land(src, bursts[0])
+    _land(src, bursts[1])
+    out = tmp_path / "index"
+    first = _run_stream(out, [list_files([str(src / "**")])])
+    assert first[0]["upserts"] == 5
+    committed = tables.read_manifest(str(out))["generation"]
+    # "restart": a new pipeline sees a file gone, one changed and one new; unchanged files are not re-read
+    shutil.move(src / "a1.npy", tmp_path / "a1.npy")
+    np.save(src / "sub" / "b0.npy", random_walk_clip(seed=42))
+    _land(src, bursts[2])
+    second = _run_stream(out, [list_files([str(src / "**")])])
+    assert second[0]["upserts"] == 3 and second[0]["deletes"] == 1  # b0 changed, c0 and notes.csv new
+    assert tables.read_manifest(str(out))["generation"] != committed
+    batch = tmp_path / "batch"
+    run_index(IndexJob(inputs=[str(src / "**")], output=str(batch), indexed_at=T))
+    for table in ("signatures", "errors"):
+        assert _sorted(tables.read_table(str(out), table).to_pylist()) == _sorted(tables.read_table(str(batch), table).to_pylist())
+    # nothing changed: the next run commits nothing (no new generation)
+    third = _run_stream(out, [list_files([str(src / "**")])])
+    assert third == [] or third[0]["generation"] is None
+
+
+def _row(path, mtime, clip="c"):
+    return {"container_path": path, "container_size": 1, "container_mtime": mtime, "source_path": path, "clip_id": clip}
+
+
+def test_merge_window_latest_event_wins_and_late_upserts_do_not_overwrite():
+    f = lambda p, m: FileInfo(p, 1, m)  # noqa: E731
+    w1 = [(EVENT, FileEvent(UPSERT, "/x", 10.0, f("/x", 5.0))), ("signature", _row("/x", 5.0, "old")),
+          (EVENT, FileEvent(UPSERT, "/y", 10.0, f("/y", 6.0))), ("signature", _row("/y", 6.0))]
+    w2 = [(EVENT, FileEvent(UPSERT, "/x", 20.0, f("/x", 15.0))), ("signature", _row("/x", 15.0, "new")),
+          (EVENT, FileEvent(DELETE, "/y", 20.0))]
+    empty = {"signatures": [], "errors": []}
+    one, stats = merge_window(empty, w1)
+    assert stats["upserts"] == 2 and len(one["signatures"]) == 2
+    two, stats = merge_window(one, w2)
+    assert two["signatures"] == [_row("/x", 15.0, "new")] and stats["deletes"] == 1
+    late, _ = merge_window(two, w1[:2])  # window 1's /x arriving after window 2: the newer row stays
+    assert late["signatures"] == [_row("/x", 15.0, "new")]
+    # within one window: seen, then gone -> no rows; gone, then seen again -> the rows
+    both = w1[:2] + [(EVENT, FileEvent(DELETE, "/x", 11.0))]
+    assert merge_window(empty, both)[0]["signatures"] == []
+    again = [(EVENT, FileEvent(DELETE, "/x", 9.0))] + w1[:2]
+    assert merge_window(empty, again)[0]["signatures"] == [_row("/x", 5.0, "old")]
+
+
+def test_snapshot_events_sibling_change_reindexes_its_folder():
+    prev = {"/d/s.asf": (1, 1.0), "/d/01.amc": (1, 1.0), "/e/02.amc": (1, 1.0)}
+    now = [FileInfo("/d/s.asf", 2, 2.0), FileInfo("/d/01.amc", 1, 1.0), FileInfo("/e/02.amc", 1, 1.0), FileInfo("/e/n.bvh", 1, 1.0)]
+    ev = snapshot_events(prev, now, 7.0)
+    assert {(e.kind, e.path) for e in ev} == {(UPSERT, "/d/s.asf"), (UPSERT, "/d/01.amc"), (UPSERT, "/e/n.bvh")}
+    assert {(e.kind, e.path) for e in snapshot_events(prev, now[1:], 8.0)} >= {(DELETE, "/d/s.asf")}
+
+
+def test_gcs_notifications_become_events():
+    attrs = {"eventType": "OBJECT_FINALIZE", "bucketId": "b", "objectId": "mocap/x/walk.bvh", "eventTime": "2026-01-02T03:04:05.5Z"}
+    data = b'{"size": "123", "updated": "2026-01-02T03:04:05.250Z"}'
+    e = gcs_notification_event(data, attrs, ["gs://b/mocap/**"])
+    assert e.kind == UPSERT and e.path == "gs://b/mocap/x/walk.bvh" and e.file.size == 123
+    assert e.event_time == T.timestamp() + 0.5 and e.file.mtime == T.timestamp() + 0.25
+    assert gcs_notification_event(data, attrs, ["gs://b/other/**"]) is None
+    assert gcs_notification_event(data, dict(attrs, eventType="OBJECT_METADATA_UPDATE")) is None
+    d = gcs_notification_event(b"", dict(attrs, eventType="OBJECT_DELETE"))
+    assert d.kind == DELETE and d.file is None
+    assert gcs_notification_event(b"", dict(attrs, eventType="OBJECT_DELETE", overwrittenByGeneration="7")) is None

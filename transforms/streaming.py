@@ -1,0 +1,408 @@
+"""Streaming (unbounded) transforms: index clips as they land, commit one table generation per window.
+
+    PollFileSnapshots(patterns, poll_interval, start, stop) -> (poll_time, (FileInfo, ...)) every poll
+    SnapshotsToEvents(output_dir)                          -> FileEvent upsert | delete (stateful diff,
+                                                              seeded from the committed table: resume)
+    GcsNotificationEvents(subscription, patterns)          -> FileEvent from Pub/Sub GCS notifications
+    IndexFileEvents(labels, limits, ...)                   -> ("event", FileEvent) | ("signature"|"error", row)
+    CommitWindows(output_dir, commit_interval)             -> one commit (tables.commit_tables) per window
+    WatchIndex(output_dir, commit_interval, ...)           -> IndexFileEvents + CommitWindows
+
+Windowing: every element keeps the event time of the file event it came from (the poll that saw
+the file, or the notification's publish time), so a file's rows land in the same fixed window
+(of `commit_interval` seconds) as its event; the window fires when the watermark passes its end,
+i.e. after every row of that window has been computed. The commit of a window merges the
+window's rows into the current committed table and calls `pipelines.tables.commit_tables` (the
+same atomic `_table.json` switch as `index` and `--incremental`), so readers see whole
+generations only and a crash loses at most the uncommitted windows; on restart
+`SnapshotsToEvents` diffs the first listing against the committed table (like `--incremental`).
+
+Ordering: all commits go through one key, which the runners we target (Dataflow, Flink, the
+DirectRunner) process serially, windows in watermark order. Within a window the event with the
+latest time wins per path. An upsert never replaces committed rows of a newer file version
+(container mtime), so a late window cannot overwrite a newer row; a delete removes the path's rows.
+"""
+
+from __future__ import annotations
+
+import datetime
+import json
+import logging
+import posixpath
+import re
+import time
+from dataclasses import dataclass
+from typing import Iterable, Sequence
+
+import apache_beam as beam
+from apache_beam.coders import PickleCoder
+from apache_beam.io.filesystems import FileSystems
+from apache_beam.metrics import Metrics
+from apache_beam.transforms import userstate, window
+
+from .index import ERROR, SIBLING_SUFFIXES, SIGNATURE, ExpandClips, FileInfo, IndexClips, _match_pattern
+from .motion import Limits
+from .signature import SIGNATURE_FORMAT_VERSION
+
+__all__ = [
+    "UPSERT", "DELETE", "EVENT", "FileEvent", "PollFileSnapshots", "SnapshotsToEvents", "snapshot_events",
+    "gcs_notification_event", "GcsNotificationEvents", "IndexFileEvents", "CommitWindows", "WatchIndex",
+    "merge_window", "committed_stats",
+]
+
+UPSERT, DELETE, EVENT = "upsert", "delete", "event"
+NAMESPACE = "mocap_retrieval.streaming"
+SIG_SORT = ("source_path", "clip_id")
+ERR_SORT = ("source_path", "stage", "error_kind", "message")
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class FileEvent:
+    kind: str  # UPSERT | DELETE
+    path: str
+    event_time: float  # seconds since the epoch (the poll, or the notification)
+    file: FileInfo | None = None  # for upserts
+
+
+# ---------------------------------------------------------------------------------------------
+# Sources
+
+
+def list_files(patterns: Sequence[str]) -> tuple[FileInfo, ...]:
+    """Every distinct file the patterns match now (the same matching as the batch index)."""
+    found: dict[str, FileInfo] = {}
+    for pattern in patterns:
+        for f in _match_pattern(pattern):
+            found.setdefault(f.path, f)
+    return tuple(found[p] for p in sorted(found))
+
+
+class PollFileSnapshots(beam.PTransform):
+    """Lists the patterns every `poll_interval` seconds (Beam's PeriodicImpulse, the source under
+    `fileio.MatchContinuously`): one element (poll_time, files) per poll, timestamped at the poll.
+    Unlike MatchContinuously it emits whole listings, so files that vanish are seen too."""
+
+    def __init__(self, patterns: Iterable[str], poll_interval: float, start: float | None = None, stop: float | None = None):
+        super().__init__()
+        self.patterns = list(patterns)
+        self.poll_interval = float(poll_interval)
+        self.start, self.stop = start, stop
+
+    def expand(self, pbegin):
+        from apache_beam.transforms.periodicsequence import PeriodicImpulse
+
+        start = self.start if self.start is not None else time.time()
+        kw = {"stop_timestamp": self.stop} if self.stop is not None else {}
+        patterns = self.patterns
+        return (
+            pbegin
+            | "Impulse" >> PeriodicImpulse(start_timestamp=start, fire_interval=self.poll_interval, **kw)
+            | "List" >> beam.Map(lambda t: (float(t), list_files(patterns)))
+        )
+
+
+def committed_stats(directory: str) -> dict[str, tuple[int, float]]:
+    """{container_path: (size, mtime)} of the committed table's rows of the current signature
+    version (rows of another version are not counted: their files are indexed again)."""
+    import pyarrow.parquet as pq
+
+    from mocap_retrieval.pipelines import tables
+
+    out: dict[str, tuple[int, float]] = {}
+    for table in ("signatures", "errors"):
+        for path in tables.current_files(directory, table):
+            with FileSystems.open(path) as f:
+                t = pq.read_table(f, columns=["container_path", "container_size", "container_mtime", "signature_version"])
+            for p, s, m, v in zip(*(t.column(c).to_pylist() for c in t.column_names)):
+                if v == SIGNATURE_FORMAT_VERSION:
+                    out[p] = (int(s), float(m))
+    return out
+
+
+def snapshot_events(previous: dict[str, tuple[int, float]], files: Sequence[FileInfo], poll_time: float) -> list[FileEvent]:
+    """The upserts and deletes that turn listing `previous` into `files`. A changed skeleton/URDF
+    file (read beside the clips that need it) also re-indexes the other files in its folder."""
+    now = {f.path: f for f in files}
+    events = [FileEvent(DELETE, p, poll_time) for p in sorted(set(previous) - set(now))]
+    changed = {p for p, f in now.items() if previous.get(p) != (f.size, f.mtime)}
+    dirs = {posixpath.dirname(p) for p in changed if p.lower().endswith(SIBLING_SUFFIXES)}
+    if dirs:
+        changed |= {p for p in now if posixpath.dirname(p) in dirs}
+    events += [FileEvent(UPSERT, p, poll_time, now[p]) for p in sorted(changed)]
+    return events
+
+
+class _SnapshotDiffFn(beam.DoFn):
+    """(None, (poll_time, files)) -> FileEvent, keeping the last listing in state (one key)."""
+
+    LISTING = userstate.ReadModifyWriteStateSpec("listing", PickleCoder())
+
+    def __init__(self, output_dir: str | None):
+        self.output_dir = output_dir
+
+    def process(self, element, listing=beam.DoFn.StateParam(LISTING)):
+        _, (poll_time, files) = element
+        previous = listing.read()
+        if previous is None:  # first listing (or a restart): diff against what is committed
+            previous = committed_stats(self.output_dir) if self.output_dir else {}
+        events = snapshot_events(previous, files, poll_time)
+        listing.write({f.path: (f.size, f.mtime) for f in files})
+        for e in events:
+            Metrics.counter(NAMESPACE, f"events_{e.kind}").inc()
+            yield window.TimestampedValue(e, poll_time)
+
+
+class SnapshotsToEvents(beam.PTransform):
+    """(poll_time, files) listings -> FileEvent upsert (new or changed size/mtime) | delete (gone).
+
+    A stateful DoFn on one key (listings are small: path and stat per file); the first listing
+    is compared with the committed table in `output_dir`, so a restart resumes (files committed
+    and unchanged are not indexed again, files that vanished meanwhile are deleted)."""
+
+    def __init__(self, output_dir: str | None = None):
+        super().__init__()
+        self.output_dir = output_dir
+
+    def expand(self, snapshots):
+        return (
+            snapshots
+            | "OneKey" >> beam.Map(lambda s: ("listing", s)).with_output_types(tuple[str, object])
+            | "Diff" >> beam.ParDo(_SnapshotDiffFn(self.output_dir))
+        )
+
+
+def _rfc3339(value: str) -> float:
+    return datetime.datetime.fromisoformat(value.replace("Z", "+00:00")).timestamp()
+
+
+def gcs_notification_event(data: bytes, attributes: dict, patterns: Sequence[str] = ()) -> FileEvent | None:
+    """A Cloud Storage Pub/Sub notification (JSON_API_V1 payload) -> FileEvent, or None for
+    other event types and objects outside `patterns` (Beam glob patterns, e.g. gs://b/mocap/**)."""
+    kind = {"OBJECT_FINALIZE": UPSERT, "OBJECT_DELETE": DELETE, "OBJECT_ARCHIVE": DELETE}.get(attributes.get("eventType", ""))
+    if kind is None:
+        return None
+    if kind == DELETE and attributes.get("overwrittenByGeneration"):
+        return None  # replaced by a newer version: its OBJECT_FINALIZE is the event that counts
+    path = f"gs://{attributes['bucketId']}/{attributes['objectId']}"
+    if patterns and not any(re.match(_pattern_regex(p), path) for p in patterns):
+        return None
+    meta = json.loads(data.decode("utf-8")) if data else {}
+    updated = meta.get("updated") or meta.get("timeCreated")
+    t = _rfc3339(attributes["eventTime"]) if attributes.get("eventTime") else (_rfc3339(updated) if updated else time.time())
+    if kind == DELETE:
+        return FileEvent(DELETE, path, t)
+    mtime = _rfc3339(updated) if updated else t
+    return FileEvent(UPSERT, path, t, FileInfo(path=path, size=int(meta.get("size", 0)), mtime=mtime))
+
+
+def _pattern_regex(pattern: str) -> str:
+    from apache_beam.io.filesystem import FileSystem
+
+    return FileSystem.translate_pattern(pattern)
+
+
+class GcsNotificationEvents(beam.PTransform):
+    """Pub/Sub subscription of a bucket's notifications -> FileEvent (the Dataflow deployment's
+    source; needs apache-beam[gcp]). Elements are timestamped with the notification's event time."""
+
+    def __init__(self, subscription: str, patterns: Sequence[str] = ()):
+        super().__init__()
+        self.subscription = subscription
+        self.patterns = list(patterns)
+
+    def expand(self, pbegin):
+        from apache_beam.io.gcp.pubsub import ReadFromPubSub
+
+        patterns = self.patterns
+
+        def to_event(msg):
+            e = gcs_notification_event(msg.data, dict(msg.attributes or {}), patterns)
+            if e is not None:
+                yield window.TimestampedValue(e, e.event_time)
+
+        return (
+            pbegin
+            | "ReadNotifications" >> ReadFromPubSub(subscription=self.subscription, with_attributes=True)
+            | "ToEvents" >> beam.FlatMap(to_event)
+        )
+
+
+# ---------------------------------------------------------------------------------------------
+# Indexing and committing
+
+
+class IndexFileEvents(beam.PTransform):
+    """FileEvent -> ("event", FileEvent) for every event, plus the ("signature" | "error", row)s
+    of each upserted file (the batch index's ExpandClips + IndexClips, so rows equal a batch
+    index's). Rows keep their event's timestamp, hence its window."""
+
+    def __init__(self, labels=None, limits: Limits | None = None, reader_options=None, indexed_at=None):
+        super().__init__()
+        self.labels, self.limits, self.reader_options, self.indexed_at = labels, limits or Limits(), reader_options or {}, indexed_at
+
+    def expand(self, events):
+        rows = (
+            events
+            | "Upserts" >> beam.Filter(lambda e: e.kind == UPSERT)
+            | "Files" >> beam.Map(lambda e: e.file)
+            | "ExpandClips" >> ExpandClips(self.limits, self.indexed_at)
+            | "Spread" >> beam.Reshuffle()
+            | "IndexClips" >> IndexClips(self.labels, self.limits, self.reader_options, self.indexed_at)
+        )
+        tagged = events | "TagEvents" >> beam.Map(lambda e: (EVENT, e))
+        return (tagged, rows) | "EventsAndRows" >> beam.Flatten()
+
+
+def merge_window(old: dict[str, list[dict]], items: Iterable[tuple[str, object]]) -> tuple[dict[str, list[dict]], dict]:
+    """The committed rows ({"signatures": [...], "errors": [...]}) with one window's events and
+    rows applied; returns (new rows, stats). See the module docstring for ordering."""
+    latest: dict[str, FileEvent] = {}
+    fresh: dict[str, list[tuple[str, dict]]] = {}
+    for kind, payload in items:
+        if kind == EVENT:
+            e = payload
+            cur = latest.get(e.path)
+            # latest time wins; at equal times an upsert (a listing saw the file) beats a delete
+            if cur is None or (e.event_time, e.kind == UPSERT) > (cur.event_time, cur.kind == UPSERT):
+                latest[e.path] = e
+        else:
+            fresh.setdefault(payload["container_path"], []).append((kind, payload))
+    new_rows: dict[str, list[tuple[str, dict]]] = {}
+    for path, e in latest.items():
+        if e.kind != UPSERT:
+            continue
+        got = fresh.get(path, [])
+        match = [kr for kr in got if (kr[1]["container_size"], kr[1]["container_mtime"]) == (e.file.size, e.file.mtime)]
+        if not match and got:  # (a notification's stat can differ from the listing's by rounding)
+            newest = max(kr[1]["container_mtime"] for kr in got)
+            match = [kr for kr in got if kr[1]["container_mtime"] == newest]
+        new_rows[path] = match
+    out = {"signatures": [], "errors": []}
+    stats = {"upserts": 0, "deletes": 0, "kept": 0, "dropped": 0}
+    for table, rows in old.items():
+        for r in rows:
+            e = latest.get(r["container_path"])
+            if e is None:
+                out[table].append(r)
+                stats["kept"] += 1
+                continue
+            old_mtime = r["container_mtime"] or 0.0
+            if e.kind == DELETE:
+                stats["dropped"] += 1
+            elif old_mtime <= e.file.mtime:  # replaced by the window's rows (none: no clips now)
+                stats["dropped"] += 1
+            else:  # the committed row is newer than this (late) window's: keep it, drop the window's
+                out[table].append(r)
+                new_rows[e.path] = []
+                stats["kept"] += 1
+    for path, rows in new_rows.items():
+        for kind, r in rows:
+            out["signatures" if kind == SIGNATURE else "errors"].append(r)
+        stats["upserts"] += 1 if rows else 0
+    stats["deletes"] = sum(1 for e in latest.values() if e.kind == DELETE)
+    stats["changed"] = bool(stats["dropped"] or stats["upserts"])
+    return out, stats
+
+
+def _schemas():
+    from ..schemas import ERROR_SCHEMA, SIGNATURE_SCHEMA, schema_with_metadata
+    from ..schemas.tables import COARSE_FORMAT_VERSION
+
+    sig = schema_with_metadata(SIGNATURE_SCHEMA, "signatures", signature_version=SIGNATURE_FORMAT_VERSION, coarse_version=COARSE_FORMAT_VERSION)
+    err = schema_with_metadata(ERROR_SCHEMA, "errors", signature_version=SIGNATURE_FORMAT_VERSION)
+    return {"signatures": (sig, SIG_SORT), "errors": (err, ERR_SORT)}
+
+
+def _read_committed(directory: str) -> dict[str, list[dict]]:
+    from mocap_retrieval.pipelines import tables
+
+    return {t: tables.read_table(directory, t).to_pylist() for t in ("signatures", "errors")}
+
+
+def _write_staged(stage: str, generation: str, rows: dict[str, list[dict]]) -> None:
+    """One Parquet file per table (rows sorted as the batch sink sorts them), into the stage."""
+    import io
+
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    for table, (schema, sort_by) in _schemas().items():
+        rs = sorted(rows[table], key=lambda r: tuple("" if r.get(c) is None else str(r.get(c)) for c in sort_by))
+        t = pa.Table.from_pylist([{k: r.get(k) for k in schema.names} for r in rs], schema=schema)
+        buf = io.BytesIO()
+        pq.write_table(t, buf)
+        with FileSystems.create(FileSystems.join(stage, f"{table}-{generation}-00000-of-00001.parquet")) as f:
+            f.write(buf.getvalue())
+
+
+def commit_window(directory: str, items: Sequence[tuple[str, object]], window_end: float | None = None) -> dict:
+    """Merge one window's events and rows into the committed table of `directory` and commit a
+    new generation through `pipelines.tables.commit_tables` (nothing is written when the window
+    changes nothing and a table exists). Returns a summary."""
+    from mocap_retrieval.pipelines import tables
+    from mocap_retrieval.pipelines.index import write_normalization
+
+    merged, stats = merge_window(_read_committed(directory), items)
+    if not stats["changed"] and tables.read_manifest(directory) is not None:
+        return dict(stats, generation=None)
+    if not FileSystems.exists(directory):
+        FileSystems.mkdirs(directory)
+    generation = tables.new_generation()
+    stage = tables.staging_dir(directory, generation)
+    FileSystems.mkdirs(stage)
+    _write_staged(stage, generation, merged)
+    write_normalization(stage, generation)
+    extra = {"watch": {"window_end": window_end, "upserts": stats["upserts"], "deletes": stats["deletes"]}}
+    tables.commit_tables(directory, generation, extra=extra)
+    Metrics.counter(NAMESPACE, "commits").inc()
+    return dict(stats, generation=generation, signatures=len(merged["signatures"]), errors=len(merged["errors"]))
+
+
+class _CommitWindowFn(beam.DoFn):
+    def __init__(self, directory: str):
+        self.directory = directory
+
+    def process(self, element, w=beam.DoFn.WindowParam):
+        _, items = element
+        end = float(w.end) if hasattr(w, "end") and w.end.micros < 2**62 else None
+        summary = commit_window(self.directory, list(items), end)
+        summary["window_end"] = end
+        log.info("window ending %s: %s", end, summary)
+        yield summary
+
+
+class CommitWindows(beam.PTransform):
+    """("event", FileEvent) | ("signature"|"error", row) -> one committed generation per fixed
+    window of `commit_interval` seconds that changes the table; emits each commit's summary."""
+
+    def __init__(self, directory: str, commit_interval: float):
+        super().__init__()
+        self.directory = directory
+        self.commit_interval = float(commit_interval)
+
+    def expand(self, items):
+        return (
+            items
+            | "Window" >> beam.WindowInto(window.FixedWindows(self.commit_interval))
+            | "OneKey" >> beam.Map(lambda kr: ("commit", kr))
+            | "PerWindow" >> beam.GroupByKey()
+            | "Commit" >> beam.ParDo(_CommitWindowFn(self.directory))
+        )
+
+
+class WatchIndex(beam.PTransform):
+    """FileEvent -> committed table generations in `directory` (IndexFileEvents + CommitWindows)."""
+
+    def __init__(self, directory: str, commit_interval: float, labels=None, limits=None, reader_options=None, indexed_at=None):
+        super().__init__()
+        self.directory, self.commit_interval = directory, commit_interval
+        self.labels, self.limits, self.reader_options, self.indexed_at = labels, limits, reader_options, indexed_at
+
+    def expand(self, events):
+        return (
+            events
+            | "Index" >> IndexFileEvents(self.labels, self.limits, self.reader_options, self.indexed_at)
+            | "Commit" >> CommitWindows(self.directory, self.commit_interval)
+        )
