@@ -56,6 +56,9 @@ def build_parser() -> argparse.ArgumentParser:
     ix.add_argument("--indexed-at", default=None, help="ISO time to write as time_indexed (default: now)")
     ix.add_argument("--num-shards", type=int, default=0, help="output shards (0 = runner decides)")
     _add_limits(ix)
+    from .watch import add_watch_options  # streaming (README: Streaming)
+
+    add_watch_options(ix, pubsub=True)
 
     for name, help_text in (
         ("query", "rank index clips for query files (MoCap files; videos and 2D keypoints where supported)"),
@@ -84,6 +87,8 @@ def build_parser() -> argparse.ArgumentParser:
         q.add_argument("--model-dir", metavar="DIR", help="pose/lifter models (default: $MOCAP_RETRIEVAL_MODEL_DIR, ../shared/models, or the user cache filled by `models fetch`)")
         q.add_argument("--export-skeletons", metavar="DIR", help="write each video/keypoint reconstruction as BVH here")
         _add_limits(q)
+        if name == "query":
+            add_watch_options(q)
 
     fw = sub.add_parser("fit-weights", help="learn the 22 feature weights on labelled index clips (leave-one-performer-out MAP)")
     fw.add_argument("--index", required=True, metavar="DIR")
@@ -133,6 +138,11 @@ def main(argv: list[str] | None = None) -> int:
             indexed_at=datetime.datetime.fromisoformat(args.indexed_at) if args.indexed_at else None,
             num_shards=args.num_shards,
         )
+        if args.watch:  # streaming: one JSON line per commit, then a summary line
+            from .watch import run_watch_index, watch_options
+
+            run_watch_index(job, watch_options(args), options)
+            return 0
         summary = run_index(job, options)
         json.dump(summary, sys.stdout, indent=2, default=str)
         sys.stdout.write("\n")
@@ -158,6 +168,11 @@ def main(argv: list[str] | None = None) -> int:
             export_skeletons=args.export_skeletons,
             shortlist=getattr(args, "shortlist", None),
         )
+        if getattr(args, "watch", False):
+            from .watch import run_watch_query, watch_options
+
+            run_watch_query(job, watch_options(args), options)
+            return 0
         summary = (run_query if args.command == "query" else run_evaluate)(job, options)
         json.dump(summary, sys.stdout, indent=2, default=str)
         sys.stdout.write("\n")

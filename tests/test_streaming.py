@@ -158,8 +158,9 @@ def test_merge_window_latest_event_wins_and_late_upserts_do_not_overwrite():
 
 
 def test_snapshot_events_sibling_change_reindexes_its_folder():
-    prev = {"/d/s.asf": (1, 1.0), "/d/01.amc": (1, 1.0), "/e/02.amc": (1, 1.0)}
-    now = [FileInfo("/d/s.asf", 2, 2.0), FileInfo("/d/01.amc", 1, 1.0), FileInfo("/e/02.amc", 1, 1.0), FileInfo("/e/n.bvh", 1, 1.0)]
+    prev = {"/d/s.asf": (1, 1.0), "/d/01.amc": (1, 1.0), "/d/v.mp4": (1, 1.0), "/e/02.amc": (1, 1.0)}
+    now = [FileInfo("/d/s.asf", 2, 2.0), FileInfo("/d/01.amc", 1, 1.0), FileInfo("/d/v.mp4", 1, 1.0), FileInfo("/e/02.amc", 1, 1.0),
+           FileInfo("/e/n.bvh", 1, 1.0)]
     ev = snapshot_events(prev, now, 7.0)
     assert {(e.kind, e.path) for e in ev} == {(UPSERT, "/d/s.asf"), (UPSERT, "/d/01.amc"), (UPSERT, "/e/n.bvh")}
     assert {(e.kind, e.path) for e in snapshot_events(prev, now[1:], 8.0)} >= {(DELETE, "/d/s.asf")}
@@ -176,3 +177,42 @@ def test_gcs_notifications_become_events():
     d = gcs_notification_event(b"", dict(attrs, eventType="OBJECT_DELETE"))
     assert d.kind == DELETE and d.file is None
     assert gcs_notification_event(b"", dict(attrs, eventType="OBJECT_DELETE", overwrittenByGeneration="7")) is None
+
+
+def test_pipeline_form_on_the_direct_runner_runs_the_unbounded_graph(tmp_path):
+    """`index --watch --watch-form pipeline`: PeriodicImpulse listings -> events -> commits, the
+    whole unbounded graph, bounded by --max-duration (the DirectRunner runs it, but commits its
+    windows only when the impulse ends: see README, Streaming)."""
+    from mocap_retrieval.pipelines.watch import WatchOptions, run_watch_index
+
+    src, bursts = _bursts(tmp_path)
+    for b in bursts:
+        _land(src, b)
+    out = tmp_path / "index"
+    job = IndexJob(inputs=[str(src / "**")], output=str(out), indexed_at=T)
+    summary = run_watch_index(job, WatchOptions(poll_interval=0.5, commit_interval=1.0, max_duration=2.0, form="pipeline"))
+    assert summary["form"] == "pipeline" and summary["signatures"] == 5 and summary["errors"] == 2
+    batch = tmp_path / "batch"
+    run_index(IndexJob(inputs=[str(src / "**")], output=str(batch), indexed_at=T))
+    for table in ("signatures", "errors"):
+        assert _sorted(tables.read_table(str(out), table).to_pylist()) == _sorted(tables.read_table(str(batch), table).to_pylist())
+
+
+def test_dataflow_streaming_template_parameters_select_the_pipeline_form():
+    import importlib.util
+    from pathlib import Path
+
+    from mocap_retrieval.pipelines.cli import build_parser
+    from mocap_retrieval.pipelines.watch import _form, watch_options
+
+    spec = importlib.util.spec_from_file_location("launcher", Path(__file__).resolve().parents[1] / "deploy" / "dataflow" / "launcher.py")
+    launcher = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(launcher)
+    argv = launcher.build_argv(["--input=gs://b/mocap/**", "--output=gs://b/index", "--watch=true", "--commit_interval=300",
+                                "--pubsub_subscription=projects/p/subscriptions/mocap-landing"], environ={"MOCAP_RETRIEVAL_COMMAND": "index"})
+    args, beam_args = build_parser().parse_known_args(argv)
+    assert args.watch and args.commit_interval == 300 and args.pubsub_subscription == "projects/p/subscriptions/mocap-landing"
+    assert _form(PipelineOptions(beam_args), watch_options(args)) == "pipeline"
+    local = build_parser().parse_args(["index", "--input=x", "--output=y", "--watch"])
+    assert _form(PipelineOptions([]), watch_options(local)) == "driver"
+    assert _form(PipelineOptions(["--runner=FlinkRunner"]), watch_options(local)) == "pipeline"

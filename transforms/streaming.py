@@ -30,6 +30,7 @@ import json
 import logging
 import posixpath
 import re
+import threading
 import time
 from dataclasses import dataclass
 from typing import Iterable, Sequence
@@ -42,12 +43,13 @@ from apache_beam.transforms import userstate, window
 
 from .index import ERROR, SIBLING_SUFFIXES, SIGNATURE, ExpandClips, FileInfo, IndexClips, _match_pattern
 from .motion import Limits
+from .readers import format_for_name
 from .signature import SIGNATURE_FORMAT_VERSION
 
 __all__ = [
     "UPSERT", "DELETE", "EVENT", "FileEvent", "PollFileSnapshots", "SnapshotsToEvents", "snapshot_events",
     "gcs_notification_event", "GcsNotificationEvents", "IndexFileEvents", "CommitWindows", "WatchIndex",
-    "merge_window", "committed_stats",
+    "merge_window", "committed_stats", "commit_window", "list_files", "COMMITTING",
 ]
 
 UPSERT, DELETE, EVENT = "upsert", "delete", "event"
@@ -56,6 +58,7 @@ SIG_SORT = ("source_path", "clip_id")
 ERR_SORT = ("source_path", "stage", "error_kind", "message")
 
 log = logging.getLogger(__name__)
+COMMITTING = threading.Event()  # set while this process switches a table in
 
 
 @dataclass(frozen=True)
@@ -123,13 +126,13 @@ def committed_stats(directory: str) -> dict[str, tuple[int, float]]:
 
 def snapshot_events(previous: dict[str, tuple[int, float]], files: Sequence[FileInfo], poll_time: float) -> list[FileEvent]:
     """The upserts and deletes that turn listing `previous` into `files`. A changed skeleton/URDF
-    file (read beside the clips that need it) also re-indexes the other files in its folder."""
+    file also re-indexes the clips beside it that read it (AMC, DeepMimic)."""
     now = {f.path: f for f in files}
     events = [FileEvent(DELETE, p, poll_time) for p in sorted(set(previous) - set(now))]
     changed = {p for p, f in now.items() if previous.get(p) != (f.size, f.mtime)}
     dirs = {posixpath.dirname(p) for p in changed if p.lower().endswith(SIBLING_SUFFIXES)}
     if dirs:
-        changed |= {p for p in now if posixpath.dirname(p) in dirs}
+        changed |= {p for p in now if posixpath.dirname(p) in dirs and format_for_name(p) in ("amc", "deepmimic")}
     events += [FileEvent(UPSERT, p, poll_time, now[p]) for p in sorted(changed)]
     return events
 
@@ -355,7 +358,11 @@ def commit_window(directory: str, items: Sequence[tuple[str, object]], window_en
     _write_staged(stage, generation, merged)
     write_normalization(stage, generation)
     extra = {"watch": {"window_end": window_end, "upserts": stats["upserts"], "deletes": stats["deletes"]}}
-    tables.commit_tables(directory, generation, extra=extra)
+    COMMITTING.set()  # (a stop signal waits for the switch-over instead of interrupting it)
+    try:
+        tables.commit_tables(directory, generation, extra=extra)
+    finally:
+        COMMITTING.clear()
     Metrics.counter(NAMESPACE, "commits").inc()
     return dict(stats, generation=generation, signatures=len(merged["signatures"]), errors=len(merged["errors"]))
 
