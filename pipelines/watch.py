@@ -6,7 +6,8 @@ Two forms (README "Streaming"):
 * pipeline form (`--watch-form pipeline`, the default on every runner except the DirectRunner):
   ONE unbounded Beam pipeline, `PollFileSnapshots` (PeriodicImpulse) or `GcsNotificationEvents`
   (Pub/Sub) -> `SnapshotsToEvents` -> `WatchIndex` (transforms/streaming.py), run with
-  `--streaming`; each fixed window of `--commit-interval` seconds commits one generation.
+  `--streaming`; each fixed window of `--commit-interval` seconds commits one generation
+  (`query --watch`: `WatchQueries`, one appended results/errors file set per window).
 * driver form (`--watch-form driver`, the default on the DirectRunner, whose streaming mode runs
   neither PeriodicImpulse nor MatchContinuously in real time): this process lists the inputs
   every `--poll-interval` seconds and, when something changed and at least `--commit-interval`
@@ -307,6 +308,42 @@ def _query_pass(job, paths: list[str], options: PipelineOptions) -> dict:
     return {"generation": generation, "index_generation": index_generation, "files": names}
 
 
+def _query_pipeline_form(job, watch: WatchOptions, options: PipelineOptions) -> dict:
+    """One unbounded pipeline: listings -> new query files -> ranked against the index's current
+    generation -> rows appended per window of --commit-interval seconds."""
+    from mocap_retrieval.transforms.streaming import WatchQueries
+
+    from .query import load_weights
+
+    if watch.pubsub_subscription:
+        raise ValueError("query --watch takes no --pubsub-subscription")
+    options.view_as(StandardOptions).streaming = True
+    start = time.time()
+    stop = start + watch.max_duration if watch.max_duration else None
+    p = beam.Pipeline(options=options)
+    (
+        p
+        | "Poll" >> PollFileSnapshots(job.queries, watch.poll_interval, start=start, stop=stop)
+        | "Events" >> SnapshotsToEvents(job.output, seed="query")
+        | "Queries" >> WatchQueries(job.index, job.output, watch.commit_interval, load_weights(job.weights, job.config), job.top_k,
+                                    load_labels(job.labels), job.limits, job.reader_options, job.model_dir, job.exclude_self,
+                                    job.exclude_same_performer, job.shortlist)
+        | "Log" >> beam.Map(lambda s: _print(dict(s, event="append")))
+    )
+    result = p.run()
+    if stop is None and not _is_direct(options):
+        summary = {"event": "submitted", "output": job.output, "form": "pipeline"}
+        _print(summary)
+        return summary
+    result.wait_until_finish()
+    res = tables.read_table(job.output, "results")
+    summary = {"event": "stopped", "output": job.output, "form": "pipeline", "results": res.num_rows,
+               "queries": len(set(res.column("query_path").to_pylist())), "errors": tables.read_table(job.output, "errors").num_rows,
+               "seconds": round(time.time() - start, 2)}
+    _print(summary)
+    return summary
+
+
 def run_watch_query(job, watch: WatchOptions, options: PipelineOptions | None = None) -> dict:
     """`job`: a pipelines.query.QueryJob. Appends results-<gen>-*.parquet / errors-<gen>-*.parquet
     per pass to job.output (no _table.json there: the table is every such file; read it with
@@ -317,7 +354,7 @@ def run_watch_query(job, watch: WatchOptions, options: PipelineOptions | None = 
     if tables.read_manifest(job.output) is not None:
         raise ValueError(f"{job.output} holds a batch query table (_table.json); give query --watch its own output directory")
     if _form(options, watch) == "pipeline":
-        raise NotImplementedError("query --watch runs in the driver form (see README: Streaming); pass --watch-form driver")
+        return _query_pipeline_form(job, watch, options)
     start = time.time()
     state = _read_state(job.output)
     deadline = start + watch.max_duration if watch.max_duration else None

@@ -216,3 +216,83 @@ def test_dataflow_streaming_template_parameters_select_the_pipeline_form():
     local = build_parser().parse_args(["index", "--input=x", "--output=y", "--watch"])
     assert _form(PipelineOptions([]), watch_options(local)) == "driver"
     assert _form(PipelineOptions(["--runner=FlinkRunner"]), watch_options(local)) == "pipeline"
+
+
+def _query_index(tmp_path, n=6):
+    clips = tmp_path / "clips"
+    clips.mkdir()
+    for i in range(n):
+        np.save(clips / f"k{i}.npy", random_walk_clip(seed=100 + i, scale=0.01 * (1 + i % 3)))
+    run_index(IndexJob(inputs=[str(clips / "*")], output=str(tmp_path / "index"), indexed_at=T))
+    return clips, tmp_path / "index"
+
+
+def test_watch_queries_appends_ranked_rows_per_window_equal_to_a_batch_query(tmp_path):
+    from mocap_retrieval.pipelines.query import QueryJob, run_query
+    from mocap_retrieval.transforms.streaming import WatchQueries
+
+    clips, index = _query_index(tmp_path)
+    q = tmp_path / "queries"
+    q.mkdir()
+    listings = []
+    for names in (["q0.npy", "q1.npy"], ["q2.npy", "bad.bvh"]):
+        for n in names:
+            if n.endswith(".bvh"):
+                (q / n).write_bytes(b"HIERARCHY\nROOT")
+            else:
+                np.save(q / n, random_walk_clip(seed=int(n[1]) + 7))
+        listings.append(list_files([str(q / "*")]))
+    out = tmp_path / "matches"
+    out.mkdir()
+    with beam.Pipeline(options=_streaming_options()) as p:
+        (
+            p
+            | _stream_of_listings(listings, 10.0)
+            | SnapshotsToEvents()
+            | WatchQueries(str(index), str(out), 10.0, top_k=3, indexed_at=T)
+        )
+    files = sorted(x.name for x in out.glob("*.parquet"))
+    assert [f.split("-")[0] + "-" + f.split("-")[1] for f in files] == ["errors-w10", "results-w0", "results-w10"], files
+    batch = tmp_path / "batch"
+    run_query(QueryJob(index=str(index), queries=[str(q / "*")], output=str(batch), top_k=3))
+    key = lambda r: (r["query_path"], r["rank"])  # noqa: E731
+    got = sorted(tables.read_table(str(out), "results").to_pylist(), key=key)
+    assert got == sorted(tables.read_table(str(batch), "results").to_pylist(), key=key) and len(got) == 9
+    assert [e["error_kind"] for e in tables.read_table(str(out), "errors").to_pylist()] == \
+        [e["error_kind"] for e in tables.read_table(str(batch), "errors").to_pylist()]
+
+
+def test_ranking_picks_up_a_new_index_generation_without_restart(tmp_path):
+    from mocap_retrieval.transforms.query import query_from_row
+    from mocap_retrieval.transforms.streaming import _RankLatestIndexFn
+
+    clips, index = _query_index(tmp_path)
+    fn = _RankLatestIndexFn(str(index), top_k=None)
+    fn.setup()
+    q0 = query_from_row(tables.read_table(str(index), "signatures").to_pylist()[0])
+    first = list(fn.process(q0))
+    gen1 = fn.generation
+    assert len(first) == 6 and gen1 == tables.read_manifest(str(index))["generation"]
+    np.save(clips / "new.npy", random_walk_clip(seed=999))
+    run_index(IndexJob(inputs=[str(clips / "*")], output=str(index), incremental=True, indexed_at=T))
+    second = list(fn.process(q0))
+    assert fn.generation != gen1 and len(second) == 7
+    assert any(r["clip_path"].endswith("new.npy") for _, r in second)
+
+
+def test_query_pipeline_form_and_restart_does_not_rank_again(tmp_path):
+    from mocap_retrieval.pipelines.query import QueryJob
+    from mocap_retrieval.pipelines.watch import WatchOptions, run_watch_query
+
+    clips, index = _query_index(tmp_path)
+    q = tmp_path / "queries"
+    q.mkdir()
+    for i in range(2):
+        np.save(q / f"q{i}.npy", random_walk_clip(seed=50 + i))
+    job = QueryJob(index=str(index), queries=[str(q / "*")], output=str(tmp_path / "out"), top_k=2)
+    opts = WatchOptions(poll_interval=0.5, commit_interval=1.0, max_duration=1.5, form="pipeline")
+    first = run_watch_query(job, opts)
+    assert first["form"] == "pipeline" and first["queries"] == 2 and first["results"] == 4
+    np.save(q / "q2.npy", random_walk_clip(seed=52))
+    second = run_watch_query(job, opts)  # q0, q1 have rows already: only q2 is ranked
+    assert second["queries"] == 3 and second["results"] == 6

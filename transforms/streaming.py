@@ -7,6 +7,8 @@
     IndexFileEvents(labels, limits, ...)                   -> ("event", FileEvent) | ("signature"|"error", row)
     CommitWindows(output_dir, commit_interval)             -> one commit (tables.commit_tables) per window
     WatchIndex(output_dir, commit_interval, ...)           -> IndexFileEvents + CommitWindows
+    WatchQueries(index_dir, output, interval, ...)         -> ranked rows (the index's current
+                                                              generation), appended per window
 
 Windowing: every element keeps the event time of the file event it came from (the poll that saw
 the file, or the notification's publish time), so a file's rows land in the same fixed window
@@ -42,14 +44,14 @@ from apache_beam.metrics import Metrics
 from apache_beam.transforms import userstate, window
 
 from .index import ERROR, SIBLING_SUFFIXES, SIGNATURE, ExpandClips, FileInfo, IndexClips, _match_pattern
-from .motion import Limits
+from .motion import Limits, MotionError
 from .readers import format_for_name
 from .signature import SIGNATURE_FORMAT_VERSION
 
 __all__ = [
     "UPSERT", "DELETE", "EVENT", "FileEvent", "PollFileSnapshots", "SnapshotsToEvents", "snapshot_events",
     "gcs_notification_event", "GcsNotificationEvents", "IndexFileEvents", "CommitWindows", "WatchIndex",
-    "merge_window", "committed_stats", "commit_window", "list_files", "COMMITTING",
+    "merge_window", "committed_stats", "commit_window", "list_files", "COMMITTING", "WatchQueries", "WriteWindowedTables",
 ]
 
 UPSERT, DELETE, EVENT = "upsert", "delete", "event"
@@ -124,12 +126,27 @@ def committed_stats(directory: str) -> dict[str, tuple[int, float]]:
     return out
 
 
+SEEN = "*"  # a listing value: the path was handled, its stat is not known (seeded from query output)
+
+
+def ranked_paths(directory: str) -> dict[str, str]:
+    """{query path: SEEN} for every query with rows in an appended query output directory."""
+    import pyarrow.parquet as pq
+
+    out: dict[str, str] = {}
+    for table, col in (("results", "query_path"), ("errors", "container_path")):
+        for m in (FileSystems.match([FileSystems.join(directory, f"{table}-*.parquet")])[0].metadata_list if FileSystems.exists(directory) else []):
+            with FileSystems.open(m.path) as f:
+                out.update((p, SEEN) for p in pq.read_table(f, columns=[col]).column(0).to_pylist())
+    return out
+
+
 def snapshot_events(previous: dict[str, tuple[int, float]], files: Sequence[FileInfo], poll_time: float) -> list[FileEvent]:
     """The upserts and deletes that turn listing `previous` into `files`. A changed skeleton/URDF
     file also re-indexes the clips beside it that read it (AMC, DeepMimic)."""
     now = {f.path: f for f in files}
     events = [FileEvent(DELETE, p, poll_time) for p in sorted(set(previous) - set(now))]
-    changed = {p for p, f in now.items() if previous.get(p) != (f.size, f.mtime)}
+    changed = {p for p, f in now.items() if previous.get(p) not in ((f.size, f.mtime), SEEN)}
     dirs = {posixpath.dirname(p) for p in changed if p.lower().endswith(SIBLING_SUFFIXES)}
     if dirs:
         changed |= {p for p in now if posixpath.dirname(p) in dirs and format_for_name(p) in ("amc", "deepmimic")}
@@ -142,14 +159,17 @@ class _SnapshotDiffFn(beam.DoFn):
 
     LISTING = userstate.ReadModifyWriteStateSpec("listing", PickleCoder())
 
-    def __init__(self, output_dir: str | None):
-        self.output_dir = output_dir
+    def __init__(self, output_dir: str | None, seed: str = "index"):
+        self.output_dir, self.seed = output_dir, seed
 
     def process(self, element, listing=beam.DoFn.StateParam(LISTING)):
         _, (poll_time, files) = element
         previous = listing.read()
         if previous is None:  # first listing (or a restart): diff against what is committed
-            previous = committed_stats(self.output_dir) if self.output_dir else {}
+            if not self.output_dir:
+                previous = {}
+            else:
+                previous = committed_stats(self.output_dir) if self.seed == "index" else ranked_paths(self.output_dir)
         events = snapshot_events(previous, files, poll_time)
         listing.write({f.path: (f.size, f.mtime) for f in files})
         for e in events:
@@ -162,17 +182,19 @@ class SnapshotsToEvents(beam.PTransform):
 
     A stateful DoFn on one key (listings are small: path and stat per file); the first listing
     is compared with the committed table in `output_dir`, so a restart resumes (files committed
-    and unchanged are not indexed again, files that vanished meanwhile are deleted)."""
+    and unchanged are not indexed again, files that vanished meanwhile are deleted).
+    seed="query": `output_dir` is an appended query output; queries with rows there are not
+    ranked again (whatever their stat)."""
 
-    def __init__(self, output_dir: str | None = None):
+    def __init__(self, output_dir: str | None = None, seed: str = "index"):
         super().__init__()
-        self.output_dir = output_dir
+        self.output_dir, self.seed = output_dir, seed
 
     def expand(self, snapshots):
         return (
             snapshots
             | "OneKey" >> beam.Map(lambda s: ("listing", s)).with_output_types(tuple[str, object])
-            | "Diff" >> beam.ParDo(_SnapshotDiffFn(self.output_dir))
+            | "Diff" >> beam.ParDo(_SnapshotDiffFn(self.output_dir, self.seed))
         )
 
 
@@ -412,4 +434,154 @@ class WatchIndex(beam.PTransform):
             events
             | "Index" >> IndexFileEvents(self.labels, self.limits, self.reader_options, self.indexed_at)
             | "Commit" >> CommitWindows(self.directory, self.commit_interval)
+        )
+
+
+# ---------------------------------------------------------------------------------------------
+# Queries: rank as they arrive, against the index's current generation; windowed appends
+
+
+class _RankLatestIndexFn(beam.DoFn):
+    """Query | ("error", row) -> ("result", row)s | ("error", row), against the generation that
+    `index_dir/_table.json` names when the query arrives (reloaded when it changes, so index
+    commits are picked up without a restart). Whole index per worker (as RankQueries' whole-index
+    mode)."""
+
+    def __init__(self, index_dir: str, config="default", top_k: int | None = 10, exclude_self=False,
+                 exclude_same_performer=False, shortlist: int | None = None, indexed_at=None):
+        self.index_dir = index_dir
+        self.config, self.top_k, self.shortlist, self.indexed_at = config, top_k if top_k and top_k > 0 else None, shortlist, indexed_at
+        self.exclude_self, self.exclude_same_performer = exclude_self, exclude_same_performer
+        self.generation = None
+        self._stored = None
+
+    def _load(self):
+        from mocap_retrieval.pipelines import tables
+
+        from .store import StoredIndex, read_tables
+
+        for attempt in range(5):  # the generation can switch (and its files go) between the two reads
+            manifest = tables.read_manifest(self.index_dir) or {}
+            gen = manifest.get("generation")
+            if gen is not None and gen == self.generation:
+                return
+            try:
+                stored = StoredIndex(read_tables(tables.current_files(self.index_dir, "signatures"), FileSystems.open),
+                                     tables.read_normalization(self.index_dir))
+            except (FileNotFoundError, OSError):
+                time.sleep(0.2 * (attempt + 1))
+                continue
+            self._stored, self.generation = stored, gen
+            Metrics.counter(NAMESPACE, "index_loads").inc()
+            return
+        raise IOError(f"{self.index_dir}: could not read a consistent generation")
+
+    def process(self, item):
+        from .distance import resolve_config
+        from .query import Query, _candidates, _query_error, _result_rows
+
+        if not isinstance(item, Query):
+            yield item
+            return
+        self._load()
+        cfg = resolve_config(self.config)
+        try:
+            cands = _candidates(self._stored, item, cfg, self.top_k, self.exclude_self, self.exclude_same_performer, self.shortlist)
+        except ValueError as exc:
+            yield _query_error(item, MotionError("unsupported_format", str(exc)), self.indexed_at)
+            return
+        Metrics.counter(NAMESPACE, "queries").inc()
+        yield from _result_rows(item, cands, cfg.name)
+
+
+class _WriteWindowFn(beam.DoFn):
+    """One window's rows -> `<table>-w<window start>-<uuid>.parquet` per table with rows, each
+    written beside and renamed in whole (an append-only table)."""
+
+    def __init__(self, directory: str, specs: dict):
+        self.directory, self.specs = directory, specs
+
+    def process(self, element, w=beam.DoFn.WindowParam):
+        import io
+        import uuid
+
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        _, items = element
+        start = int(float(w.start)) if hasattr(w, "start") and abs(w.start.micros) < 2**62 else 0
+        by_kind: dict[str, list[dict]] = {}
+        for kind, row in items:
+            by_kind.setdefault(kind, []).append(row)
+        written = {}
+        for kind, rows in sorted(by_kind.items()):
+            name, schema, sort_by = self.specs[kind]
+            rows.sort(key=lambda r: tuple("" if r.get(c) is None else str(r.get(c)) for c in sort_by))
+            t = pa.Table.from_pylist([{k: r.get(k) for k in schema.names} for r in rows], schema=schema)
+            buf = io.BytesIO()
+            pq.write_table(t, buf)
+            final = f"{name}-w{start:d}-{uuid.uuid4().hex[:8]}.parquet"
+            tmp = FileSystems.join(self.directory, f".{final}.tmp")
+            with FileSystems.create(tmp) as f:
+                f.write(buf.getvalue())
+            FileSystems.rename([tmp], [FileSystems.join(self.directory, final)])
+            written[name] = {"file": final, "rows": len(rows)}
+        yield {"window_start": start, **written}
+
+
+class WriteWindowedTables(beam.PTransform):
+    """("result" | "error", row) -> per fixed window of `interval` seconds, one results and one
+    errors Parquet file appended to `directory`; emits each window's summary."""
+
+    def __init__(self, directory: str, interval: float, config_name: str = "default"):
+        super().__init__()
+        self.directory, self.interval, self.config_name = directory, float(interval), config_name
+
+    def expand(self, rows):
+        from ..schemas import ERROR_SCHEMA, RESULT_SCHEMA, schema_with_metadata
+        from .query import RESULT
+
+        specs = {
+            RESULT: ("results", schema_with_metadata(RESULT_SCHEMA, "results", config=self.config_name), ("query_path", "rank")),
+            ERROR: ("errors", schema_with_metadata(ERROR_SCHEMA, "errors"), ERR_SORT),
+        }
+        return (
+            rows
+            | "Window" >> beam.WindowInto(window.FixedWindows(self.interval))
+            | "OneKey" >> beam.Map(lambda kr: ("append", kr))
+            | "PerWindow" >> beam.GroupByKey()
+            | "Write" >> beam.ParDo(_WriteWindowFn(self.directory, specs))
+        )
+
+
+class WatchQueries(beam.PTransform):
+    """FileEvent -> ranked rows appended per window to `output` (upserted query files are read
+    like QueriesFromFiles reads them: MoCap, video, 2D keypoints; deletes are ignored)."""
+
+    def __init__(self, index_dir: str, output: str, interval: float, config="default", top_k=10, labels=None, limits=None,
+                 reader_options=None, model_dir=None, exclude_self=False, exclude_same_performer=False, shortlist=None, indexed_at=None):
+        super().__init__()
+        self.index_dir, self.output, self.interval = index_dir, output, interval
+        self.config, self.top_k, self.shortlist = config, top_k, shortlist
+        self.labels, self.limits, self.reader_options, self.model_dir = labels, limits or Limits(), reader_options or {}, model_dir
+        self.exclude_self, self.exclude_same_performer, self.indexed_at = exclude_self, exclude_same_performer, indexed_at
+
+    def expand(self, events):
+        from .distance import resolve_config
+        from .query import query_from_row
+
+        def to_query(kr):
+            return query_from_row(kr[1]) if kr[0] == SIGNATURE else (ERROR, dict(kr[1], stage="query:" + kr[1]["stage"]))
+
+        return (
+            events
+            | "Upserts" >> beam.Filter(lambda e: e.kind == UPSERT)
+            | "Files" >> beam.Map(lambda e: e.file)
+            | "ExpandClips" >> ExpandClips(self.limits, self.indexed_at, query_mode=True)
+            | "Spread" >> beam.Reshuffle()
+            | "ReadQueries" >> IndexClips(self.labels, self.limits, self.reader_options, self.indexed_at, query_mode=True, model_dir=self.model_dir)
+            | "ToQuery" >> beam.Map(to_query)
+            | "Rank" >> beam.ParDo(_RankLatestIndexFn(self.index_dir, self.config, self.top_k, self.exclude_self,
+                                                      self.exclude_same_performer, self.shortlist, self.indexed_at))
+            | "Append" >> WriteWindowedTables(self.output, self.interval, resolve_config(self.config).name)
         )
