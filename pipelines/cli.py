@@ -159,6 +159,9 @@ class IndexOptions(JobOptions):
         parser.add_argument("--num-shards", type=int, default=0, help="output shards (0 = runner decides)")
         _add_limits(parser)
         _add_verbose(parser)
+        from .watch import add_watch_options  # --watch ... (README: Streaming)
+
+        add_watch_options(parser, pubsub=True)
 
 
 def _add_query_args(parser, evaluate: bool) -> None:
@@ -185,6 +188,10 @@ def _add_query_args(parser, evaluate: bool) -> None:
     parser.add_argument("--export-skeletons", metavar="DIR", help="write each video/keypoint reconstruction as BVH here")
     _add_limits(parser)
     _add_verbose(parser)
+    if not evaluate:
+        from .watch import add_watch_options  # --watch ... (README: Streaming)
+
+        add_watch_options(parser)
 
 
 class QueryOptions(JobOptions):
@@ -518,7 +525,8 @@ def preflight(args, options: PipelineOptions) -> dict:
         _iso_time("--indexed-at", args.indexed_at)
         check_output_dir("--output", args.output)
         check_labels("--labels", args.labels)
-        found["inputs"] = check_patterns("--input", args.input)
+        # A watched folder may start empty: files are picked up as they land.
+        found["inputs"] = [] if getattr(args, "watch", False) else check_patterns("--input", args.input)
     elif args.command in ("query", "evaluate"):
         check_index("--index", args.index)
         check_output_dir("--output", args.output)
@@ -526,7 +534,7 @@ def preflight(args, options: PipelineOptions) -> dict:
             check_output_dir("--export-skeletons", args.export_skeletons)
         check_labels("--labels", args.labels)
         check_weights("--weights", args.weights, args.config)
-        found["queries"] = check_patterns("--queries", args.queries)
+        found["queries"] = [] if getattr(args, "watch", False) else check_patterns("--queries", args.queries)
         check_models(args, found["queries"], options)
         if getattr(args, "top_k", 0) is not None and getattr(args, "top_k", 0) < 0:
             raise UsageError("--top-k must be 0 (all) or more")
@@ -596,6 +604,11 @@ def _run(args, options: PipelineOptions) -> int:
             indexed_at=_iso_time("--indexed-at", args.indexed_at),
             num_shards=args.num_shards,
         )
+        if args.watch:  # streaming: one JSON line per commit, then a summary line
+            from .watch import run_watch_index, watch_options
+
+            run_watch_index(job, watch_options(args), options)
+            return 0
         _progress(f"index: {len(found['inputs'])} files matched by --input; reading and indexing them ...")
         summary = run_index(job, options)
         if as_json:
@@ -624,6 +637,11 @@ def _run(args, options: PipelineOptions) -> int:
             export_skeletons=args.export_skeletons,
             shortlist=getattr(args, "shortlist", None),
         )
+        if getattr(args, "watch", False):
+            from .watch import run_watch_query, watch_options
+
+            run_watch_query(job, watch_options(args), options)
+            return 0
         frames = _video_frames(found["queries"])
         video = f", {frames} video frames to track (about {max(1, round(frames / 25))} s)" if frames else ""
         _progress(f"{args.command}: {len(found['queries'])} query files matched by --queries{video}; ranking against {args.index} ...")
