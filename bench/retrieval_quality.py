@@ -181,6 +181,41 @@ def product_distances(data: Data, config, q, idx, sig_configs=SIG_CONFIGS, max_c
     return np.stack([clip_distances(clip(i), index, cfg) for i in q])
 
 
+def metric_fold_distances(data: Data, q, idx, params=None, sig_configs=SIG_CONFIGS, return_metric=False):
+    """The learned metric, NESTED: fitted (transforms/metric.fit_metric, the shipped defaults
+    unless `params`) on the fold's index clips only (their labels), calibrated on the fold's
+    index as the index job does, and the queries ranked by the product's MetricScorer (the
+    path `query` / `evaluate` take) against a RetrievalIndex of the fold's index with its own
+    normalization."""
+    from mocap_retrieval.transforms.distance import RetrievalIndex, fit_normalization
+    from mocap_retrieval.transforms.metric import MetricScorer, calibration_factor, feature_matrix, fit_metric
+    from mocap_retrieval.transforms.signature import Signature
+
+    all_sigs = {c: data.sigs(c) for c in sig_configs}
+
+    def clip(i):
+        return {c: (s[i] if isinstance(s[i], Signature) else None) for c, s in all_sigs.items()}
+
+    canon = all_sigs["canonical"]
+    have = np.array([isinstance(canon[i], Signature) for i in idx])
+    metric = fit_metric(feature_matrix([canon[i] for i in idx[have]]), data.labels[idx[have]], **(params or {}))
+    index = RetrievalIndex.from_signatures([clip(i) for i in idx])
+    norm = fit_normalization(index, configs=("default",))
+    index = RetrievalIndex(index.n, index.packed, index.members, norm)
+    metric.info["calibration"] = calibration_factor(metric, index, "default")
+    scorer = MetricScorer(metric, index, "default")
+    d = np.stack([scorer.distances(clip(i)) for i in q])
+    return (d, metric) if return_metric else d
+
+
+def score_other_sources(d, q, idx, data: Data, res: FoldResult, rng) -> None:
+    """As score_fold, each query ranked among the index clips of OTHER sources only."""
+    for r, qi in enumerate(q):
+        sel = data.sources[idx] != data.sources[qi]
+        if sel.any():
+            score_fold(d[r:r + 1, sel], q[r:r + 1], idx[sel], data, res, rng)
+
+
 # ------------------------------------------------------------------------------------------------
 # Canonical planes: D_F(l) between all clip pairs, exact for the unregistered layout
 
@@ -241,7 +276,8 @@ def nested_fit(sigs, planes, data: Data, idx, cfg, grid, rounds):
 # Final table
 
 
-def run_final(data: Data, nested: bool, grid, rounds, log=print, full=False, mirror=False, paper=True):
+def run_final(data: Data, nested: bool, grid, rounds, log=print, full=False, mirror=False, paper=True,
+              use_metric=True):
     """mirror: also the default config with `mirror` toggled (RetrievalConfig.mirror), with
     DEFAULT_WEIGHTS and with the SAME nested weights per fold as the shipped setting (the weight
     fit itself scores without mirror); paper=False skips the paper config."""
@@ -266,6 +302,7 @@ def run_final(data: Data, nested: bool, grid, rounds, log=print, full=False, mir
     variants = [("paper", "paper weights", RETRIEVAL_CONFIGS["paper"]),
                 ("default", "DEFAULT_WEIGHTS", default),
                 ("default", "nested fit", "nested"),
+                ("default + learned metric", "nested metric fit", "metric"),
                 ("default, name-free (generic)", "DEFAULT_WEIGHTS", name_free)]  # fmt: skip
     if not paper:
         variants = variants[1:]
@@ -275,16 +312,20 @@ def run_final(data: Data, nested: bool, grid, rounds, log=print, full=False, mir
     table = []
     for proto, folds_fn, pooled in (("(a) P1 HDM05 LOAO", folds_p1, False), ("(b) P2 cross-source LOPO", folds_p2, True)):
         for cname, wname, cfg in variants:
-            if isinstance(cfg, str) and (not nested or planes is None):
+            if isinstance(cfg, str) and cfg != "metric" and (not nested or planes is None):
+                continue
+            if cfg == "metric" and not use_metric:
                 continue
             if cname.startswith("default, name-free") and proto.startswith("(b)") and not full:
                 continue  # registered, ~1 s per query against 900 clips: P1 only unless --full
             t = time.perf_counter()
             rng = np.random.default_rng(0)
-            results = []
+            results, others = [], []
             for g, q, idx in folds_fn(data):
-                fr = FoldResult()
-                if isinstance(cfg, str):
+                fr, fo = FoldResult(), FoldResult()
+                if cfg == "metric":
+                    d = metric_fold_distances(data, q, idx)
+                elif isinstance(cfg, str):
                     use = toggled if cfg == "nested-toggled" else default
                     if (proto, g) not in fitted:
                         fitted[(proto, g)] = nested_fit(canon, planes, data, idx, default, grid, rounds)
@@ -298,22 +339,68 @@ def run_final(data: Data, nested: bool, grid, rounds, log=print, full=False, mir
                     d = product_distances(data, cfg, q, idx)
                 score_fold(d, q, idx, data, fr, rng)
                 results.append(fr)
+                if pooled:
+                    score_other_sources(d, q, idx, data, fo, np.random.default_rng(1))
+                    others.append(fo)
             s = summarise(results, pooled)
             s.update(protocol=proto, config=cname, weights=wname, seconds=time.perf_counter() - t)
+            if pooled:
+                perfs = set(data.performers.tolist())
+                s["other_map"] = summarise(others, True)["macro_map"]
+                s["map_dev"] = summarise_subset(results, set(SPLIT_A))
+                s["map_heldout"] = summarise_subset(results, perfs - set(SPLIT_A))
+                s["other_map_heldout"] = summarise_subset(others, perfs - set(SPLIT_A))
             table.append(s)
+            extra = (f"  other-source-only {s['other_map']:.3f}  dev half {s['map_dev']:.3f}  held-out half "
+                     f"{s['map_heldout']:.3f}" if pooled else "")
             log(f"  {proto:26s} {cname:30s} {wname:16s} MAP {s['macro_map']:.3f}  P@10 {s['p10']:.3f}  "
-                f"own {s['own']:.2f}  ({s['seconds']:.0f} s)", flush=True)
+                f"own {s['own']:.2f}{extra}  ({s['seconds']:.0f} s)", flush=True)
     return table
 
 
 def print_table(table, out=sys.stdout):
-    out.write("\n| protocol | config | weights | macro MAP | P@10 | own-source top10 | label-only oracle | random | queries | classes |\n")
-    out.write("|---|---|---|---|---|---|---|---|---|---|\n")
+    out.write("\n| protocol | config | weights | macro MAP | P@10 | own-source top10 | label-only oracle | random "
+              "| other-source-only MAP | MAP dev half (A) | MAP held-out half (B) | other-only held-out (B) "
+              "| queries | classes |\n")
+    out.write("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n")
     for s in table:
-        own = (f"{s['own']:.3f} | {s['oracle_own']:.3f} | {s['random_own']:.3f}" if s["protocol"].startswith("(b)")
-               else "- | - | -")
+        b = s["protocol"].startswith("(b)")
+        own = (f"{s['own']:.3f} | {s['oracle_own']:.3f} | {s['random_own']:.3f}" if b else "- | - | -")
+        halves = (f"{s['other_map']:.3f} | {s['map_dev']:.3f} | {s['map_heldout']:.3f} | {s['other_map_heldout']:.3f}"
+                  if b else "- | - | - | -")
         out.write(f"| {s['protocol']} | {s['config']} | {s['weights']} | {s['macro_map']:.3f} | {s['p10']:.3f} | "
-                  f"{own} | {s['n_queries']} | {s['n_classes']} |\n")
+                  f"{own} | {halves} | {s['n_queries']} | {s['n_classes']} |\n")
+
+
+def run_metric_dev(data: Data, log=print) -> list[dict]:
+    """How the metric's hyper-parameters were chosen: cross-source leave-one-performer-out
+    INSIDE the development half only (the performers of SPLIT_A: queries, index and metric fit
+    all from split A, the metric fitted per fold without the query's performer). Split B is
+    never read here."""
+    import itertools
+
+    from mocap_retrieval.transforms.metric import feature_matrix, fit_metric
+
+    canon = data.sigs("canonical")
+    x = feature_matrix(canon)
+    dev = np.isin(data.performers, SPLIT_A)
+    rows = []
+    for tr, pca, shr in itertools.product(("none", "ssqrt"), (100, 200, 300, 400), (0.03, 0.1, 0.2, 0.4)):
+        rng = np.random.default_rng(0)
+        res = []
+        for p in sorted(set(data.performers[dev].tolist())):
+            q = np.flatnonzero(dev & (data.performers == p))
+            idx = np.flatnonzero(dev & (data.performers != p))
+            m = fit_metric(x[idx], data.labels[idx], pca_dims=pca, shrinkage=shr, transform=tr)
+            e = m.embed_matrix(x)
+            d = np.stack([m.distances(e[i], e[idx]) for i in q])
+            fr = FoldResult()
+            score_fold(d, q, idx, data, fr, rng)
+            res.append(fr)
+        s = summarise(res, True)
+        rows.append({"transform": tr, "pca": pca, "shrinkage": shr, **s})
+        log(f"  dev  {tr:6s} pca {pca:4d} shrinkage {shr:.2f}  MAP {s['macro_map']:.3f}  own {s['own']:.3f}", flush=True)
+    return rows
 
 
 # ------------------------------------------------------------------------------------------------
@@ -426,6 +513,9 @@ def main(argv=None):
     ap.add_argument("--mirror", action="store_true",
                     help="also the default config with RetrievalConfig.mirror toggled (final table and --experiments)")
     ap.add_argument("--no-paper", action="store_true", help="skip the paper config in the final table")
+    ap.add_argument("--no-metric", action="store_true", help="skip the learned metric (transforms/metric.py)")
+    ap.add_argument("--metric-dev", action="store_true",
+                    help="the development-half grid that fixed the metric's hyper-parameters (split A only)")
     args = ap.parse_args(argv)
     from mocap_retrieval.transforms.signature import SIGNATURE_FORMAT_VERSION
     from mocap_retrieval.transforms.weights import DEFAULT_GRID
@@ -436,14 +526,19 @@ def main(argv=None):
     print(f"retrieval quality: {len(data.rows)} labelled clips, {len(set(data.performers))} performers, "
           f"{len(set(data.labels))} classes; signatures {SIGNATURE_FORMAT_VERSION}; cache {cache}")
     t = time.perf_counter()
-    if args.experiments:
+    if args.metric_dev:
+        rows = run_metric_dev(data)
+        best = max(rows, key=lambda r: r["macro_map"])
+        print(f"\nbest on the development half: transform {best['transform']}, pca {best['pca']}, "
+              f"shrinkage {best['shrinkage']} (MAP {best['macro_map']:.3f})")
+    elif args.experiments:
         variants = experiments()[:1] if args.mirror else experiments()  # --mirror: the shipped variant only
         rows = run_experiments(data, variants, DEFAULT_GRID, args.rounds, nested=not args.no_nested,
                                mirror=args.mirror)
         print_experiments(rows)
     else:
         table = run_final(data, not args.no_nested, DEFAULT_GRID, args.rounds, full=args.full, mirror=args.mirror,
-                          paper=not args.no_paper)
+                          paper=not args.no_paper, use_metric=not args.no_metric)
         print_table(table)
     print(f"\ntotal {time.perf_counter() - t:.0f} s")
 

@@ -42,7 +42,8 @@ from _common import average_precision, cache_dir, cached_motion, cached_video_po
 
 ACTORS = ("bd", "bk", "dg")
 VIEWS = ("front", "back", "left", "right")
-CONFIGS = ["paper", "default"]  # --mirror appends the default config with RetrievalConfig.mirror toggled
+METRIC = "learned"  # the default config with the index's learned metric (transforms/metric.py), fitted per fold
+CONFIGS = ["paper", "default", METRIC]  # --mirror appends the default config with RetrievalConfig.mirror toggled
 SIG_CONFIGS = ("paper", "generic", "canonical")
 _EXTRA_CONFIGS: dict = {}  # name -> RetrievalConfig for bench-only variants (--mirror)
 
@@ -80,6 +81,17 @@ def load_mocap(shared: Path, cache: Path):
             out.append(dict(path=str(p.resolve()), rel=r["path"], label=r["label"], actor=actor, motion=m,
                             sigs=compute_signatures(m, SIG_CONFIGS)))  # fmt: skip
     return out
+
+
+def load_whole_index(shared: Path, cache: Path):
+    """Every labelled clip of shared/data/mocap/manifest.csv (the mixed archive a user would
+    have): dicts (rel, label, performer, source, sigs), signatures from the bench cache."""
+    from _clips import cached_signatures, read_manifest
+
+    rows = read_manifest(shared)
+    per = {c: cached_signatures(shared, rows, cache, c) for c in SIG_CONFIGS}
+    return [dict(rel=r["path"], label=r["label"], performer=r["performer"], source=r["source"],
+                 sigs={c: per[c][i] for c in SIG_CONFIGS}) for i, r in enumerate(rows)]
 
 
 def load_videos(shared: Path, cache: Path, views, limit, log=print, options=None):
@@ -127,27 +139,49 @@ def load_videos(shared: Path, cache: Path, views, limit, log=print, options=None
 
 
 class Fold:
-    """Index of the MoCap clips of every actor except `actor`, normalised on those clips only."""
+    """Index of the MoCap clips of every actor except `actor` (or the given clips), normalised on
+    those clips only; the learned metric (METRIC column) fitted on those clips' labels only, as
+    `index --labels` does (transforms/metric.fit_metric + calibration), and applied by the
+    product's MetricScorer."""
 
-    def __init__(self, actor, mocap):
+    def __init__(self, actor, mocap, clips=None):
         from mocap_retrieval.transforms.distance import RetrievalIndex, fit_normalization
+        from mocap_retrieval.transforms.metric import MetricScorer, calibration_factor, feature_matrix, fit_metric
+        from mocap_retrieval.transforms.signature import Signature
 
         self.actor = actor
-        self.clips = [c for c in mocap if c["actor"] != actor]
+        self.clips = clips if clips is not None else [c for c in mocap if c["actor"] != actor]
         sigs = [{k: v for k, v in c["sigs"].items() if not isinstance(v, Exception)} for c in self.clips]
         self.labels = [c["label"] for c in self.clips]
-        self.norm = fit_normalization(RetrievalIndex.from_signatures(sigs), configs=[_cfg(c) for c in CONFIGS])
+        self.norm = fit_normalization(RetrievalIndex.from_signatures(sigs), configs=[_cfg(c) for c in CONFIGS if c != METRIC])
         self.index = RetrievalIndex.from_signatures(sigs, normalization=self.norm)
+        have = [i for i, s in enumerate(sigs) if isinstance(s.get("canonical"), Signature)]
+        self.metric = fit_metric(feature_matrix([sigs[i]["canonical"] for i in have]), [self.labels[i] for i in have])
+        self.metric.info["calibration"] = calibration_factor(self.metric, self.index, "default")
+        self.scorer = MetricScorer(self.metric, self.index, "default")
 
-    def ap(self, sigs, label, config) -> float:
-        from mocap_retrieval.transforms.distance import rank
+    def distances(self, sigs, config):
+        from mocap_retrieval.transforms.distance import clip_distances
 
         q = {k: v for k, v in sigs.items() if not isinstance(v, Exception)}
+        if config == METRIC:
+            return self.scorer.distances(q)
+        return clip_distances(q, self.index, _cfg(config))
+
+    def ranked(self, sigs, config, k=None):
+        """Labels of the index clips best first (None for incomparable ones); ValueError if the
+        query has no comparable signature."""
+        from mocap_retrieval.transforms.distance import _order
+
+        d = self.distances(sigs, config)
+        order = _order(d, k)
+        return [self.labels[i] if np.isfinite(d[i]) else None for i in order]
+
+    def ap(self, sigs, label, config) -> float:
         try:
-            order, d = rank(q, self.index, _cfg(config))
+            ranked = self.ranked(sigs, config)
         except ValueError:  # no comparable signature: the query retrieves nothing
             return 0.0
-        ranked = [self.labels[i] if np.isfinite(x) else None for i, x in zip(order, d)]
         ap = average_precision(ranked, label, n_relevant=self.labels.count(label))
         return 0.0 if ap is None else ap
 
@@ -395,6 +429,7 @@ def main(argv=None) -> int:
                     help="VideoOptions.lr_flip_ratio (left/right flip repair, 0 = off; default: as shipped)")
     ap.add_argument("--mirror", action="store_true",
                     help="add a column: the default config with RetrievalConfig.mirror toggled")
+    ap.add_argument("--no-whole", action="store_true", help="skip the whole-shared-index table")
     args = ap.parse_args(argv)
     if args.mirror:
         add_mirror_variant()
@@ -436,6 +471,17 @@ def main(argv=None) -> int:
     order = list(sets)
     print_table("Macro MAP, leave-one-actor-out (index: the other two actors' MoCap; mean of the 3 folds)",
                 table, order)  # fmt: skip
+    wsets = {k: v for k, v in sets.items() if k != "mocap all clips (P1)"}
+    if not args.no_whole:
+        whole = load_whole_index(shared, cache)
+        wfolds = {a: Fold(a, None, clips=[c for c in whole if c["performer"] != f"hdm05_{a}"]) for a in ACTORS}
+        wtable = evaluate(wfolds, wsets)
+        print_table(f"Macro MAP against the WHOLE shared index (every labelled clip of {len(whole)} minus the query "
+                    "actor's: a mixed archive; metric and normalization fitted on that index)", wtable, list(wsets))
+        result_whole = {f"{s}|{c}": {"map": v[0], "folds": v[1], "classes": v[2], "n": v[3]}
+                        for (s, c), v in wtable.items()}
+    else:
+        result_whole = None
     if failed:
         print(f"\n{len(failed)} videos without a signature (AP 0): {failed}")
 
@@ -456,7 +502,7 @@ def main(argv=None) -> int:
             print(f"  {s} | {c}: macro MAP {m:.4f}  (folds {', '.join(f'{a} {pf[a]:.4f}' for a in pf)}; {n} queries)")
 
     result = {"table": {f"{s}|{c}": {"map": v[0], "folds": v[1], "classes": v[2], "n": v[3]}
-                        for (s, c), v in table.items()}}  # fmt: skip
+                        for (s, c), v in table.items()}, "whole_index": result_whole}  # fmt: skip
 
     if args.diagnose:
         print("\n== Diagnosis: each video against the MoCap clip it was rendered from ==")

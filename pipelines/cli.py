@@ -55,6 +55,7 @@ def build_parser() -> argparse.ArgumentParser:
     ix.add_argument("--amc-fps", type=float, default=None, help="frame rate of AMC files (default: from a _<fps>.amc suffix, else 120)")
     ix.add_argument("--indexed-at", default=None, help="ISO time to write as time_indexed (default: now)")
     ix.add_argument("--num-shards", type=int, default=0, help="output shards (0 = runner decides)")
+    ix.add_argument("--metric", default="auto", choices=["auto", "none"], help="learned metric from --labels (auto: when they cover enough classes; see README)")
     _add_limits(ix)
 
     for name, help_text in (
@@ -74,6 +75,7 @@ def build_parser() -> argparse.ArgumentParser:
                                 f"(K omitted: {DEFAULT_SHORTLIST}); default: exact search on every clip")
         q.add_argument("--config", default="default", choices=["default", "paper"], help="retrieval configuration (default: %(default)s)")
         q.add_argument("--weights", metavar="FILE", help="feature weights JSON from `fit-weights`")
+        q.add_argument("--metric", default="auto", choices=["auto", "none"], help="auto: the index's learned metric when it has one; none: without it")
         q.add_argument("--labels", metavar="CSV", required=(name == "evaluate"), help="labels CSV for the queries (path,label[,performer][,source])")
         q.add_argument("--exclude-self", action="store_true", help="drop index clips with the query's content or path")
         q.add_argument("--exclude-same-performer", action="store_true", help="drop index clips of the query's performer (labels CSV column performer)")
@@ -132,6 +134,7 @@ def main(argv: list[str] | None = None) -> int:
             reader_options=_reader_options(args),
             indexed_at=datetime.datetime.fromisoformat(args.indexed_at) if args.indexed_at else None,
             num_shards=args.num_shards,
+            metric=args.metric,
         )
         summary = run_index(job, options)
         json.dump(summary, sys.stdout, indent=2, default=str)
@@ -157,6 +160,7 @@ def main(argv: list[str] | None = None) -> int:
             model_dir=args.model_dir,
             export_skeletons=args.export_skeletons,
             shortlist=getattr(args, "shortlist", None),
+            metric=args.metric,
         )
         summary = (run_query if args.command == "query" else run_evaluate)(job, options)
         json.dump(summary, sys.stdout, indent=2, default=str)

@@ -45,6 +45,7 @@ class IndexJob:
     reader_options: dict = field(default_factory=dict)
     indexed_at: datetime.datetime | None = None
     num_shards: int = 0
+    metric: str = "auto"  # "auto": fit the learned metric when --labels cover enough classes; "none"
 
 
 class ReadExistingRows(beam.PTransform):
@@ -87,9 +88,11 @@ def build_index_pipeline(p: beam.Pipeline, job: IndexJob, generation: str):
     return rows
 
 
-def write_normalization(stage: str, generation: str) -> dict:
+def write_normalization(stage: str, generation: str, metric: str = "none") -> dict:
     """Per-feature scales (and the generic->canonical calibration) of the staged signature
-    table, written beside it as normalization-<generation>.json; committed with the table."""
+    table, written beside it as normalization-<generation>.json; committed with the table.
+    metric="auto": also the learned metric (transforms/metric.py) on the table's labelled rows,
+    as metric-<generation>.npz, when the labels cover enough classes."""
     import json
 
     from mocap_retrieval.transforms.distance import normalization_from_tables
@@ -97,6 +100,13 @@ def write_normalization(stage: str, generation: str) -> dict:
     files = sorted(m.path for m in FileSystems.match([FileSystems.join(stage, "signatures-*.parquet")])[0].metadata_list)
     norm = normalization_from_tables(files, open_file=FileSystems.open)
     norm["generation"] = generation
+    if metric == "auto":
+        from mocap_retrieval.transforms.metric import fit_metric_from_tables, metric_path, save_metric
+
+        fitted, why = fit_metric_from_tables(files, FileSystems.open, norm)
+        norm["metric"] = why
+        if fitted is not None:
+            save_metric(fitted, metric_path(stage, generation), generation)
     with FileSystems.create(FileSystems.join(stage, f"normalization-{generation}.json")) as f:
         f.write(json.dumps(norm, indent=1, sort_keys=True).encode("utf-8"))
     return norm
@@ -121,7 +131,7 @@ def run_index(job: IndexJob, pipeline_options: PipelineOptions | None = None) ->
     with beam.Pipeline(options=options) as p:
         build_index_pipeline(p, job, generation)
     result = p.result if hasattr(p, "result") else None
-    write_normalization(tables.staging_dir(job.output, generation), generation)
+    write_normalization(tables.staging_dir(job.output, generation), generation, job.metric if job.labels else "none")
     manifest = tables.commit_tables(job.output, generation)
     seconds = time.perf_counter() - start
     sig = tables.read_table(job.output, "signatures")

@@ -43,6 +43,7 @@ class QueryJob:
     model_dir: str | None = None
     export_skeletons: str | None = None
     shortlist: int | None = None  # K of the coarse stage (transforms/coarse.py); None = exact search
+    metric: str = "auto"  # "auto": the index's learned metric when it has one (transforms/metric.py); "none"
 
 
 def load_weights(path: str | None, config):
@@ -64,6 +65,9 @@ def build_query_pipeline(p: beam.Pipeline, job: QueryJob, generation: str):
         raise FileNotFoundError(f"no signature table in {job.index}")
     config = load_weights(job.weights, job.config)
     normalization = tables.read_normalization(job.index)
+    if job.metric not in ("auto", "none"):
+        raise ValueError(f"metric must be 'auto' or 'none', not {job.metric!r}")
+    metric = tables.read_metric(job.index) if job.metric == "auto" else None
     manifest = tables.read_manifest(job.index) or {}
     now = datetime.datetime.now(datetime.timezone.utc).replace(microsecond=0)
     # Resolved on each worker (explicit dir, else $MOCAP_RETRIEVAL_MODEL_DIR, ../shared/models,
@@ -86,6 +90,7 @@ def build_query_pipeline(p: beam.Pipeline, job: QueryJob, generation: str):
         force_mode=job.force_mode,
         index_token=manifest.get("generation", job.index),
         shortlist=job.shortlist,
+        metric=metric,
     )
     from mocap_retrieval.transforms.sinks import TableSpec, WriteTables
 

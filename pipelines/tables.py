@@ -20,7 +20,7 @@ from apache_beam.io.filesystems import FileSystems
 
 __all__ = [
     "new_generation", "staging_dir", "commit_tables", "current_files", "read_table", "read_manifest",
-    "read_normalization", "table_rows",
+    "read_normalization", "read_metric", "table_rows",
 ]
 
 MANIFEST = "_table.json"
@@ -81,6 +81,10 @@ def commit_tables(directory: str, generation: str, extra: dict | None = None, ta
     if FileSystems.exists(staged_norm):
         FileSystems.rename([staged_norm], [FileSystems.join(directory, norm_name)])
         manifest["normalization"] = norm_name
+    metric_name = f"metric-{generation}.npz"  # the learned metric of the same generation (transforms/metric.py)
+    if FileSystems.exists(FileSystems.join(stage, metric_name)):
+        FileSystems.rename([FileSystems.join(stage, metric_name)], [FileSystems.join(directory, metric_name)])
+        manifest["metric"] = metric_name
     manifest.update(extra or {})
     tmp = FileSystems.join(directory, f".{MANIFEST}.{generation}")
     with FileSystems.create(tmp) as f:
@@ -91,6 +95,9 @@ def commit_tables(directory: str, generation: str, extra: dict | None = None, ta
     old_norm = old_manifest.get("normalization")
     if old_norm and old_norm != manifest.get("normalization"):
         stale.append(FileSystems.join(directory, old_norm))
+    old_metric = old_manifest.get("metric")
+    if old_metric and old_metric != manifest.get("metric"):
+        stale.append(FileSystems.join(directory, old_metric))
     if stale:
         FileSystems.delete(stale)
     try:
@@ -112,6 +119,18 @@ def read_normalization(directory: str) -> dict | None:
         return None
     with FileSystems.open(FileSystems.join(directory, name)) as f:
         return json.loads(f.read().decode("utf-8"))
+
+
+def read_metric(directory: str):
+    """The learned metric committed with the signature table (transforms/metric.py), or None
+    when the table has none (indexed without labels, or --metric none)."""
+    manifest = _read_manifest(directory) or {}
+    name = manifest.get("metric")
+    if not name:
+        return None
+    from mocap_retrieval.transforms.metric import load_metric
+
+    return load_metric(FileSystems.join(directory, name), expect_generation=manifest.get("generation"))
 
 
 def table_rows(directory: str, table: str = "signatures") -> int:

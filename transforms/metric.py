@@ -72,7 +72,7 @@ METRIC_FORMAT_VERSION = "mocap-metric/1"
 CANONICAL_PAIRS = 120
 N_STATS = N_FEATURES - 1  # features 1..21
 # Fixed on the development split only (bench/retrieval_quality.py --metric-dev): see README.
-DEFAULT_PCA_DIMS = 200
+DEFAULT_PCA_DIMS = 400
 DEFAULT_SHRINKAGE = 0.1
 DEFAULT_TRANSFORM = "ssqrt"
 # `--metric auto` fits only when the labels cover at least MIN_CLASSES classes with at least
@@ -161,9 +161,10 @@ class Metric:
 
     @staticmethod
     def distances(query: np.ndarray, embedded: np.ndarray) -> np.ndarray:
-        """1 - cosine of one embedded query [k] to embedded clips [N, k], float64 [N]."""
-        d = 1.0 - embedded.astype(np.float64) @ np.asarray(query, dtype=np.float64).reshape(-1)
-        return np.maximum(d, 0.0)
+        """1 - cosine of one embedded query [k] to embedded (unit) clips [N, k], float64 [N],
+        computed as |e_k - e_q|^2 / 2 (equal for unit vectors; exactly 0 for identical ones)."""
+        diff = np.asarray(embedded, dtype=np.float64) - np.asarray(query, dtype=np.float64).reshape(1, -1)
+        return 0.5 * np.einsum("ij,ij->i", diff, diff)
 
     def arrays(self) -> dict[str, np.ndarray]:
         return {"mean": self.mean, "std": self.std, "projection": self.projection, "center": self.center}
@@ -177,6 +178,22 @@ class Metric:
             h.update(a.tobytes())
         h.update(json.dumps([self.transform, self.signature, self.signature_version]).encode())
         return h.hexdigest()
+
+
+def _principal_axes(xc: np.ndarray, k: int) -> np.ndarray:
+    """The k leading principal axes [k, D] of centred rows xc [n, D] (through the n x n Gram
+    matrix when n < D: the same axes as an SVD, much cheaper for n << D)."""
+    from scipy.linalg import eigh
+
+    n, d = xc.shape
+    if n < d:
+        g = xc @ xc.T
+        evals, u = eigh(g)
+        top = np.argsort(evals)[::-1][:k]
+        sv = np.sqrt(np.maximum(evals[top], 1e-300))
+        return (xc.T @ u[:, top] / sv).T
+    _, _, vt = np.linalg.svd(xc, full_matrices=False)
+    return vt[:k]
 
 
 def metric_eligible(labels: Sequence[str | None], min_classes: int = MIN_CLASSES,
@@ -195,11 +212,16 @@ def metric_eligible(labels: Sequence[str | None], min_classes: int = MIN_CLASSES
 
 def fit_metric(x: np.ndarray | Sequence[Signature], labels: Sequence[str], *, pca_dims: int = DEFAULT_PCA_DIMS,
                shrinkage: float = DEFAULT_SHRINKAGE, transform: str = DEFAULT_TRANSFORM,
-               min_per_class: int = MIN_PER_CLASS, extra: np.ndarray | None = None) -> Metric:
+               min_per_class: int = MIN_PER_CLASS, extra: np.ndarray | None = None,
+               noise: tuple[np.ndarray, np.ndarray] | None = None, noise_weight: float = 1.0) -> Metric:
     """Fit the metric on labelled clips: x [N, 2520] (feature_matrix) or canonical signatures,
     labels [N]. Classes with fewer than `min_per_class` clips are left out of the fit (they are
     still embedded). `extra` (optional [M, 2520]) adds unlabelled rows to the standardisation
-    and the PCA only. Deterministic (SVD / eigh, sign-fixed)."""
+    and the PCA only. `noise` (optional (clean [M, 2520], degraded [M, 2520]) raw features of
+    clips and degraded views of them): the covariance of (degraded - clean) in the metric's
+    standardised PCA space, times `noise_weight`, is added to the within-class covariance, so
+    the metric also whitens the directions the degradation moves a clip along (and the
+    degraded rows join the PCA). Deterministic (eigh / SVD, sign-fixed)."""
     from scipy.linalg import eigh
 
     if not isinstance(x, np.ndarray):
@@ -219,7 +241,16 @@ def fit_metric(x: np.ndarray | Sequence[Signature], labels: Sequence[str], *, pc
         raise ValueError("fitting a metric needs at least two classes with enough labelled clips")
     xt = FEATURE_TRANSFORMS[transform](x[keep])
     y = labels[keep]
-    base = xt if extra is None else np.concatenate([xt, FEATURE_TRANSFORMS[transform](np.asarray(extra, np.float64))])
+    tf = FEATURE_TRANSFORMS[transform]
+    parts = [xt]
+    if extra is not None:
+        parts.append(tf(np.asarray(extra, np.float64)))
+    if noise is not None:
+        n_clean, n_deg = (tf(np.asarray(a, np.float64)) for a in noise)
+        if n_clean.shape != n_deg.shape:
+            raise ValueError("noise pairs differ in shape")
+        parts.append(n_deg)
+    base = np.concatenate(parts) if len(parts) > 1 else xt
     mean = base.mean(axis=0)
     std = base.std(axis=0)
     std = np.where(np.isfinite(std) & (std > STD_FLOOR), std, 1.0)
@@ -227,8 +258,7 @@ def fit_metric(x: np.ndarray | Sequence[Signature], labels: Sequence[str], *, pc
     zb = (base - mean) / std
     # PCA (on all fit rows), deterministic signs
     k = int(min(pca_dims, zb.shape[0] - 1, zb.shape[1]))
-    _, sv, vt = np.linalg.svd(zb - zb.mean(axis=0), full_matrices=False)
-    vt = vt[:k]
+    vt = _principal_axes(zb - zb.mean(axis=0), k)
     vt *= np.where(vt[np.arange(k), np.argmax(np.abs(vt), axis=1)] < 0, -1.0, 1.0)[:, None]
     p = z @ vt.T  # [n, k]
     # shrinkage LDA in PCA space
@@ -238,6 +268,9 @@ def fit_metric(x: np.ndarray | Sequence[Signature], labels: Sequence[str], *, pc
     priors = np.bincount(cls_index, minlength=classes.size) / n
     resid = p - means[cls_index]
     sw = resid.T @ resid / n
+    if noise is not None and noise_weight > 0:
+        dn = ((n_deg - n_clean) / std) @ vt.T
+        sw = sw + noise_weight * (dn.T @ dn / dn.shape[0])
     # shrink the within-class covariance on its correlation scale (as scikit-learn's `shrinkage`)
     sd = np.sqrt(np.maximum(np.diag(sw), 1e-12))
     corr = sw / np.outer(sd, sd)
@@ -256,6 +289,8 @@ def fit_metric(x: np.ndarray | Sequence[Signature], labels: Sequence[str], *, pc
         "method": "standardise, PCA, shrinkage LDA, cosine",
         "pca_dims": k, "shrinkage": float(shrinkage), "transform": transform,
         "n_clips": int(n), "n_extra": 0 if extra is None else int(np.asarray(extra).shape[0]),
+        "n_noise_pairs": 0 if noise is None else int(n_clean.shape[0]),
+        "noise_weight": float(noise_weight) if noise is not None else 0.0,
         "n_classes": int(classes.size), "classes": [str(c) for c in classes],
         "dims": int(projection.shape[1]), "min_per_class": int(min_per_class),
         "lda_eigenvalues": [float(v) for v in evals[order]],
@@ -324,3 +359,189 @@ def load_metric(path: str, expect_generation: str | None = None) -> Metric:
 
     with FileSystems.open(path) as f:
         return metric_from_bytes(f.read(), expect_generation)
+
+
+# --------------------------------------------------------------------------------------------
+# Ranking in metric space
+
+
+def calibration_factor(metric: Metric, index, config="default", max_clips: int = 40) -> dict:
+    """How fallback distances join the metric's scale: median(metric D) / median(the config's
+    primary distance) over the pairs (a < b) of up to `max_clips` index clips that have the
+    metric's signature (evenly spaced in index order: deterministic). The config's fallback
+    distance is already calibrated onto its primary scale (`distance.clip_distances`), so this
+    one factor puts it on the metric's scale."""
+    from .distance import distances, resolve_config
+
+    cfg = resolve_config(config)
+    sig = metric.signature
+    entry = {"factor": None, "n_pairs": 0,
+             "method": "median(metric distance) / median(primary distance) over index pairs"}
+    if sig not in index.packed or cfg.signature != sig:
+        return entry
+    p = index.packed[sig]
+    pick = np.arange(p.n) if p.n <= max_clips else np.linspace(0, p.n - 1, max_clips).round().astype(np.int64)
+    if pick.size < 2:
+        return entry
+    sub = p.subset(pick)
+    emb = metric.embed_packed(sub.features)
+    dm, dp = [], []
+    for a in range(sub.n - 1):
+        dm.append(Metric.distances(emb[a], emb[a + 1:]))
+        dp.append(distances(sub.signature(a), sub, scale=index.scales[sig], **cfg.primary_kwargs())[a + 1:])
+    med_m, med_p = float(np.median(np.concatenate(dm))), float(np.median(np.concatenate(dp)))
+    entry.update(n_pairs=int(sum(len(x) for x in dm)), median_metric=med_m, median_primary=med_p,
+                 factor=(med_m / med_p) if med_p > 0 else None)
+    return entry
+
+
+class MetricScorer:
+    """A metric bound to one RetrievalIndex (or a shard of it): the index's clips that have the
+    metric's signature are embedded once; `distances` scores a query against every clip.
+
+    - query with the metric's signature: metric distance (1 - cosine) to the embedded clips;
+      the other clips (no canonical signature) get the configuration's own distance
+      (`distance.clip_distances`: fallback, calibrated) times `factor` (metric.info
+      ["calibration"], else computed on this index);
+    - query without it: the configuration's own distances unchanged (the metric cannot embed
+      it). The metric applies to configurations whose primary signature is the metric's
+      ("default"); others (e.g. "paper") are scored as without a metric."""
+
+    def __init__(self, metric: Metric, index, config="default"):
+        from .distance import resolve_config
+
+        self.metric, self.index, self.config = metric, index, resolve_config(config)
+        sig = metric.signature
+        # Whether the metric applies depends on the configuration only, never on whether this
+        # shard happens to hold embedded clips (shards must score alike).
+        self.active = self.config.signature == sig
+        if self.active and sig in index.packed:
+            self.members = index.members[sig]
+            self.embedded = metric.embed_packed(index.packed[sig].features)
+        else:
+            self.members = np.zeros(0, np.int64)
+            self.embedded = np.zeros((0, metric.dims), np.float32)
+        self.others = np.setdiff1d(np.arange(index.n), self.members)
+        self._others = None
+        cal = (metric.info.get("calibration") or {}).get("factor")
+        self._factor = float(cal) if cal else None
+
+    @property
+    def factor(self) -> float:
+        if self._factor is None:
+            f = calibration_factor(self.metric, self.index, self.config).get("factor")
+            self._factor = float(f) if f else 1.0
+        return self._factor
+
+    def embed_query(self, query_signatures: Mapping) -> np.ndarray | None:
+        q = query_signatures.get(self.metric.signature)
+        if not isinstance(q, Signature) or q.layout != "canonical" or q.rows != CANONICAL_PAIRS:
+            return None
+        return self.metric.embed([q])[0]
+
+    def distances(self, query_signatures: Mapping, keep: np.ndarray | None = None, shortlist: int | None = None,
+                  coarse=None, min_per_group: int = 10) -> np.ndarray:
+        """float64 [n]; +inf where incomparable. keep/shortlist/coarse: with a shortlist K, the
+        clips scored by the fallback distance are first narrowed to their coarse shortlist
+        (transforms/coarse.py) among `keep`; embedded clips are always scored exactly (one dot
+        product each: cheaper than the coarse stage)."""
+        from .distance import clip_distances
+
+        e = self.embed_query(query_signatures) if self.active else None
+        if e is None:
+            return _config_distances(query_signatures, self.index, self.config, keep, shortlist, coarse, min_per_group)
+        out = np.full(self.index.n, np.inf)
+        out[self.members] = Metric.distances(e, self.embedded)
+        if self.others.size:
+            allowed = np.zeros(self.index.n, dtype=bool)
+            allowed[self.others] = True
+            if keep is not None:
+                allowed &= keep
+            if allowed.any():
+                if shortlist and coarse is not None:
+                    d = _config_distances(query_signatures, self.index, self.config, allowed, shortlist, coarse,
+                                          min_per_group)[self.others]
+                else:  # only the clips without the metric's signature: a cached sub-index of them
+                    d = clip_distances(query_signatures, self._others_index(), self.config)
+                out[self.others] = d * self.factor
+        return out
+
+    def _others_index(self):
+        if self._others is None:
+            from .coarse import subset_index
+
+            self._others = subset_index(self.index, self.others)
+        return self._others
+
+
+def _config_distances(query_signatures, index, config, keep, shortlist, coarse, min_per_group) -> np.ndarray:
+    """The configuration's own distances (as without a metric), optionally through the coarse
+    shortlist among `keep` (+inf outside it)."""
+    from .distance import clip_distances
+
+    if not shortlist or coarse is None:
+        return clip_distances(query_signatures, index, config)
+    from .coarse import shortlist as coarse_shortlist
+    from .coarse import subset_index
+
+    keep = np.ones(index.n, dtype=bool) if keep is None else keep
+    picked = coarse_shortlist(query_signatures, index, coarse, config, int(shortlist), keep, min_per_group=min_per_group)
+    if picked.size >= np.count_nonzero(keep):
+        return clip_distances(query_signatures, index, config)
+    d = np.full(index.n, np.inf)
+    if picked.size:
+        d[picked] = clip_distances(query_signatures, subset_index(index, picked), config)
+    return d
+
+
+# --------------------------------------------------------------------------------------------
+# Fitting on a stored signature table (the index job)
+
+
+def fit_metric_from_tables(signature_files: Sequence[str], open_file=None, normalization: dict | None = None,
+                           **params) -> tuple[Metric | None, str]:
+    """Fit the metric on the labelled rows of a signature table (their `label` column, set by
+    `index --labels`) that have a canonical signature: (metric or None, why). The calibration
+    of fallback distances (`calibration_factor`, on up to 40 canonical clips of the table, with
+    the table's normalization) is stored in metric.info["calibration"]. Reads only the label and
+    canonical columns; holds the labelled rows' features in memory ([N, 2520] float64)."""
+    import pyarrow.compute as pc
+    import pyarrow.parquet as pq
+
+    from .distance import RetrievalIndex
+    from .signature import N_FEATURES as NF
+
+    open_file = open_file or (lambda p: open(p, "rb"))
+    xs, ys, sample = [], [], []
+    for path in sorted(signature_files):
+        with open_file(path) as f:
+            pf = pq.ParquetFile(f)
+            names = set(pf.schema_arrow.names)
+            if not {"label", "canonical_rows", "canonical_features"} <= names:
+                continue
+            cols = [c for c in ("clip_id", "source_path", "label", "canonical_rows", "canonical_features",
+                                "canonical_histogram") if c in names]
+            t = pf.read(columns=cols)
+        t = t.filter(pc.equal(t.column("canonical_rows"), CANONICAL_PAIRS))
+        if t.num_rows == 0:
+            continue
+        if "clip_id" in t.column_names:
+            sample.extend(t.sort_by([("clip_id", "ascending")]).slice(0, 40).to_pylist())
+            sample.sort(key=lambda r: (r["clip_id"], r.get("source_path") or ""))
+            del sample[40:]
+        lab = t.filter(pc.and_(pc.is_valid(t.column("label")), pc.not_equal(t.column("label"), "")))
+        if lab.num_rows == 0:
+            continue
+        flat = pc.list_flatten(lab.column("canonical_features")).to_numpy(zero_copy_only=False)
+        f3 = flat.astype(np.float64).reshape(lab.num_rows, CANONICAL_PAIRS, NF)
+        xs.append(f3[:, :, 1:].reshape(lab.num_rows, -1))
+        ys.extend(lab.column("label").to_pylist())
+    ok, why = metric_eligible(ys)
+    if not ok:
+        return None, why
+    metric = fit_metric(np.concatenate(xs), ys, **params)
+    if len(sample) >= 2:
+        idx = RetrievalIndex.from_rows(sample, configs=("canonical",),
+                                       normalization={"scale": (normalization or {}).get("scale", {})})
+        metric.info["calibration"] = calibration_factor(metric, idx, "default")
+    return metric, why

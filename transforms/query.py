@@ -82,8 +82,19 @@ class QueriesFromFiles(beam.PTransform):
         return rows | "ToQuery" >> beam.Map(lambda kr: query_from_row(kr[1]) if kr[0] == SIGNATURE else (ERROR, dict(kr[1], stage="query:" + kr[1]["stage"])))
 
 
+def _metric_scorer(stored, metric, config):
+    """The MetricScorer (transforms/metric.py) of this stored index, built once per (metric, config)."""
+    from .metric import MetricScorer
+
+    key = (metric.checksum(), resolve_config(config).name)
+    cache = stored.__dict__.setdefault("_metric_scorers", {})
+    if key not in cache:
+        cache[key] = MetricScorer(metric, stored.index, config)
+    return cache[key]
+
+
 def _candidates(stored, q: Query, config, k: int | None, exclude_self: bool, exclude_same_performer: bool,
-                shortlist: int | None = None) -> list[tuple]:
+                shortlist: int | None = None, metric=None) -> list[tuple]:
     """[(distance, clip_id, clip_path, clip_label)] best first, at most k (all if k is None).
 
     shortlist: K of the coarse stage (transforms/coarse.py): exact distances only for the K
@@ -95,7 +106,12 @@ def _candidates(stored, q: Query, config, k: int | None, exclude_self: bool, exc
         keep &= (stored.clip_ids != q.clip_id) & (stored.paths != q.query_path)
     if exclude_same_performer and q.performer:
         keep &= stored.performers != q.performer
-    if shortlist is not None and shortlist > 0:
+    if metric is not None:  # learned metric (transforms/metric.py); exact on embedded clips
+        d = _metric_scorer(stored, metric, config).distances(
+            q.signatures, keep, shortlist if shortlist and shortlist > 0 else None,
+            stored.coarse if shortlist and shortlist > 0 else None,
+            min_per_group=k if k is not None else int(shortlist or 10))
+    elif shortlist is not None and shortlist > 0:
         from .coarse import shortlist as coarse_shortlist
         from .coarse import subset_index
 
@@ -158,8 +174,9 @@ class _RankWholeIndexFn(beam.DoFn):
     from the Parquet files into numpy (no per-row Python objects)."""
 
     def __init__(self, files, normalization, config, top_k, exclude_self, exclude_same_performer, indexed_at, index_token,
-                 shortlist=None):
+                 shortlist=None, metric=None):
         self.shortlist = shortlist
+        self.metric = metric
         self.files = list(files)
         self.normalization = normalization
         self.index_token = index_token
@@ -187,7 +204,7 @@ class _RankWholeIndexFn(beam.DoFn):
             self._stored = self._shared.acquire(self._load, tag=f"mocap-index-{self.index_token}")
         try:
             cands = _candidates(self._stored.value, q, self.config, self.top_k, self.exclude_self, self.exclude_same_performer,
-                                self.shortlist)
+                                self.shortlist, self.metric)
         except ValueError as exc:
             yield _query_error(q, MotionError("unsupported_format", str(exc)), self.indexed_at)
             return
@@ -205,8 +222,9 @@ class _Holder:
 class _ScoreShardFn(beam.DoFn):
     """One index shard (a row range of one Parquet file) against every query."""
 
-    def __init__(self, normalization, config, top_k, exclude_self, exclude_same_performer, shortlist=None):
+    def __init__(self, normalization, config, top_k, exclude_self, exclude_same_performer, shortlist=None, metric=None):
         self.shortlist = shortlist
+        self.metric = metric
         self.normalization = normalization
         self.config = resolve_config(config)
         self.top_k = top_k
@@ -222,7 +240,7 @@ class _ScoreShardFn(beam.DoFn):
         for q in queries:
             try:
                 cands = _candidates(stored, q, self.config, self.top_k, self.exclude_self, self.exclude_same_performer,
-                                    self.shortlist)
+                                    self.shortlist, self.metric)
             except ValueError:
                 cands = None  # the query has no comparable signature; reported once, below
             yield ((q.query_id, q.query_path), cands)
@@ -260,8 +278,9 @@ class RankQueries(beam.PTransform):
 
     def __init__(self, index_files, index_size: int, normalization=None, config="default", top_k: int | None = 10,
                  shard_size: int = 20_000, exclude_self=False, exclude_same_performer=False, indexed_at=None,
-                 force_mode: str | None = None, index_token: str = "", shortlist: int | None = None):
+                 force_mode: str | None = None, index_token: str = "", shortlist: int | None = None, metric=None):
         super().__init__()
+        self.metric = metric  # a transforms.metric.Metric (None: the configuration's own distance)
         self.shortlist = int(shortlist) if shortlist else None
         self.index_token = index_token
         self.index_files = list(index_files)
@@ -280,7 +299,8 @@ class RankQueries(beam.PTransform):
         if self.mode == "whole_index":
             ranked = queries | "RankWholeIndex" >> beam.ParDo(
                 _RankWholeIndexFn(self.index_files, self.normalization, self.config, self.top_k, self.exclude_self,
-                                  self.exclude_same_performer, self.indexed_at, self.index_token, self.shortlist)
+                                  self.exclude_same_performer, self.indexed_at, self.index_token, self.shortlist,
+                                  self.metric)
             )
         else:
             from apache_beam.io.filesystems import FileSystems
@@ -291,7 +311,7 @@ class RankQueries(beam.PTransform):
             shards = items.pipeline | "ShardSpecs" >> beam.Create(specs) | "SpreadShards" >> beam.Reshuffle()
             per_shard = shards | "ScoreShards" >> beam.ParDo(
                 _ScoreShardFn(self.normalization, self.config, self.top_k, self.exclude_self, self.exclude_same_performer,
-                              self.shortlist),
+                              self.shortlist, self.metric),
                 beam.pvalue.AsList(queries),
             )
             merged = per_shard | "MergeTopK" >> beam.CombinePerKey(_MergeTopK(self.top_k))

@@ -1,0 +1,197 @@
+"""Real-video retrieval quality against the whole shared index (issue 11, item 4).
+
+Queries: the labelled real videos of ``shared/data/video/real_labelled`` (KTH person01 punch /
+wave / clap / walk / jog at 160x120 greyscale, one HMDB51 jump) and the labelled clips of
+``shared/data/video/real`` whose class the index has (squat, dance, walk); the other real clips
+(basketball_dunk, drink_water, tai_chi, clean_and_jerk) have no class in the index and are
+listed, not scored. Index: every labelled clip of ``shared/data/mocap/manifest.csv`` (the mixed
+archive a user has), with its normalization and the learned metric fitted on that index (the
+videos are never in it, so nothing is nested here).
+
+Halves: the queries of each class, sorted by path, alternate between the development half (A)
+and the report half (B); a class with one clip is in A. Choices about the video path are to be
+made on A only; B is what to report (both are printed, and the total).
+
+Per query: hit@5 (a clip of the query's class among the top 5) and AP over the complete ranking
+(transforms/metrics.py); per class and overall (hit@5 share; macro MAP over classes). A video
+the product rejects (no person, too short: the 1 s minimum of VideoOptions.min_valid_s) counts
+as a miss with AP 0, and is listed. ``--min-valid-s S`` evaluates the video path with another
+minimum (a diagnosis of that choice; the shipped value is VideoOptions().min_valid_s).
+
+    python bench/real_video_quality.py [--cache DIR] [--shared DIR] [--min-valid-s S] [--json FILE]
+
+BlazePose outputs are cached per video under --cache (default ~/.cache/mocap-retrieval/bench).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import sys
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import cache_dir, cached_video_poses, default_shared  # noqa: E402
+
+SIG_CONFIGS = ("paper", "generic", "canonical")
+CONFIGS = ("paper", "default", "learned")
+
+
+def real_queries(shared: Path, index_classes) -> tuple[list[dict], list[dict]]:
+    """(scored queries, unscored ones) as dicts path, label, dataset, half."""
+    rows = []
+    for sub in ("real_labelled", "real"):
+        root = shared / "data/video" / sub
+        with open(root / "manifest.csv", newline="") as f:
+            for r in csv.DictReader(f):
+                if r.get("label"):
+                    rows.append(dict(path=str(root / r["path"]), name=r["path"], label=r["label"],
+                                     dataset=r.get("dataset") or r.get("source", "").split(":")[0]))
+    scored = [r for r in rows if r["label"] in index_classes]
+    unscored = [r for r in rows if r["label"] not in index_classes]
+    by = defaultdict(list)
+    for r in sorted(scored, key=lambda r: r["name"]):
+        by[r["label"]].append(r)
+    for lab, rs in by.items():
+        for i, r in enumerate(rs):
+            r["half"] = "A" if i % 2 == 0 else "B"
+    return sorted(scored, key=lambda r: r["name"]), unscored
+
+
+class WholeIndex:
+    def __init__(self, shared: Path, cache: Path):
+        from _clips import cached_signatures, read_manifest
+
+        from mocap_retrieval.transforms.distance import RetrievalIndex, fit_normalization
+        from mocap_retrieval.transforms.metric import MetricScorer, calibration_factor, feature_matrix, fit_metric
+        from mocap_retrieval.transforms.signature import Signature
+
+        rows = read_manifest(shared)
+        per = {c: cached_signatures(shared, rows, cache, c) for c in SIG_CONFIGS}
+        sigs = [{c: per[c][i] for c in SIG_CONFIGS if isinstance(per[c][i], Signature)} for i in range(len(rows))]
+        self.labels = np.array([r["label"] for r in rows], dtype=object)
+        self.sources = np.array([r["source"] for r in rows], dtype=object)
+        index = RetrievalIndex.from_signatures(sigs)
+        self.index = RetrievalIndex(index.n, index.packed, index.members, fit_normalization(index, ("paper", "default")))
+        have = [i for i, s in enumerate(sigs) if "canonical" in s]
+        self.metric = fit_metric(feature_matrix([sigs[i]["canonical"] for i in have]), self.labels[have])
+        self.metric.info["calibration"] = calibration_factor(self.metric, self.index, "default")
+        self.scorer = MetricScorer(self.metric, self.index, "default")
+
+    def distances(self, q, config):
+        from mocap_retrieval.transforms.distance import clip_distances
+
+        return self.scorer.distances(q) if config == "learned" else clip_distances(q, self.index, config)
+
+
+def video_signatures(est, path, cache):
+    from mocap_retrieval.transforms.motion import MotionError
+    from mocap_retrieval.transforms.signature import Signature, compute_signatures
+
+    vp, _ = cached_video_poses(est, path, cache)
+    try:
+        m = est.motion_from_poses(vp)
+    except MotionError as exc:
+        return None, f"{exc.kind}: {exc.message}", vp
+    s = compute_signatures(m, SIG_CONFIGS)
+    return {c: v for c, v in s.items() if isinstance(v, Signature)}, None, vp
+
+
+def score(index: WholeIndex, queries, sigs, config):
+    from mocap_retrieval.transforms.metrics import average_precision
+
+    out = []
+    for q in queries:
+        s = sigs[q["name"]]
+        if s is None:
+            out.append(dict(q, ap=0.0, hit5=False, top5=[], rejected=True))
+            continue
+        try:
+            d = index.distances(s, config)
+        except ValueError:
+            out.append(dict(q, ap=0.0, hit5=False, top5=[], rejected=True))
+            continue
+        order = np.lexsort((np.arange(d.size), np.where(np.isfinite(d), d, np.inf)))
+        rel = index.labels[order] == q["label"]
+        ap = average_precision(rel, int((index.labels == q["label"]).sum())) or 0.0
+        out.append(dict(q, ap=ap, hit5=bool(rel[:5].any()), top5=list(index.labels[order[:5]]), rejected=False))
+    return out
+
+
+def summary(rows):
+    by = defaultdict(list)
+    for r in rows:
+        by[r["label"]].append(r)
+    per = {lab: (sum(r["hit5"] for r in rs), len(rs), float(np.mean([r["ap"] for r in rs]))) for lab, rs in sorted(by.items())}
+    hits = sum(r["hit5"] for r in rows)
+    return dict(hit5=hits, n=len(rows), hit5_share=hits / max(len(rows), 1),
+                macro_map=float(np.mean([v[2] for v in per.values()])) if per else float("nan"), per_class=per)
+
+
+def main(argv=None) -> int:
+    from mocap_retrieval.transforms.video import VideoOptions, VideoPoseEstimator
+
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--shared", default=str(default_shared()))
+    ap.add_argument("--cache", default=None)
+    ap.add_argument("--min-valid-s", type=float, default=None, help="VideoOptions.min_valid_s (default: as shipped)")
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args(argv)
+    shared, cache = Path(args.shared), cache_dir(args.cache)
+    t0 = time.perf_counter()
+    index = WholeIndex(shared, cache)
+    queries, unscored = real_queries(shared, set(index.labels.tolist()))
+    opts = VideoOptions() if args.min_valid_s is None else VideoOptions(min_valid_s=args.min_valid_s)
+    est = VideoPoseEstimator(options=opts)
+    print(f"index: {index.index.n} labelled clips, {len(set(index.labels))} classes; metric {index.metric.dims} dims "
+          f"(fitted on the index's labels); video min_valid_s {opts.min_valid_s:g}")
+    print(f"queries: {len(queries)} labelled real videos of index classes "
+          f"(A {sum(q['half'] == 'A' for q in queries)}, B {sum(q['half'] == 'B' for q in queries)}); not scored "
+          f"(class absent from the index): {', '.join(sorted(u['name'] + ' [' + u['label'] + ']' for u in unscored))}")
+    sigs, rejected = {}, {}
+    for q in queries:
+        s, why, vp = video_signatures(est, q["path"], cache)
+        sigs[q["name"]] = s
+        if why:
+            rejected[q["name"]] = why
+    for n, why in sorted(rejected.items()):
+        print(f"  rejected by the video path (counts as a miss): {n}: {why}")
+    results = {c: score(index, queries, sigs, c) for c in CONFIGS}
+    out = {}
+    print("\n| queries | " + " | ".join(f"{c} hit@5 | {c} MAP" for c in CONFIGS) + " |")
+    print("|---|" + "---|---|" * len(CONFIGS))
+    for name, sel in (("development half A", "A"), ("report half B", "B"), ("all", None)):
+        cells = []
+        for c in CONFIGS:
+            s = summary([r for r in results[c] if sel is None or r["half"] == sel])
+            out[f"{name}|{c}"] = s
+            cells.append(f"{s['hit5']}/{s['n']} ({s['hit5_share']:.2f}) | {s['macro_map']:.3f}")
+        print(f"| {name} | " + " | ".join(cells) + " |")
+    print("\nPer class, all queries (hit@5 hits/n, MAP):")
+    print("| class | " + " | ".join(CONFIGS) + " |")
+    print("|---|" + "---|" * len(CONFIGS))
+    labels = sorted({q["label"] for q in queries})
+    for lab in labels:
+        cells = []
+        for c in CONFIGS:
+            h, n, m = out[f"all|{c}"]["per_class"][lab]
+            cells.append(f"{h}/{n}, {m:.3f}")
+        print(f"| {lab} | " + " | ".join(cells) + " |")
+    print("\nTop 5 labels per query (learned | default):")
+    for rl, rd in zip(results["learned"], results["default"]):
+        print(f"  [{rl['half']}] {rl['name']:<58} {rl['label']:<6} {'HIT ' if rl['hit5'] else 'miss'} "
+              f"{','.join(rl['top5'])}  |  {'HIT ' if rd['hit5'] else 'miss'} {','.join(rd['top5'])}")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump({"summary": out, "per_query": {c: results[c] for c in CONFIGS}}, f, indent=1, default=str)
+    print(f"\ntotal {time.perf_counter() - t0:.1f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

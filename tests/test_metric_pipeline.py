@@ -1,0 +1,178 @@
+"""The learned metric in the jobs: fitted by `index --labels`, stored beside the normalization of
+the same generation, used by `query` / `evaluate` unless `--metric none`, consistent with
+`--shortlist`, and `--metric none` reproducing the rankings without a metric exactly."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from conftest import KINECT, random_walk_clip, write_trc
+from mocap_retrieval.pipelines import tables
+from mocap_retrieval.pipelines.index import IndexJob, run_index
+from mocap_retrieval.pipelines.query import QueryJob, run_query
+from mocap_retrieval.transforms.metric import MetricError, MetricScorer, load_metric
+from mocap_retrieval.transforms.query import _candidates, query_from_row
+from mocap_retrieval.transforms.store import StoredIndex, read_tables
+
+
+def _clip(i):
+    # three "classes" that differ in speed of one body part, seeded per clip
+    x = random_walk_clip(frames=80, joints=20, seed=i, scale=0.004)
+    cls = i % 3
+    t = np.arange(80)[:, None] / 30.0
+    x[:, 6 + cls, 1] += (0.2 * np.sin(2 * np.pi * (1 + cls) * t)).astype(np.float32)[:, 0]
+    return x
+
+
+@pytest.fixture(scope="module")
+def dirs(tmp_path_factory):
+    """15 named Kinect TRC clips (canonical + generic) in 3 classes and 5 unnamed .npy clips
+    (generic only), indexed three ways: with labels (metric auto), with labels and --metric
+    none, and without labels."""
+    root = tmp_path_factory.mktemp("metricidx")
+    clips = root / "clips"
+    clips.mkdir()
+    labels = ["path,label,performer,source"]
+    for i in range(15):
+        write_trc(clips / f"k{i:02d}.trc", _clip(i), names=KINECT)
+        labels.append(f"k{i:02d}.trc,class{i % 3},p{i % 3 + i // 9},kinect")
+    for i in range(5):
+        np.save(clips / f"n{i:02d}.npy", random_walk_clip(frames=90, joints=12, seed=100 + i, scale=0.01 * (1 + i % 3)))
+        labels.append(f"n{i:02d}.npy,class{i % 3},p{i % 2},numpy")
+    (root / "labels.csv").write_text("\n".join(labels) + "\n")
+    out = {}
+    for name, kw in (("auto", dict(labels=str(root / "labels.csv"))),
+                     ("none", dict(labels=str(root / "labels.csv"), metric="none")),
+                     ("nolabels", {})):
+        out[name] = str(root / f"index-{name}")
+        run_index(IndexJob(inputs=[str(clips / "*")], output=out[name], **kw))
+    out["root"] = root
+    return out
+
+
+def _run(index, root, out, **kw):
+    job = QueryJob(index=index, queries=[str(root / "clips" / "*")], output=str(out), **kw)
+    run_query(job)
+    return sorted(tables.read_table(str(out), "results").to_pylist(), key=lambda r: (r["query_path"], r["rank"]))
+
+
+def test_metric_is_stored_beside_the_normalization_of_its_generation(dirs):
+    m = tables.read_manifest(dirs["auto"])
+    gen = m["generation"]
+    assert m["metric"] == f"metric-{gen}.npz" and m["normalization"] == f"normalization-{gen}.json"
+    metric = tables.read_metric(dirs["auto"])
+    assert metric is not None and metric.info["n_clips"] == 15 and metric.info["n_classes"] == 3
+    assert metric.info["calibration"]["factor"] > 0
+    norm = tables.read_normalization(dirs["auto"])
+    assert "classes" in norm["metric"]
+    # none fitted with --metric none or without labels
+    for name in ("none", "nolabels"):
+        assert "metric" not in tables.read_manifest(dirs[name]) and tables.read_metric(dirs[name]) is None
+
+
+def test_metric_none_reproduces_the_rankings_without_a_metric_exactly(dirs, tmp_path):
+    root = dirs["root"]
+    today = _run(dirs["none"], root, tmp_path / "today", top_k=0)
+    off = _run(dirs["auto"], root, tmp_path / "off", top_k=0, metric="none")
+    strip = lambda rows: [{k: v for k, v in r.items() if k != "query_id"} for r in rows]  # noqa: E731
+    assert strip(off) == strip(today)
+    # an unlabelled archive: auto finds no metric, so it is today's ranking too
+    key = lambda rows: [(r["query_path"], r["rank"], r["clip_path"], r["distance"]) for r in rows]  # noqa: E731
+    assert key(_run(dirs["nolabels"], root, tmp_path / "unl", top_k=0)) == key(today)
+
+
+def test_query_uses_the_metric_and_it_matches_the_scorer(dirs, tmp_path):
+    root = dirs["root"]
+    on = _run(dirs["auto"], root, tmp_path / "on", top_k=0)
+    off = _run(dirs["auto"], root, tmp_path / "off", top_k=0, metric="none")
+    assert [r["clip_path"] for r in on] != [r["clip_path"] for r in off]
+    d = dirs["auto"]
+    stored = StoredIndex(read_tables(tables.current_files(d, "signatures")), tables.read_normalization(d))
+    scorer = MetricScorer(tables.read_metric(d), stored.index, "default")
+    rows = tables.read_table(d, "signatures").to_pylist()
+    got = {(r["query_path"], r["clip_path"]): r["distance"] for r in on}
+    for row in rows[:6]:
+        q = query_from_row(row)
+        dist = scorer.distances(q.signatures)
+        for i, path in enumerate(stored.paths):
+            assert got[(row["source_path"], path)] == pytest.approx(dist[i], rel=1e-12, abs=1e-12)
+    # a query in the index finds itself first at distance 0 (embedded or fallback-scored)
+    firsts = {r["query_path"]: r for r in on if r["rank"] == 1}
+    assert all(r["clip_path"] == q and r["distance"] == pytest.approx(0.0, abs=1e-9) for q, r in firsts.items())
+
+
+def test_shortlist_and_shards_stay_consistent_with_the_metric(dirs, tmp_path):
+    root, d = dirs["root"], dirs["auto"]
+    exact = _run(d, root, tmp_path / "exact", top_k=5)
+    # sharded with a shortlist smaller than a shard: clips with a canonical signature are always
+    # scored exactly in metric space (one dot product each), so every one of them that exact
+    # search ranks in the top 5 is found; only fallback-scored clips (.npy here) go through the
+    # coarse stage, and the distances returned are the exact ones
+    short = _run(d, root, tmp_path / "short", top_k=5, force_mode="sharded", shard_size=10, shortlist=2)
+    by = lambda rows: {q: [r["clip_path"] for r in rows if r["query_path"] == q] for q in {r["query_path"] for r in rows}}  # noqa: E731
+    e, s = by(exact), by(short)
+    for q in e:  # queries with a canonical signature (the .npy queries are ranked as without a metric)
+        if q.endswith(".trc"):
+            assert {c for c in e[q] if c.endswith(".trc")} <= set(s[q])
+    everything = {(r["query_path"], r["clip_path"]): r["distance"] for r in _run(d, root, tmp_path / "all", top_k=0)}
+    assert all(r["distance"] == pytest.approx(everything[(r["query_path"], r["clip_path"])], rel=1e-9, abs=1e-12)
+               for r in short)
+    assert _run(d, root, tmp_path / "whole", top_k=5, force_mode="whole_index", shortlist=200) == exact
+
+
+def test_candidates_with_metric_and_exclusions(dirs):
+    d = dirs["auto"]
+    stored = StoredIndex(read_tables(tables.current_files(d, "signatures")), tables.read_normalization(d))
+    metric = tables.read_metric(d)
+    rows = tables.read_table(d, "signatures").to_pylist()
+    q = query_from_row(rows[0])
+    c = _candidates(stored, q, "default", None, True, False, None, metric)
+    assert len(c) == len(rows) - 1 and all(p != q.query_path for _, _, p, _ in c)
+    assert [x[0] for x in c] == sorted(x[0] for x in c)
+    # the paper configuration is scored as without a metric
+    a = _candidates(stored, q, "paper", 5, False, False, None, metric)
+    b = _candidates(stored, q, "paper", 5, False, False, None, None)
+    assert a == b
+
+
+def test_a_corrupt_metric_file_is_refused(dirs, tmp_path):
+    import shutil
+
+    copy = tmp_path / "copy"
+    shutil.copytree(dirs["auto"], copy)
+    name = tables.read_manifest(str(copy))["metric"]
+    data = bytearray((copy / name).read_bytes())
+    data[-200] ^= 0xFF
+    (copy / name).write_bytes(bytes(data))
+    with pytest.raises(MetricError):
+        tables.read_metric(str(copy))
+    with pytest.raises(MetricError):
+        load_metric(str(copy / name))
+
+
+def test_reindexing_replaces_the_metric(dirs, tmp_path):
+    import shutil
+
+    copy = tmp_path / "again"
+    shutil.copytree(dirs["auto"], copy)
+    old = tables.read_manifest(str(copy))["metric"]
+    root = dirs["root"]
+    run_index(IndexJob(inputs=[str(root / "clips" / "*")], output=str(copy), labels=str(root / "labels.csv"),
+                       incremental=True))
+    new = tables.read_manifest(str(copy))["metric"]
+    assert new != old and (copy / new).exists() and not (copy / old).exists()
+    run_index(IndexJob(inputs=[str(root / "clips" / "*")], output=str(copy), labels=str(root / "labels.csv"),
+                       incremental=True, metric="none"))
+    assert "metric" not in tables.read_manifest(str(copy)) and not (copy / new).exists()
+
+
+def test_cli_metric_option():
+    from mocap_retrieval.pipelines.cli import build_parser
+
+    p = build_parser()
+    for cmd in (["query", "--index", "i", "--queries", "q", "--output", "o"],
+                ["evaluate", "--index", "i", "--queries", "q", "--output", "o", "--labels", "l"],
+                ["index", "--input", "x", "--output", "o"]):
+        assert p.parse_args(cmd).metric == "auto"
+        assert p.parse_args([*cmd, "--metric", "none"]).metric == "none"
