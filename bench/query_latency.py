@@ -70,6 +70,7 @@ def main(argv=None):
                          "extrapolated linearly from the largest N run (a 100k paper index needs ~8 GB; default %(default)s)")
     ap.add_argument("--cache", default=None)
     ap.add_argument("--shared", default=None)
+    ap.add_argument("--no-metric", action="store_true", help="skip the default config with the learned metric")
     args = ap.parse_args(argv)
 
     from mocap_retrieval.transforms.distance import (
@@ -83,7 +84,14 @@ def main(argv=None):
     sigs = {c: cached_signatures(shared, rows, cache, c) for c in SIG_CONFIGS}
     base = [{c: (sigs[c][i] if isinstance(sigs[c][i], Signature) else None) for c in SIG_CONFIGS}
             for i in range(len(rows))]
+    labels = [r["label"] for r, b in zip(rows, base) if b["paper"] is not None]
     base = [b for b in base if b["paper"] is not None]
+    metric = None
+    if not args.no_metric:  # the learned metric (transforms/metric.py) as `index --labels` fits it
+        from mocap_retrieval.transforms.metric import feature_matrix, fit_metric
+
+        have = [i for i, b in enumerate(base) if b["canonical"] is not None]
+        metric = fit_metric(feature_matrix([base[i]["canonical"] for i in have]), [labels[i] for i in have])
     qrng = np.random.default_rng(1)
     queries = [base[i] for i in qrng.choice(len(base), size=args.queries, replace=False)]
     sizes = [int(x) for x in args.sizes.split(",")]
@@ -139,6 +147,23 @@ def main(argv=None):
             results.append(r)
             print(f"  N={n:>6d} {cname:8s} fast {r['fast_ms']:9.2f} ms/query   naive {r['naive_ms']:11.1f} ms/query"
                   + (f" (extrapolated from {sub} clips)" if r["extrapolated"] else ""), flush=True)
+            if cname == "default" and metric is not None:
+                # the query job's path with the metric: MetricScorer (clips embedded once, not
+                # timed) + the same complete ascending order the job takes
+                from mocap_retrieval.transforms.metric import MetricScorer
+
+                scorer = MetricScorer(metric, index, cfg)
+                scorer.distances(queries[0])
+                lm = []
+                for q in queries:
+                    t = time.perf_counter()
+                    d = scorer.distances(q)
+                    np.lexsort((np.arange(d.size), d))
+                    lm.append(time.perf_counter() - t)
+                r = dict(n=n, config="default + learned metric", fast_ms=1e3 * float(np.median(lm)),
+                         naive_ms=r["naive_ms"], extrapolated=r["extrapolated"], naive_sub=sub, build_s=build_s)
+                results.append(r)
+                print(f"  N={n:>6d} default + learned metric {r['fast_ms']:9.2f} ms/query", flush=True)
         del index, clips
     print("\n| N clips | config | fast path (RetrievalIndex + rank) ms/query | naive loop (signature_distance per clip) ms/query | speed-up |")
     print("|---|---|---|---|---|")
@@ -150,6 +175,11 @@ def main(argv=None):
     if ok:
         print(f"\ntarget: default config <= 20 ms per query against 1k clips on one core: "
               f"{ok[0]['fast_ms']:.2f} ms -> {'met' if ok[0]['fast_ms'] <= 20 else 'NOT met'}")
+    lm = [r for r in results if r["n"] == 1000 and r["config"] == "default + learned metric"]
+    if ok and lm:
+        ratio = lm[0]["fast_ms"] / ok[0]["fast_ms"]
+        print(f"target: with the learned metric within 2x of the default config (1k clips, one core): "
+              f"{lm[0]['fast_ms']:.2f} ms vs {ok[0]['fast_ms']:.2f} ms = {ratio:.2f}x -> {'met' if ratio <= 2 else 'NOT met'}")
 
 
 if __name__ == "__main__":

@@ -48,6 +48,10 @@ SIG_CONFIGS = ("paper", "generic", "canonical")
 _EXTRA_CONFIGS: dict = {}  # name -> RetrievalConfig for bench-only variants (--mirror)
 
 
+def noise_column(w) -> str:
+    return f"learned+noise {w:g}"
+
+
 def _cfg(name):
     return _EXTRA_CONFIGS.get(name, name)
 
@@ -144,7 +148,7 @@ class Fold:
     `index --labels` does (transforms/metric.fit_metric + calibration), and applied by the
     product's MetricScorer."""
 
-    def __init__(self, actor, mocap, clips=None):
+    def __init__(self, actor, mocap, clips=None, noise_weights=(), shared=None, cache=None):
         from mocap_retrieval.transforms.distance import RetrievalIndex, fit_normalization
         from mocap_retrieval.transforms.metric import MetricScorer, calibration_factor, feature_matrix, fit_metric
         from mocap_retrieval.transforms.signature import Signature
@@ -153,19 +157,32 @@ class Fold:
         self.clips = clips if clips is not None else [c for c in mocap if c["actor"] != actor]
         sigs = [{k: v for k, v in c["sigs"].items() if not isinstance(v, Exception)} for c in self.clips]
         self.labels = [c["label"] for c in self.clips]
-        self.norm = fit_normalization(RetrievalIndex.from_signatures(sigs), configs=[_cfg(c) for c in CONFIGS if c != METRIC])
+        self.norm = fit_normalization(RetrievalIndex.from_signatures(sigs),
+                                      configs=[_cfg(c) for c in CONFIGS if not c.startswith(METRIC)])
         self.index = RetrievalIndex.from_signatures(sigs, normalization=self.norm)
         have = [i for i, s in enumerate(sigs) if isinstance(s.get("canonical"), Signature)]
-        self.metric = fit_metric(feature_matrix([sigs[i]["canonical"] for i in have]), [self.labels[i] for i in have])
+        x = feature_matrix([sigs[i]["canonical"] for i in have])
+        y = [self.labels[i] for i in have]
+        self.metric = fit_metric(x, y)
         self.metric.info["calibration"] = calibration_factor(self.metric, self.index, "default")
-        self.scorer = MetricScorer(self.metric, self.index, "default")
+        self.scorers = {METRIC: MetricScorer(self.metric, self.index, "default")}
+        if noise_weights:  # item 2: degraded views of the fold's own index clips (no labels, no video)
+            from _degrade import degraded_features
+
+            deg = degraded_features(shared, [{"path": self.clips[i]["rel"]} for i in have], cache)  # [n, V, D]
+            ok = ~np.isnan(deg[:, :, 0])
+            clean = np.repeat(x[:, None, :], deg.shape[1], axis=1)[ok]
+            for w in noise_weights:
+                m = fit_metric(x, y, noise=(clean, deg[ok]), noise_weight=w)
+                m.info["calibration"] = calibration_factor(m, self.index, "default")
+                self.scorers[noise_column(w)] = MetricScorer(m, self.index, "default")
 
     def distances(self, sigs, config):
         from mocap_retrieval.transforms.distance import clip_distances
 
         q = {k: v for k, v in sigs.items() if not isinstance(v, Exception)}
-        if config == METRIC:
-            return self.scorer.distances(q)
+        if config in self.scorers:
+            return self.scorers[config].distances(q)
         return clip_distances(q, self.index, _cfg(config))
 
     def ranked(self, sigs, config, k=None):
@@ -430,6 +447,9 @@ def main(argv=None) -> int:
     ap.add_argument("--mirror", action="store_true",
                     help="add a column: the default config with RetrievalConfig.mirror toggled")
     ap.add_argument("--no-whole", action="store_true", help="skip the whole-shared-index table")
+    ap.add_argument("--noise-weights", default="",
+                    help="item 2 experiment: comma-separated weights of the degraded-view noise covariance "
+                         "(bench/_degrade.py) in the metric; one extra column each (choose on fold bd only)")
     args = ap.parse_args(argv)
     if args.mirror:
         add_mirror_variant()
@@ -451,7 +471,9 @@ def main(argv=None) -> int:
     print(f"video options: lr_flip_ratio {vopts.lr_flip_ratio:g}")
     videos = load_videos(shared, cache, views, args.limit, options=vopts)
     failed = [v["path"] for v in videos if isinstance(v["sigs"].get("canonical"), Exception)]
-    folds = {a: Fold(a, mocap) for a in ACTORS}
+    nw = [float(v) for v in args.noise_weights.split(",") if v.strip()] if args.noise_weights else []
+    CONFIGS.extend(noise_column(w) for w in nw)
+    folds = {a: Fold(a, mocap, noise_weights=nw, shared=shared, cache=cache) for a in ACTORS}
     for a in ACTORS:
         cal = folds[a].norm["calibration"].get("default", {}).get("factor")
         print(f"fold {a}: index {len(folds[a].clips)} clips of the other two actors; default calibration factor {cal:.4g}")
@@ -474,7 +496,8 @@ def main(argv=None) -> int:
     wsets = {k: v for k, v in sets.items() if k != "mocap all clips (P1)"}
     if not args.no_whole:
         whole = load_whole_index(shared, cache)
-        wfolds = {a: Fold(a, None, clips=[c for c in whole if c["performer"] != f"hdm05_{a}"]) for a in ACTORS}
+        wfolds = {a: Fold(a, None, clips=[c for c in whole if c["performer"] != f"hdm05_{a}"], noise_weights=nw,
+                          shared=shared, cache=cache) for a in ACTORS}
         wtable = evaluate(wfolds, wsets)
         print_table(f"Macro MAP against the WHOLE shared index (every labelled clip of {len(whole)} minus the query "
                     "actor's: a mixed archive; metric and normalization fitted on that index)", wtable, list(wsets))

@@ -148,3 +148,24 @@ def test_version_and_checksum_checks():
             M.metric_from_bytes(_rewrite(data, edit))
     with pytest.raises(M.MetricError):
         M.metric_from_bytes(b"not an npz")
+
+
+def test_noise_covariance_makes_the_metric_ignore_the_degradation_direction():
+    """Degraded views that move every clip along one direction: with the noise term the metric
+    maps a clip and its degraded view close together (the direction is whitened)."""
+    x, y, _ = synthetic(n_classes=4, per_class=10, n_sources=1, seed=5)
+    rng = np.random.default_rng(6)
+    direction = np.zeros(D)
+    direction[:40] = rng.normal(size=40) * 20.0  # inside the class-separating subspace
+    degraded = x + rng.uniform(0.5, 1.5, size=(x.shape[0], 1)) * direction
+    plain = M.fit_metric(x, y, pca_dims=30)
+    robust = M.fit_metric(x, y, pca_dims=30, noise=(x, degraded), noise_weight=1.0)
+    assert robust.info["n_noise_pairs"] == x.shape[0] and robust.info["noise_weight"] == 1.0
+
+    def gap(m):
+        e, ed = m.embed_matrix(x), m.embed_matrix(degraded)
+        return float(np.mean([M.Metric.distances(ed[i], e[i:i + 1])[0] for i in range(x.shape[0])]))
+
+    assert gap(robust) < 0.5 * gap(plain)
+    with pytest.raises(ValueError):
+        M.fit_metric(x, y, pca_dims=30, noise=(x, degraded[:3]))
