@@ -158,7 +158,8 @@ class Fold:
         sigs = [{k: v for k, v in c["sigs"].items() if not isinstance(v, Exception)} for c in self.clips]
         self.labels = [c["label"] for c in self.clips]
         self.norm = fit_normalization(RetrievalIndex.from_signatures(sigs),
-                                      configs=[_cfg(c) for c in CONFIGS if not c.startswith(METRIC)])
+                                      configs=["default"] + [_cfg(c) for c in CONFIGS
+                                                                if not c.startswith(METRIC) and c != "default"])
         self.index = RetrievalIndex.from_signatures(sigs, normalization=self.norm)
         have = [i for i, s in enumerate(sigs) if isinstance(s.get("canonical"), Signature)]
         x = feature_matrix([sigs[i]["canonical"] for i in have])
@@ -447,6 +448,7 @@ def main(argv=None) -> int:
     ap.add_argument("--mirror", action="store_true",
                     help="add a column: the default config with RetrievalConfig.mirror toggled")
     ap.add_argument("--no-whole", action="store_true", help="skip the whole-shared-index table")
+    ap.add_argument("--configs", default="", help=f"columns to run (default all: {','.join(CONFIGS)})")
     ap.add_argument("--noise-weights", default="",
                     help="item 2 experiment: comma-separated weights of the degraded-view noise covariance "
                          "(bench/_degrade.py) in the metric; one extra column each (choose on fold bd only)")
@@ -471,6 +473,9 @@ def main(argv=None) -> int:
     print(f"video options: lr_flip_ratio {vopts.lr_flip_ratio:g}")
     videos = load_videos(shared, cache, views, args.limit, options=vopts)
     failed = [v["path"] for v in videos if isinstance(v["sigs"].get("canonical"), Exception)]
+    if args.configs:
+        keep = [c.strip() for c in args.configs.split(",") if c.strip()]
+        CONFIGS[:] = [c for c in CONFIGS if c in keep]
     nw = [float(v) for v in args.noise_weights.split(",") if v.strip()] if args.noise_weights else []
     CONFIGS.extend(noise_column(w) for w in nw)
     folds = {a: Fold(a, mocap, noise_weights=nw, shared=shared, cache=cache) for a in ACTORS}
