@@ -157,6 +157,7 @@ class IndexOptions(JobOptions):
         parser.add_argument("--amc-fps", type=float, default=None, help="frame rate of AMC files (default: from a _<fps>.amc suffix, else 120)")
         parser.add_argument("--indexed-at", default=None, help="ISO time to write as time_indexed (default: now)")
         parser.add_argument("--num-shards", type=int, default=0, help="output shards (0 = runner decides)")
+        parser.add_argument("--metric", default="auto", choices=["auto", "none"], help="learned metric from --labels (auto: when they cover enough classes; see README)")
         _add_limits(parser)
         _add_verbose(parser)
         from .watch import add_watch_options  # --watch ... (README: Streaming)
@@ -177,6 +178,7 @@ def _add_query_args(parser, evaluate: bool) -> None:
                                  f"(K omitted: {DEFAULT_SHORTLIST}); default: exact search on every clip")
     parser.add_argument("--config", default="default", choices=["default", "paper"], help="retrieval configuration (default: %(default)s)")
     parser.add_argument("--weights", metavar="FILE", help="feature weights JSON from `fit-weights`")
+    parser.add_argument("--metric", default="auto", choices=["auto", "none"], help="auto: the index's learned metric when it has one; none: without it")
     parser.add_argument("--labels", metavar="CSV", required=evaluate, help="labels CSV for the queries (path,label[,performer][,source])")
     parser.add_argument("--exclude-self", action="store_true", help="drop index clips with the query's content or path")
     parser.add_argument("--exclude-same-performer", action="store_true", help="drop index clips of the query's performer (labels CSV column performer)")
@@ -603,6 +605,7 @@ def _run(args, options: PipelineOptions) -> int:
             reader_options=_reader_options(args),
             indexed_at=_iso_time("--indexed-at", args.indexed_at),
             num_shards=args.num_shards,
+            metric=args.metric,
         )
         if args.watch:  # streaming: one JSON line per commit, then a summary line
             from .watch import run_watch_index, watch_options
@@ -636,6 +639,7 @@ def _run(args, options: PipelineOptions) -> int:
             model_dir=args.model_dir,
             export_skeletons=args.export_skeletons,
             shortlist=getattr(args, "shortlist", None),
+            metric=args.metric,
         )
         if getattr(args, "watch", False):
             from .watch import run_watch_query, watch_options
