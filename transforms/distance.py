@@ -55,6 +55,7 @@ from typing import Iterable, Mapping, Sequence
 
 import numpy as np
 
+from . import _kernels
 from .signature import FEATURE_NAMES, N_FEATURES, SIGNATURE_FORMAT_VERSION, Signature
 
 __all__ = [
@@ -446,11 +447,20 @@ def _registered_core(qw, qs, packed: PackedSignatures, xw, window: int, want_arg
     n = packed.n
     offsets, sizes = packed.offsets, packed.sizes
     s_all = packed._s64()
-    keys = packed._keys()
-    qkeys = _float_keys(qs.astype(np.float32))
     w = int(window)
     if w < 0:
         raise ValueError("window must be >= 0")
+    if not want_args and qw.dtype == np.float64 and xw.dtype == np.float64 and _kernels.enabled():
+        # Compiled: the same windows, ties and clipping, one pass over each clip's rows
+        # (transforms/_kernels.py); the numpy path below stays for float32 and want_args.
+        q_first_row = np.searchsorted(qs, qs, side="left")
+        x_rank, x_run = packed._runs()
+        m1, m2 = _kernels.registered_costs(qw, qs, np.arange(P) - q_first_row,
+                                           np.searchsorted(qs, qs, side="right") - q_first_row,
+                                           xw, s_all, offsets, x_rank, x_run, w)
+        return m1, m2, None, None
+    keys = packed._keys()
+    qkeys = _float_keys(qs.astype(np.float32))
     width = 2 * w + 1
     m1 = np.empty(n)
     m2 = np.empty(n)
@@ -509,6 +519,8 @@ def _canonical_core(qw, packed: PackedSignatures, xw) -> np.ndarray:
         return out
     x3 = xw.reshape(n, P * qw.shape[1])
     q = qw.reshape(-1)
+    if q.dtype == np.float64 and x3.dtype == np.float64 and _kernels.enabled():
+        return _kernels.canonical_l1(q, x3) * (2.0 / P)  # compiled: one pass, no temporaries
     for a, b in _chunks(n, q.size):
         out[a:b] = np.abs(x3[a:b] - q).sum(axis=1, dtype=np.float64)
     return out * (2.0 / P)

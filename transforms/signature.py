@@ -40,6 +40,7 @@ import numpy as np
 from scipy.ndimage import gaussian_filter1d
 from scipy.sparse.csgraph import minimum_spanning_tree, shortest_path
 
+from . import _kernels
 from .motion import Motion, MotionError
 
 __all__ = [
@@ -206,7 +207,14 @@ def _pair_statistics(x: np.ndarray, fps: float, pairs: np.ndarray, chunk_element
     vel = np.gradient(p, dt, axis=2)
     acc = np.gradient(vel, dt, axis=2)
     p, vel, acc = p.astype(np.float32), vel.astype(np.float32), acc.astype(np.float32)
-    frames = x.shape[0]
+    if _kernels.enabled():  # compiled: the same float32 arithmetic per pair and frame (see _kernels.py)
+        return _kernels.pair_statistics(p, vel, acc, pairs)
+    return _pair_statistics_numpy(p, vel, acc, pairs, chunk_elements)
+
+
+def _pair_statistics_numpy(p, vel, acc, pairs, chunk_elements: int) -> np.ndarray:
+    """The pure-numpy path of _pair_statistics (float32 [3, J, F] inputs), chunked over pairs."""
+    frames = p.shape[2]
     out = np.empty((len(pairs), 21), dtype=np.float64)
     step = max(1, chunk_elements // max(frames, 1))
     for start in range(0, len(pairs), step):

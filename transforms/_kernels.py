@@ -1,0 +1,331 @@
+"""Compiled kernels (numba) for the hot loops of the signature and the distance.
+
+    enabled() -> bool          # the compiled path is used (numba importable and not switched off)
+    pair_statistics(p, vel, acc, pairs) -> [P, 21]       (signature.py: _pair_statistics)
+    registered_costs(qw, qs, q_rank, q_run, xw, s, offsets, x_rank, x_run, window) -> (m1, m2)
+    canonical_l1(qw, xw3) -> [N]                          (distance.py: _canonical_core)
+
+Selection: the environment variable MOCAP_RETRIEVAL_KERNELS = "auto" (default: numba when it
+imports, else numpy), "numba" (numba required: an ImportError if it is missing) or "numpy"
+(the pure-numpy path everywhere). It is read at every call, so a test or a worker can switch.
+
+Same results as the numpy path: the signature kernel repeats the numpy path's float32 curve
+arithmetic operation by operation (same operand order, no fused multiply-add, no fast-math) and
+accumulates the moments in float64, so the two paths differ only by float64 summation order
+(~1e-12 relative). The distance kernels compute the same per-row L1 costs in float64 (sums of
+21 terms in another order: ~1e-16 relative) with the same window, tie and clipping rules.
+
+Compile cache: numba's on-disk cache (`cache=True`), kept in the user cache
+($XDG_CACHE_HOME or ~/.cache)/mocap-retrieval/numba, never beside the installed sources (a
+read-only or shared site-packages, Dataflow / Dask worker images): a locator for this module
+only is put in front of numba's own. NUMBA_CACHE_DIR, when set, is honoured (numba's own
+locator). When the user cache is not writable, a per-user folder in the temp dir is used. The
+cache is keyed by numba on the source file's content, the numba version and the CPU, so a stale
+or foreign entry is recompiled, never loaded.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+
+import numpy as np
+
+ENV = "MOCAP_RETRIEVAL_KERNELS"
+_MODES = ("auto", "numba", "numpy")
+
+try:  # numba is optional: the numpy path remains for platforms without it
+    import numba as _numba
+except Exception as _exc:  # pragma: no cover - depends on the platform
+    _numba = None
+    _IMPORT_ERROR: Exception | None = _exc
+else:
+    _IMPORT_ERROR = None
+
+
+def mode() -> str:
+    m = os.environ.get(ENV, "auto").strip().lower() or "auto"
+    if m not in _MODES:
+        raise ValueError(f"{ENV}={m!r}: expected one of {_MODES}")
+    return m
+
+
+def available() -> bool:
+    return _numba is not None
+
+
+def enabled() -> bool:
+    """True when the compiled kernels are used (see the module docstring)."""
+    m = mode()
+    if m == "numpy":
+        return False
+    if _numba is None:
+        if m == "numba":
+            raise ImportError(f"{ENV}=numba but numba cannot be imported: {_IMPORT_ERROR}")
+        return False
+    return True
+
+
+def cache_dir() -> str:
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(base, "mocap-retrieval", "numba")
+
+
+if _numba is not None:
+    from numba.core import caching as _caching
+    from numba.core import config as _nconfig
+
+    _HERE = os.path.dirname(os.path.abspath(__file__))
+
+    # Names differ across numba versions (0.68: public; older: leading underscore).
+    _Base = getattr(_caching, "UserProvidedCacheLocator", None) or getattr(_caching, "_UserProvidedCacheLocator")
+    _Impl = getattr(_caching, "CacheImpl", None) or getattr(_caching, "_CacheImpl")
+
+    class _MocapCacheLocator(_Base):
+        """This module's functions only: cache in the user cache dir (never site-packages)."""
+
+        def __init__(self, py_func, py_file, root=None):
+            super().__init__(py_func, py_file)
+            self._cache_path = os.path.join(root or cache_dir(), self.get_suitable_cache_subpath(py_file))
+
+        @classmethod
+        def from_function(cls, py_func, py_file):
+            if _nconfig.CACHE_DIR:  # NUMBA_CACHE_DIR: numba's own locator
+                return None
+            if os.path.dirname(os.path.abspath(py_file)) != _HERE:
+                return None
+            for root in (cache_dir(), os.path.join(tempfile.gettempdir(), f"mocap-retrieval-numba-{os.getuid()}")):
+                self = cls(py_func, py_file, root)
+                try:
+                    self.ensure_cache_path()
+                except OSError:
+                    continue
+                return self
+            return None  # pragma: no cover - nowhere writable: numba decides (uncached)
+
+    if not any(c.__name__ == "_MocapCacheLocator" for c in _Impl._locator_classes):
+        _Impl._locator_classes.insert(0, _MocapCacheLocator)
+
+    _jit = _numba.njit(cache=True, nogil=True, error_model="numpy", boundscheck=False)
+    # The L1 sums of the distance: reassociation lets LLVM vectorise the 21-term sums.
+    _jit_sum = _numba.njit(cache=True, nogil=True, error_model="numpy", boundscheck=False,
+                           fastmath={"reassoc", "nsz"})
+
+    @_jit
+    def _pair_curves(X, i, j, buf):  # pragma: no cover - compiled
+        # The seven float32 curves of pair (i, j) over all frames, exactly as the numpy path
+        # computes them (same operations, same order; no reductions here, so LLVM vectorises
+        # over frames without changing a single rounding). X: [9, J, F] = p, vel, acc (x, y, z).
+        F = X.shape[2]
+        half = np.float32(0.5)
+        two = np.float32(2.0)
+        one = np.float32(1.0)
+        tiny = np.float32(1e-12)
+        # Three loops with few output rows each: LLVM vectorises a loop only when its runtime
+        # aliasing checks (output rows x input rows) stay few.
+        for t in range(F):  # centroid speed and acceleration
+            cvx = X[3, i, t] + X[3, j, t]
+            cvy = X[4, i, t] + X[4, j, t]
+            cvz = X[5, i, t] + X[5, j, t]
+            cax = X[6, i, t] + X[6, j, t]
+            cay = X[7, i, t] + X[7, j, t]
+            caz = X[8, i, t] + X[8, j, t]
+            buf[0, t] = np.sqrt(cvx * cvx + cvy * cvy + cvz * cvz) * half
+            buf[1, t] = np.sqrt(cax * cax + cay * cay + caz * caz) * half
+        for t in range(F):  # distance, relative velocity, relative angular velocity
+            rx = X[0, i, t] - X[0, j, t]
+            ry = X[1, i, t] - X[1, j, t]
+            rz = X[2, i, t] - X[2, j, t]
+            vx = X[3, i, t] - X[3, j, t]
+            vy = X[4, i, t] - X[4, j, t]
+            vz = X[5, i, t] - X[5, j, t]
+            d2 = rx * rx + ry * ry + rz * rz
+            inv = one / max(d2, tiny)
+            wx = (ry * vz - rz * vy) * inv
+            wy = (rz * vx - rx * vz) * inv
+            wz = (rx * vy - ry * vx) * inv
+            buf[2, t] = np.sqrt(d2)
+            buf[3, t] = np.sqrt(vx * vx + vy * vy + vz * vz)
+            buf[5, t] = np.sqrt(wx * wx + wy * wy + wz * wz)
+        for t in range(F):  # relative acceleration, relative angular acceleration
+            rx = X[0, i, t] - X[0, j, t]
+            ry = X[1, i, t] - X[1, j, t]
+            rz = X[2, i, t] - X[2, j, t]
+            vx = X[3, i, t] - X[3, j, t]
+            vy = X[4, i, t] - X[4, j, t]
+            vz = X[5, i, t] - X[5, j, t]
+            ax = X[6, i, t] - X[6, j, t]
+            ay = X[7, i, t] - X[7, j, t]
+            az = X[8, i, t] - X[8, j, t]
+            d2 = rx * rx + ry * ry + rz * rz
+            inv = one / max(d2, tiny)
+            wx = (ry * vz - rz * vy) * inv
+            wy = (rz * vx - rx * vz) * inv
+            wz = (rx * vy - ry * vx) * inv
+            kk = two * (rx * vx + ry * vy + rz * vz) * inv
+            bx = (ry * az - rz * ay) * inv - kk * wx
+            by = (rz * ax - rx * az) * inv - kk * wy
+            bz = (rx * ay - ry * ax) * inv - kk * wz
+            buf[4, t] = np.sqrt(ax * ax + ay * ay + az * az)
+            buf[6, t] = np.sqrt(bx * bx + by * by + bz * bz)
+
+    @_jit_sum
+    def _moments(c, out, k, col):  # pragma: no cover - compiled
+        # mean (float64 sum of the float32 values), then central moments of the float32
+        # deviations from the float32 mean, as the numpy path; float64 sums reassociated.
+        F = c.shape[0]
+        acc = 0.0
+        for t in range(F):
+            acc += c[t]
+        mean = acc / F
+        m32 = np.float32(mean)
+        v = 0.0
+        th = 0.0
+        for t in range(F):
+            d = c[t] - m32
+            sq = d * d
+            v += sq
+            th += sq * d
+        out[k, col] = mean
+        out[k, col + 1] = np.sqrt(v / F)
+        out[k, col + 2] = np.cbrt(th / F)
+
+    @_jit
+    def _pair_statistics_nb(p, vel, acc, pairs, out):  # pragma: no cover - compiled
+        # p, vel, acc: float32 [3, J, F]; pairs: int [P, 2]; out: float64 [P, 21].
+        F = p.shape[2]
+        X = np.empty((9, p.shape[1], F), dtype=np.float32)
+        X[0:3] = p
+        X[3:6] = vel
+        X[6:9] = acc
+        buf = np.empty((7, F), dtype=np.float32)
+        for k in range(pairs.shape[0]):
+            _pair_curves(X, pairs[k, 0], pairs[k, 1], buf)
+            for c in range(7):
+                _moments(buf[c], out, k, 3 * c)
+        return out
+
+    @_jit_sum
+    def _row_cost(a, ra, b, rb, L):  # pragma: no cover - compiled
+        acc = 0.0
+        for l in range(L):
+            acc += abs(a[ra, l] - b[rb, l])
+        return acc
+
+    @_jit
+    def _nearest(s, lo, hi, target):  # pragma: no cover - compiled
+        """First index of the run of values of s[lo:hi] (ascending) nearest to target; ties
+        between a left and a right neighbour -> the left one (as distance._nearest_first)."""
+        a, b = lo, hi  # searchsorted left: first index with s >= target
+        while a < b:
+            m = (a + b) >> 1
+            if s[m] < target:
+                a = m + 1
+            else:
+                b = m
+        pos = a
+        has_right = pos < hi
+        has_left = pos > lo
+        d_right = abs(s[pos] - target) if has_right else np.inf
+        d_left = abs(target - s[pos - 1]) if has_left else np.inf
+        if has_left and d_left <= d_right:
+            v = s[pos - 1]
+            a, b = lo, pos - 1  # first index holding v
+            while a < b:
+                m = (a + b) >> 1
+                if s[m] < v:
+                    a = m + 1
+                else:
+                    b = m
+            return a
+        return pos if has_right else hi - 1
+
+    @_jit
+    def _run_stop(s, first, hi):  # pragma: no cover - compiled
+        v = s[first]
+        a, b = first + 1, hi  # first index > first with s > v
+        while a < b:
+            m = (a + b) >> 1
+            if s[m] <= v:
+                a = m + 1
+            else:
+                b = m
+        return a
+
+    @_jit
+    def _registered_nb(qw, qs, q_rank, q_run, xw, s, offsets, x_rank, x_run, w, m1, m2):  # pragma: no cover
+        P = qw.shape[0]
+        L = qw.shape[1]
+        n = offsets.shape[0] - 1
+        for k in range(n):
+            off = offsets[k]
+            end = offsets[k + 1]
+            # direction 1: each query row against a window of clip k's rows
+            tot = 0.0
+            for i in range(P):
+                j = _nearest(s, off, end, qs[i])
+                stop = _run_stop(s, j, end)
+                j = j + ((2 * q_rank[i] + 1) * (stop - j)) // (2 * q_run[i])
+                lo = j - w if j - w > off else off
+                hi = j + w if j + w < end - 1 else end - 1
+                best = _row_cost(xw, lo, qw, i, L)
+                for r in range(lo + 1, hi + 1):
+                    c = _row_cost(xw, r, qw, i, L)
+                    if c < best:
+                        best = c
+                tot += best
+            m1[k] = tot / P
+            # direction 2: each clip row against a window of the query's rows
+            tot = 0.0
+            for r in range(off, end):
+                i = _nearest(qs, 0, P, s[r])
+                stop = _run_stop(qs, i, P)
+                i = i + ((2 * x_rank[r] + 1) * (stop - i)) // (2 * x_run[r])
+                lo = i - w if i - w > 0 else 0
+                hi = i + w if i + w < P - 1 else P - 1
+                best = _row_cost(qw, lo, xw, r, L)
+                for q in range(lo + 1, hi + 1):
+                    c = _row_cost(qw, q, xw, r, L)
+                    if c < best:
+                        best = c
+                tot += best
+            m2[k] = tot / (end - off)
+        return m1, m2
+
+    @_jit_sum
+    def _canonical_nb(q, x, out):  # pragma: no cover - compiled
+        # q: [M] flattened weighted query rows; x: [N, M]; out[k] = sum |x[k] - q|
+        M = q.shape[0]
+        for k in range(x.shape[0]):
+            acc = 0.0
+            for m in range(M):
+                acc += abs(x[k, m] - q[m])
+            out[k] = acc
+        return out
+
+
+def pair_statistics(p: np.ndarray, vel: np.ndarray, acc: np.ndarray, pairs: np.ndarray) -> np.ndarray:
+    """[P, 21] statistics (see signature._pair_statistics) from float32 [3, J, F] arrays."""
+    out = np.empty((len(pairs), 21), dtype=np.float64)
+    return _pair_statistics_nb(np.ascontiguousarray(p, dtype=np.float32), np.ascontiguousarray(vel, dtype=np.float32),
+                               np.ascontiguousarray(acc, dtype=np.float32),
+                               np.ascontiguousarray(pairs, dtype=np.int64), out)
+
+
+def registered_costs(qw, qs, q_rank, q_run, xw, s, offsets, x_rank, x_run, window: int):
+    """(m1 [N], m2 [N]) of distance._registered_core (want_args=False) for float64 rows."""
+    n = offsets.shape[0] - 1
+    m1 = np.empty(n)
+    m2 = np.empty(n)
+    f64 = np.float64
+    return _registered_nb(np.ascontiguousarray(qw, dtype=f64), np.ascontiguousarray(qs, dtype=f64),
+                          np.ascontiguousarray(q_rank, dtype=np.int64), np.ascontiguousarray(q_run, dtype=np.int64),
+                          np.ascontiguousarray(xw, dtype=f64), np.ascontiguousarray(s, dtype=f64),
+                          np.ascontiguousarray(offsets, dtype=np.int64), np.ascontiguousarray(x_rank, dtype=np.int64),
+                          np.ascontiguousarray(x_run, dtype=np.int64), int(window), m1, m2)
+
+
+def canonical_l1(q: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """sum_m |x[k, m] - q[m]| for every k (float64 [N])."""
+    out = np.empty(x.shape[0])
+    return _canonical_nb(np.ascontiguousarray(q, dtype=np.float64), np.ascontiguousarray(x, dtype=np.float64), out)
