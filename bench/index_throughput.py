@@ -2,9 +2,10 @@
 
 1. parse + forward kinematics, clips/s: ours vs the peer library bvhio (BVH files);
 2. signature alone (all three stored configurations), clips/s;
-3. the whole index pipeline (DirectRunner, multi_processing) at 1 and 2 workers, clips/s.
+3. the whole index pipeline (DirectRunner, multi_processing) at 1 and 2 workers, clips/s, with
+   the compiled kernels and with the pure-numpy path (MOCAP_RETRIEVAL_KERNELS=numpy) side by side.
 
-    python bench/index_throughput.py [--shared ../shared] [--clips 200]
+    python bench/index_throughput.py [--shared ../shared] [--clips 200] [--pipeline-only]
 """
 
 from __future__ import annotations
@@ -80,7 +81,7 @@ def bench_signature(files: list[str]) -> None:
     print(f"signature paper+generic+canonical n={len(motions):4d}        {len(motions) / dt:8.1f} clips/s  ({dt / len(motions) * 1000:.1f} ms/clip, mean {frames / len(motions):.0f} frames)")
 
 
-def bench_pipeline(files: list[str], workers: list[int]) -> None:
+def bench_pipeline(files: list[str], workers: list[int], kernels=("auto",)) -> None:
     from apache_beam.options.pipeline_options import PipelineOptions
 
     from mocap_retrieval.pipelines.index import IndexJob, run_index
@@ -98,15 +99,22 @@ def bench_pipeline(files: list[str], workers: list[int]) -> None:
                     os.symlink(asf, sub / os.path.basename(asf))
         results = {}
         for n in workers:
-            opts = PipelineOptions(["--direct_running_mode=multi_processing", f"--direct_num_workers={n}"])
-            out = Path(tmp) / f"out{n}"
-            t = time.perf_counter()
-            summary = run_index(IndexJob(inputs=[str(src / "**")], output=str(out)), opts)
-            dt = time.perf_counter() - t
-            results[n] = dt
-            print(f"pipeline  DirectRunner multi_processing workers={n}  {summary['signatures'] / dt:8.1f} clips/s  ({summary['signatures']} clips, {dt:.1f} s)")
-        if 1 in results and 2 in results:
-            print(f"pipeline  2-worker speed-up: {results[1] / results[2]:.2f}x")
+            for k in kernels:  # MOCAP_RETRIEVAL_KERNELS, inherited by the worker processes
+                os.environ["MOCAP_RETRIEVAL_KERNELS"] = k
+                opts = PipelineOptions(["--direct_running_mode=multi_processing", f"--direct_num_workers={n}"])
+                out = Path(tmp) / f"out{n}-{k}"
+                t = time.perf_counter()
+                summary = run_index(IndexJob(inputs=[str(src / "**")], output=str(out)), opts)
+                dt = time.perf_counter() - t
+                results[(n, k)] = dt
+                print(f"pipeline  DirectRunner multi_processing workers={n} kernels={k:5s} {summary['signatures'] / dt:8.1f} clips/s  ({summary['signatures']} clips, {dt:.1f} s)", flush=True)
+        os.environ["MOCAP_RETRIEVAL_KERNELS"] = "auto"
+        for k in kernels:
+            if (1, k) in results and (2, k) in results:
+                print(f"pipeline  kernels={k}: 2-worker speed-up {results[(1, k)] / results[(2, k)]:.2f}x")
+        if "numpy" in kernels and "auto" in kernels:
+            for n in workers:
+                print(f"pipeline  workers={n}: compiled vs numpy path {results[(n, 'numpy')] / results[(n, 'auto')]:.2f}x clips/s")
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 
@@ -116,6 +124,9 @@ def main() -> int:
     ap.add_argument("--shared", default=str(REPO.parent / "shared"))
     ap.add_argument("--clips", type=int, default=200)
     ap.add_argument("--peer-clips", type=int, default=6, help="files per format for the (slow) peer libraries")
+    ap.add_argument("--kernels", default="numpy,auto",
+                    help="MOCAP_RETRIEVAL_KERNELS values compared in the pipeline runs (default %(default)s)")
+    ap.add_argument("--pipeline-only", action="store_true", help="only the index pipeline runs")
     args = ap.parse_args()
     mocap = Path(args.shared) / "data" / "mocap"
     if not mocap.is_dir():
@@ -123,9 +134,10 @@ def main() -> int:
         return 1
     files = _files(mocap, args.clips)
     print(f"{len(files)} files from {mocap}; {os.cpu_count()} cores")
-    bench_parse(files, args.peer_clips)
-    bench_signature(files)
-    bench_pipeline(files, [1, 2])
+    if not args.pipeline_only:
+        bench_parse(files, args.peer_clips)
+        bench_signature(files)
+    bench_pipeline(files, [1, 2], tuple(args.kernels.split(",")))
     return 0
 
 

@@ -16,7 +16,10 @@ Two paths, in the same run, for the "default" and the "paper" retrieval configur
   ranking of all N clips per query, including the argsort.
 
 Single thread: OMP / OpenBLAS / MKL / numexpr thread counts are set to 1 before numpy is
-imported. Timings: median over the queries of each query's wall time (after one warm-up query).
+imported. Timings: median over the queries of each query's CPU time (time.process_time; the machine is
+shared, CPU time of this one-thread process is what the code costs), after one warm-up query.
+The fast path runs twice per query, interleaved: compiled kernels (MOCAP_RETRIEVAL_KERNELS=auto)
+and the pure-numpy path (=numpy).
 
     python bench/query_latency.py [--sizes 1000,10000,100000] [--queries 10] [--cache DIR]
 """
@@ -34,6 +37,9 @@ import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
+
+KERNEL_ENV = "MOCAP_RETRIEVAL_KERNELS"  # "numpy": the pure-numpy path; "auto": compiled kernels (transforms/_kernels.py)
+clock = time.process_time  # CPU seconds of this (single-threaded) process: robust to other jobs on the machine
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _clips import cached_signatures, read_manifest  # noqa: E402
@@ -114,42 +120,58 @@ def main(argv=None):
                     print(f"  N={n:>6d} {cname:8s} fast {r['fast_ms']:9.2f} ms/query   naive {r['naive_ms']:11.1f} ms/query"
                           f" (both extrapolated linearly from N={p['n']})", flush=True)
                 continue
-            # fast path
-            rank(queries[0], index, cfg)  # warm-up (caches of the weighted rows)
-            fast = []
+            # fast path, compiled kernels and pure-numpy path side by side (interleaved per query)
+            fast, npy = [], []
+            for mode, store in (("numpy", npy), ("auto", fast)):
+                os.environ[KERNEL_ENV] = mode
+                rank(queries[0], index, cfg)  # warm-up (caches of the weighted rows, JIT cache load)
             for q in queries:
-                t = time.perf_counter()
-                order, _ = rank(q, index, cfg)
-                fast.append(time.perf_counter() - t)
+                for mode, store in (("numpy", npy), ("auto", fast)):
+                    os.environ[KERNEL_ENV] = mode
+                    t = clock()
+                    order, _ = rank(q, index, cfg)
+                    store.append(clock() - t)
+            os.environ[KERNEL_ENV] = "auto"
             # naive reference: one signature_distance call per clip
             sub = min(n, args.naive_max)
             sig_name = cfg.signature
             kw = dict(weights=cfg.weights, window=cfg.window, histogram=cfg.histogram, registration=cfg.registration)
             scale = index.scales[sig_name]
             naive = []
+            os.environ[KERNEL_ENV] = "numpy"  # the naive loop as it was (no compiled kernels)
             for q in queries[: max(2, args.queries // 3)]:
-                t = time.perf_counter()
+                t = clock()
                 d = np.empty(sub)
                 for k in range(sub):
                     d[k] = signature_distance(q[sig_name], clips[k][sig_name], scale=scale, **kw)
                 np.argsort(d, kind="stable")
-                naive.append((time.perf_counter() - t) * n / sub)
+                naive.append((clock() - t) * n / sub)
+            os.environ[KERNEL_ENV] = "auto"
             r = dict(n=n, config=cname, fast_ms=1e3 * float(np.median(fast)), naive_ms=1e3 * float(np.median(naive)),
-                     extrapolated=sub < n, naive_sub=sub, build_s=build_s)
+                     numpy_ms=1e3 * float(np.median(npy)), extrapolated=sub < n, naive_sub=sub, build_s=build_s)
             results.append(r)
-            print(f"  N={n:>6d} {cname:8s} fast {r['fast_ms']:9.2f} ms/query   naive {r['naive_ms']:11.1f} ms/query"
+            print(f"  N={n:>6d} {cname:8s} compiled {r['fast_ms']:9.2f} ms/query ({r['fast_ms'] / n * 1e3:.1f} us/clip)"
+                  f"   numpy path {r['numpy_ms']:9.2f} ms/query ({r['numpy_ms'] / n * 1e3:.1f} us/clip)"
+                  f"   compiled vs numpy {r['numpy_ms'] / r['fast_ms']:.1f}x   naive {r['naive_ms']:11.1f} ms/query"
                   + (f" (extrapolated from {sub} clips)" if r["extrapolated"] else ""), flush=True)
         del index, clips
-    print("\n| N clips | config | fast path (RetrievalIndex + rank) ms/query | naive loop (signature_distance per clip) ms/query | speed-up |")
-    print("|---|---|---|---|---|")
+    print("\n| N clips | config | compiled (RetrievalIndex + rank) ms/query | numpy path ms/query | compiled vs numpy | naive loop (signature_distance per clip) ms/query |")
+    print("|---|---|---|---|---|---|")
     for r in results:
         ext = f" (extrapolated from {r['naive_sub']} clips)" if r["extrapolated"] else ""
         fext = f" (extrapolated from N={r['fast_extrapolated']})" if r.get("fast_extrapolated") else ""
-        print(f"| {r['n']} | {r['config']} | {r['fast_ms']:.2f}{fext} | {r['naive_ms']:.1f}{ext} | {r['naive_ms'] / r['fast_ms']:.0f}x |")
+        num = r.get("numpy_ms")
+        num_s = "" if num is None else f"{num:.2f}"
+        ratio = "" if num is None else f"{num / r['fast_ms']:.1f}x"
+        print(f"| {r['n']} | {r['config']} | {r['fast_ms']:.2f}{fext} | {num_s} | {ratio} | {r['naive_ms']:.1f}{ext} |")
     ok = [r for r in results if r["n"] == 1000 and r["config"] == "default"]
     if ok:
-        print(f"\ntarget: default config <= 20 ms per query against 1k clips on one core: "
-              f"{ok[0]['fast_ms']:.2f} ms -> {'met' if ok[0]['fast_ms'] <= 20 else 'NOT met'}")
+        print(f"\ntarget: default config <= 2 ms per query against 1k clips on one core: "
+              f"{ok[0]['fast_ms']:.2f} ms -> {'met' if ok[0]['fast_ms'] <= 2 else 'NOT met'}")
+    ok = [r for r in results if r["n"] == 1000 and r["config"] == "paper"]
+    if ok:
+        x = ok[0]["numpy_ms"] / ok[0]["fast_ms"]
+        print(f"target: paper config >= 10x the numpy path per index clip: {x:.1f}x -> {'met' if x >= 10 else 'NOT met'}")
 
 
 if __name__ == "__main__":

@@ -1,5 +1,6 @@
-"""Signature speed: read + forward kinematics + signature on the same real clips, side by side in
-one run, CPU seconds (time.process_time, one thread):
+"""Signature speed on the same real clips, side by side in one run, CPU seconds
+(time.process_time, one thread), for the signature alone and with read + forward kinematics
+(the same reader for every path, timed once) added:
 
 - reference: the faithful numpy implementation of the method (bench/_reference.py);
 - numpy: the package's pure-numpy path (MOCAP_RETRIEVAL_KERNELS=numpy, what main shipped);
@@ -53,15 +54,14 @@ def pick_files(mocap: Path, n: int) -> list[str]:
     return spread(bvh, n - n // 2) + spread(amc, n // 2)
 
 
-def run_path(files, config, path):
-    from mocap_retrieval.transforms import read_motion
+def run_path(motions, config, path):
+    """CPU seconds of the signatures alone (motions already read), and the features."""
     from mocap_retrieval.transforms.signature import compute_signature
 
     os.environ[ENV] = "numpy" if path == "numpy" else "auto"
     out = []
     t = time.process_time()
-    for f in files:
-        m = read_motion(f)
+    for m in motions:
         if path == "reference":
             r = reference_signature(m, config)
             out.append(None if r is None else r[0])
@@ -72,18 +72,16 @@ def run_path(files, config, path):
 
 COLD = r"""
 import time, sys
-t0 = time.perf_counter()
+c0, w0 = time.process_time(), time.perf_counter()
 from mocap_retrieval.transforms import read_motion
 from mocap_retrieval.transforms.signature import compute_signature
 m = read_motion(sys.argv[1])
-t1 = time.perf_counter()
-compute_signature(m, "paper")
-t2 = time.perf_counter()
-compute_signature(m, "canonical")
-t3 = time.perf_counter()
-compute_signature(m, "paper")
-t4 = time.perf_counter()
-print(f"{t1 - t0:.3f} {t2 - t1:.3f} {t3 - t2:.3f} {t4 - t3:.3f}")
+out = []
+for config in ("paper", "canonical", "paper"):
+    c, w = time.process_time(), time.perf_counter()
+    compute_signature(m, config)
+    out += [time.process_time() - c, time.perf_counter() - w]
+print(" ".join(f"{x:.3f}" for x in [time.process_time() - c0 - sum(out[0::2]), 0.0] + out))
 """
 
 
@@ -93,9 +91,9 @@ def cold_start(file: str) -> None:
         env.pop("NUMBA_CACHE_DIR", None)
         for label in ("empty cache (JIT compile)", "filled cache (load)"):
             r = subprocess.run([sys.executable, "-c", COLD, file], env=env, capture_output=True, text=True, check=True)
-            imp, first, canon, again = (float(x) for x in r.stdout.split())
-            print(f"  fresh process, {label:26s}: import+read {imp:6.3f} s, first paper signature {first:6.3f} s, "
-                  f"first canonical {canon:6.3f} s, next paper {again:6.3f} s")
+            imp, _, first, first_w, canon, canon_w, again, again_w = (float(x) for x in r.stdout.split())
+            print(f"  fresh process, {label:26s}: import+read {imp:6.3f} CPU s; first paper signature {first:6.3f} CPU s "
+                  f"({first_w:.3f} s wall), first canonical {canon:6.3f} CPU s, next paper {again:6.3f} CPU s")
         n_files = sum(len(fs) for _, _, fs in os.walk(tmp))
         print(f"  cache written under {tmp}/mocap-retrieval/numba ({n_files} files); none in site-packages")
 
@@ -124,20 +122,19 @@ def main(argv=None) -> int:
           f"{sum(f.endswith('.amc') for f in files)} HDM05 ASF/AMC), frames mean {np.mean([s[0] for s in frames]):.0f}, "
           f"joints {min(s[1] for s in frames)}-{max(s[1] for s in frames)}; CPU s = time.process_time, 1 thread")
     # warm-up (JIT compile / cache load, file cache) outside the timings
-    for c in args.configs.split(","):
-        run_path(files[:1], c, "compiled")
     t = time.process_time()
-    for f in files:
-        read_motion(f)
+    motions = [read_motion(f) for f in files]
     read_s = time.process_time() - t
-    print(f"read + forward kinematics alone: {read_s:.2f} CPU s")
+    for c in args.configs.split(","):
+        run_path(motions[:1], c, "compiled")
+    print(f"read + forward kinematics alone: {read_s:.2f} CPU s (the same for every path; added below)")
     paths = ("reference", "numpy", "compiled")
     for config in args.configs.split(","):
         best = {p: np.inf for p in paths}
         outs = {}
         for _ in range(args.repeats):
             for p in paths:
-                dt, out = run_path(files, config, p)
+                dt, out = run_path(motions, config, p)
                 best[p] = min(best[p], dt)
                 outs[p] = out
         pairs = [(a, b) for a, b in zip(outs["compiled"], outs["numpy"])]
@@ -146,16 +143,16 @@ def main(argv=None) -> int:
         rng = allc.max(axis=0) - allc.min(axis=0) + 1e-12
         ref = max(float(np.max(np.abs(np.sort(a[:, 1:], axis=0) - np.sort(r[:, 1:], axis=0)) / rng[1:]))
                   for a, r in zip(outs["compiled"], outs["reference"]) if r is not None)
-        print(f"\n[{config}] read + FK + signature, {len(files)} clips, best of {args.repeats}:")
+        print(f"\n[{config}] {len(files)} clips, best of {args.repeats}, CPU s: signature alone | read + FK + signature")
         for p in paths:
-            print(f"  {p:9s} {best[p]:7.2f} CPU s  ({best[p] / len(files) * 1e3:7.1f} ms/clip)")
-        print(f"  compiled vs reference: {best['reference'] / best['compiled']:.1f}x   "
-              f"compiled vs numpy path: {best['numpy'] / best['compiled']:.1f}x   "
-              f"numpy path vs reference: {best['reference'] / best['numpy']:.1f}x")
+            print(f"  {p:9s} {best[p]:7.2f} ({best[p] / len(files) * 1e3:6.1f} ms/clip) | {read_s + best[p]:7.2f}")
+        for a, b in (("reference", "compiled"), ("numpy", "compiled"), ("reference", "numpy")):
+            print(f"  {b} vs {a}: signature {best[a] / best[b]:5.1f}x | with read {(read_s + best[a]) / (read_s + best[b]):5.1f}x")
         print(f"  compiled vs numpy path: max relative difference {rel:.2e} (target <= 1e-5)")
         print(f"  compiled vs reference: max difference / feature range {ref:.2e} (per-column sorted values)")
-        ratio = best["reference"] / best["compiled"]
-        print(f"  target >= 10x the reference: {ratio:.1f}x -> {'met' if ratio >= 10 else 'NOT met'}")
+        r1, r2 = best["reference"] / best["compiled"], (read_s + best["reference"]) / (read_s + best["compiled"])
+        print(f"  target >= 10x the reference: signature {r1:.1f}x -> {'met' if r1 >= 10 else 'NOT met'}; "
+              f"read + FK + signature {r2:.1f}x -> {'met' if r2 >= 10 else 'NOT met'}")
     if not args.no_cold:
         print("\ncold start of the compiled path (first call on a fresh worker):")
         cold_start(files[0])

@@ -321,7 +321,9 @@ class PackedSignatures:
         if hit is None:
             for k in [k for k in list(self._cache) if isinstance(k, tuple) and k[0] == "w"]:
                 self._cache.pop(k, None)  # keep one weighting: an index serves one configuration at a time
-            hit = (self.features[:, active].astype(np.float64) * mult).astype(dtype, copy=False)
+            # C order: features[:, active] comes out column-major, which made every per-clip
+            # reshape / row access of the scoring a strided copy
+            hit = np.ascontiguousarray((self.features[:, active].astype(np.float64) * mult).astype(dtype, copy=False))
             self._cache[key] = hit
         return hit
 
@@ -387,7 +389,8 @@ def _query_arrays(query: Signature, active, mult, dtype=np.float64):
         if np.min(np.diff(qs)) >= -S_ORDER_TOLERANCE:
             qs = np.maximum.accumulate(qs)  # tiny inversions from sorting by rounded s, as above
         # larger inversions: left as they are; the registered path rejects them
-    return (qf[:, active].astype(np.float64) * mult).astype(dtype, copy=False), qs.astype(np.float64)
+    qw = np.ascontiguousarray((qf[:, active].astype(np.float64) * mult).astype(dtype, copy=False))  # C order, as _weighted
+    return qw, qs.astype(np.float64)
 
 
 def _chunks(n: int, per_clip_elements: int):

@@ -8,9 +8,12 @@ Two ways to score, with identical results (ties broken by clip id, then clip pat
 - whole index (at most `shard_size` clips): the packed index is loaded once per worker
   (`apache_beam.utils.shared.Shared`, straight from Parquet into numpy) and every query is
   ranked against it;
-- sharded: the table is split into row ranges of at most `shard_size` clips; each shard scores
-  all queries (the queries are the side input) and keeps its top K per query; a per-query
-  combine merges the shard lists. No worker holds more than one shard of the index.
+- sharded: the table is split into row ranges of at most `shard_size` clips; the work units are
+  (shard, query batch) pairs (queries split into batches by a stable hash of their key, about 32
+  units in all, `auto_query_batches`), so that 2 or more workers get even shares; each unit
+  scores its batch of the queries (the queries are the side input) against its shard and keeps
+  the top K per query; a per-query combine merges the lists. No worker holds more than one
+  shard of the index.
 
 Exclusions for evaluation (`exclude_self`, `exclude_same_performer`) are applied before top K.
 
@@ -22,6 +25,7 @@ shard's shortlist (always when K >= the shard's clips).
 
 from __future__ import annotations
 
+import hashlib
 import heapq
 from dataclasses import dataclass, field
 
@@ -202,24 +206,61 @@ class _Holder:
         self.value = value
 
 
-class _ScoreShardFn(beam.DoFn):
-    """One index shard (a row range of one Parquet file) against every query."""
+def query_batch(q: "Query", batches: int) -> int:
+    """The query batch (0..batches-1) of a query: a stable hash of its key, the same in every
+    worker process (not Python's salted hash())."""
+    if batches <= 1:
+        return 0
+    digest = hashlib.blake2b(f"{q.query_id}\0{q.query_path}".encode(), digest_size=8).digest()
+    return int.from_bytes(digest, "little") % batches
 
-    def __init__(self, normalization, config, top_k, exclude_self, exclude_same_performer, shortlist=None):
+
+def work_units(specs, batches: int) -> list[tuple]:
+    """(shard spec, query batch) pairs: every query meets every shard exactly once."""
+    return [(spec, b) for spec in specs for b in range(max(1, batches))]
+
+
+def auto_query_batches(n_shards: int, target_units: int = 32, most: int = 64) -> int:
+    """Query batches per shard so that there are about `target_units` work units: whole shards
+    alone split unevenly over workers when there are few of them (8 shards on 2 workers: the
+    last shards decide the wall time)."""
+    return int(min(most, max(1, -(-target_units // max(1, n_shards)))))
+
+
+class _ScoreShardFn(beam.DoFn):
+    """One work unit: an index shard (a row range of one Parquet file) against one batch of the
+    queries (all queries when there is one batch). The worker keeps the last shard it read (one
+    shard in memory at a time), so consecutive units of one shard read it once."""
+
+    def __init__(self, normalization, config, top_k, exclude_self, exclude_same_performer, shortlist=None,
+                 query_batches: int = 1):
         self.shortlist = shortlist
         self.normalization = normalization
         self.config = resolve_config(config)
         self.top_k = top_k
         self.exclude_self, self.exclude_same_performer = exclude_self, exclude_same_performer
+        self.query_batches = max(1, int(query_batches))
+        self._last = None
 
-    def process(self, spec, queries):
+    def _stored(self, spec):
         from apache_beam.io.filesystems import FileSystems
 
         from .store import StoredIndex, read_shard
 
-        stored = StoredIndex(read_shard(spec, FileSystems.open), self.normalization)
-        Metrics.counter(NAMESPACE, "shards").inc()
-        for q in queries:
+        if self._last is None or self._last[0] != spec:
+            self._last = None  # drop the previous shard before reading the next: memory flat in N
+            self._last = (spec, StoredIndex(read_shard(spec, FileSystems.open), self.normalization))
+            Metrics.counter(NAMESPACE, "shards").inc()
+        return self._last[1]
+
+    def process(self, unit, queries):
+        spec, batch = unit
+        todo = [q for q in queries if query_batch(q, self.query_batches) == batch]
+        if not todo:
+            return
+        stored = self._stored(spec)
+        Metrics.counter(NAMESPACE, "work_units").inc()
+        for q in todo:
             try:
                 cands = _candidates(stored, q, self.config, self.top_k, self.exclude_self, self.exclude_same_performer,
                                     self.shortlist)
@@ -260,8 +301,11 @@ class RankQueries(beam.PTransform):
 
     def __init__(self, index_files, index_size: int, normalization=None, config="default", top_k: int | None = 10,
                  shard_size: int = 20_000, exclude_self=False, exclude_same_performer=False, indexed_at=None,
-                 force_mode: str | None = None, index_token: str = "", shortlist: int | None = None):
+                 force_mode: str | None = None, index_token: str = "", shortlist: int | None = None,
+                 query_batches: int | None = None):
         super().__init__()
+        # Sharded scoring: work units are (shard, query batch) pairs; None/0 = auto_query_batches.
+        self.query_batches = int(query_batches) if query_batches else None
         self.shortlist = int(shortlist) if shortlist else None
         self.index_token = index_token
         self.index_files = list(index_files)
@@ -288,10 +332,12 @@ class RankQueries(beam.PTransform):
             from .store import shard_specs
 
             specs = shard_specs(self.index_files, self.shard_size, FileSystems.open)
-            shards = items.pipeline | "ShardSpecs" >> beam.Create(specs) | "SpreadShards" >> beam.Reshuffle()
+            batches = self.query_batches or auto_query_batches(len(specs))
+            units = work_units(specs, batches)
+            shards = items.pipeline | "ShardSpecs" >> beam.Create(units) | "SpreadShards" >> beam.Reshuffle()
             per_shard = shards | "ScoreShards" >> beam.ParDo(
                 _ScoreShardFn(self.normalization, self.config, self.top_k, self.exclude_self, self.exclude_same_performer,
-                              self.shortlist),
+                              self.shortlist, batches),
                 beam.pvalue.AsList(queries),
             )
             merged = per_shard | "MergeTopK" >> beam.CombinePerKey(_MergeTopK(self.top_k))
