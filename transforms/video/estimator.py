@@ -42,6 +42,13 @@ class VideoOptions:
     refine_heatmap: bool = True
     hog_max_side: int = 640
     first_frames: int | None = None  # process only the first N sampled frames (previews, tests)
+    # Detection schedule (track.py): after an acquisition finds nobody, wait 1, 2, 4, ... up to
+    # this many sampled frames before the next one (0: acquire on every frame without a person).
+    miss_skip_max: int = 15
+    # Stop decoding once so many frames have no person that the clip must fail the
+    # min_valid_fraction test whatever follows (from the container's frame count, with a 10 %
+    # + 1 s margin; only when the container declares a count). The error is the same.
+    early_stop: bool = True
 
 
 @dataclass
@@ -85,8 +92,12 @@ class VideoPoseEstimator:
         o = self.options
         src = source or str(path)
         vs = VideoStream(path, target_fps=o.target_fps, limits=self.limits)
-        tracker = PoseTracker(self.model, self.detector, presence_threshold=o.presence_threshold, refine=o.refine_heatmap)
+        tracker = PoseTracker(self.model, self.detector, presence_threshold=o.presence_threshold, refine=o.refine_heatmap,
+                              miss_skip_max=o.miss_skip_max)
         img, wld, pres, val = [], [], [], []
+        give_up = self._give_up_after(path, vs) if o.early_stop else None
+        missing = 0
+        stopped = False
         t0 = time.perf_counter()
         t_decode = 0.0
         it = iter(vs)
@@ -102,6 +113,10 @@ class VideoPoseEstimator:
                 wld.append(np.full((33, 3), np.nan, np.float32))
                 pres.append(0.0)
                 val.append(False)
+                missing += 1
+                if give_up is not None and missing > give_up:
+                    stopped = True
+                    break
             else:
                 img.append(fp.image)
                 wld.append(fp.world)
@@ -111,12 +126,31 @@ class VideoPoseEstimator:
         n = len(val)
         if n == 0:
             raise MotionError("empty", f"{src}: no frames")
+        notes = tuple(vs.notes) + ((f"stopped after {n} frames: {missing} without a person, more than "
+                                    f"{1 - o.min_valid_fraction:.0%} of the declared length",) if stopped else ())
         return VideoPoses(
             np.stack(img), np.stack(wld), np.asarray(pres, np.float32), np.asarray(val, bool), vs.fps, vs.width,
-            vs.height, src, tuple(vs.notes),
+            vs.height, src, notes,
             {"frames": n, "total_s": total, "decode_s": t_decode, "pose_ms_per_frame": 1000 * (total - t_decode) / n},
             tracker.detections,
         )  # fmt: skip
+
+    def _give_up_after(self, path, vs) -> int | None:
+        """Frames without a person after which the clip cannot reach min_valid_fraction (None if
+        the container declares no frame count)."""
+        import cv2
+
+        try:
+            cap = cv2.VideoCapture(str(path))
+            count = float(cap.get(cv2.CAP_PROP_FRAME_COUNT) or 0.0)
+            cap.release()
+        except Exception:  # pragma: no cover - OpenCV backends vary
+            return None
+        if not count > 0 or not vs.step or count > self.limits.max_source_frames \
+                or count / float(vs.step) > self.limits.max_frames:
+            return None  # no count, or over a limit: decoding goes on and the limit decides
+        expected = 1.1 * count / float(vs.step) + vs.fps  # sampled frames, 10 % + 1 s margin
+        return int((1.0 - self.options.min_valid_fraction) * expected) + 1
 
     def motion_from_poses(self, vp: VideoPoses) -> Motion:
         o = self.options

@@ -11,6 +11,13 @@ Per frame:
     whole frame is tried (HOG misses wide or small poses; the model's presence score decides).
   * a frame whose person-present score stays below the threshold is a gap (None).
 
+Detection schedule (`miss_skip_max`, default 15 sampled frames = 0.5 s at 30 fps): when an
+acquisition finds nobody, the next acquisitions wait 1, 2, 4, 8, then `miss_skip_max` frames
+(those frames are gaps, as a failed acquisition's would be); any found person resets it. A
+video with nobody in it then costs one HOG + full-frame model run per ~half second instead of
+per frame; frames with a tracked person are untouched (tracking never waits). 0 = acquire on
+every frame (the former behaviour).
+
 Several people: one is followed. Tracking sticks to the person it has (its crop follows that
 person); on re-acquisition the HOG box overlapping the last tracked person's box most is
 preferred, else the highest-scoring box. So the followed person is the first one found and kept
@@ -41,13 +48,15 @@ class FramePose:
 
 class PoseTracker:
     def __init__(self, model, detector: HogPersonDetector | None = None, *, presence_threshold: float = 0.5,
-                 refine: bool = True, full_frame_fallback: bool = True, min_roi_px: float = 24.0):  # fmt: skip
+                 refine: bool = True, full_frame_fallback: bool = True, min_roi_px: float = 24.0,
+                 miss_skip_max: int = 15):  # fmt: skip
         self.model = model
         self.detector = detector or HogPersonDetector()
         self.presence_threshold = float(presence_threshold)
         self.refine = bool(refine)
         self.full_frame_fallback = bool(full_frame_fallback)
         self.min_roi_px = float(min_roi_px)
+        self.miss_skip_max = max(0, int(miss_skip_max))
         self.reset()
 
     def reset(self) -> None:
@@ -55,6 +64,9 @@ class PoseTracker:
         self.last_box = None
         self.detections = 0  # HOG runs
         self.frames = 0
+        self.misses = 0  # consecutive acquisitions that found nobody
+        self.wait = 0  # frames left before the next acquisition (detection schedule)
+        self.skipped = 0  # frames not searched because of the schedule
 
     def _ok(self, r: PoseResult) -> bool:
         return r.presence >= self.presence_threshold
@@ -95,11 +107,21 @@ class PoseTracker:
             if not self._ok(r):
                 r = None
         if r is None:
+            if self.wait > 0:  # nobody found lately: this frame is not searched (schedule)
+                self.wait -= 1
+                self.skipped += 1
+                self.roi = None
+                return None
             acquired = True
             r, box = self._acquire(image_rgb)
         if r is None:
             self.roi = None
+            if self.miss_skip_max > 0:
+                self.misses += 1
+                self.wait = min(1 << min(self.misses - 1, 16), self.miss_skip_max)
             return None
+        self.misses = 0
+        self.wait = 0
         self.roi = self._next_roi(r, image_rgb.shape)
         pts = r.image[:33, :2]
         x0, y0 = pts.min(axis=0)
