@@ -55,6 +55,7 @@ from typing import Iterable, Mapping, Sequence
 
 import numpy as np
 
+from . import _kernels
 from .signature import FEATURE_NAMES, N_FEATURES, SIGNATURE_FORMAT_VERSION, Signature
 
 __all__ = [
@@ -320,7 +321,9 @@ class PackedSignatures:
         if hit is None:
             for k in [k for k in list(self._cache) if isinstance(k, tuple) and k[0] == "w"]:
                 self._cache.pop(k, None)  # keep one weighting: an index serves one configuration at a time
-            hit = (self.features[:, active].astype(np.float64) * mult).astype(dtype, copy=False)
+            # C order: features[:, active] comes out column-major, which made every per-clip
+            # reshape / row access of the scoring a strided copy
+            hit = np.ascontiguousarray((self.features[:, active].astype(np.float64) * mult).astype(dtype, copy=False))
             self._cache[key] = hit
         return hit
 
@@ -386,7 +389,8 @@ def _query_arrays(query: Signature, active, mult, dtype=np.float64):
         if np.min(np.diff(qs)) >= -S_ORDER_TOLERANCE:
             qs = np.maximum.accumulate(qs)  # tiny inversions from sorting by rounded s, as above
         # larger inversions: left as they are; the registered path rejects them
-    return (qf[:, active].astype(np.float64) * mult).astype(dtype, copy=False), qs.astype(np.float64)
+    qw = np.ascontiguousarray((qf[:, active].astype(np.float64) * mult).astype(dtype, copy=False))  # C order, as _weighted
+    return qw, qs.astype(np.float64)
 
 
 def _chunks(n: int, per_clip_elements: int):
@@ -446,11 +450,20 @@ def _registered_core(qw, qs, packed: PackedSignatures, xw, window: int, want_arg
     n = packed.n
     offsets, sizes = packed.offsets, packed.sizes
     s_all = packed._s64()
-    keys = packed._keys()
-    qkeys = _float_keys(qs.astype(np.float32))
     w = int(window)
     if w < 0:
         raise ValueError("window must be >= 0")
+    if not want_args and qw.dtype == np.float64 and xw.dtype == np.float64 and _kernels.enabled():
+        # Compiled: the same windows, ties and clipping, one pass over each clip's rows
+        # (transforms/_kernels.py); the numpy path below stays for float32 and want_args.
+        q_first_row = np.searchsorted(qs, qs, side="left")
+        x_rank, x_run = packed._runs()
+        m1, m2 = _kernels.registered_costs(qw, qs, np.arange(P) - q_first_row,
+                                           np.searchsorted(qs, qs, side="right") - q_first_row,
+                                           xw, s_all, offsets, x_rank, x_run, w)
+        return m1, m2, None, None
+    keys = packed._keys()
+    qkeys = _float_keys(qs.astype(np.float32))
     width = 2 * w + 1
     m1 = np.empty(n)
     m2 = np.empty(n)
@@ -509,6 +522,8 @@ def _canonical_core(qw, packed: PackedSignatures, xw) -> np.ndarray:
         return out
     x3 = xw.reshape(n, P * qw.shape[1])
     q = qw.reshape(-1)
+    if q.dtype == np.float64 and x3.dtype == np.float64 and _kernels.enabled():
+        return _kernels.canonical_l1(q, x3) * (2.0 / P)  # compiled: one pass, no temporaries
     for a, b in _chunks(n, q.size):
         out[a:b] = np.abs(x3[a:b] - q).sum(axis=1, dtype=np.float64)
     return out * (2.0 / P)
