@@ -131,7 +131,8 @@ def run_index(job: IndexJob, pipeline_options: PipelineOptions | None = None) ->
     with beam.Pipeline(options=options) as p:
         build_index_pipeline(p, job, generation)
     result = p.result if hasattr(p, "result") else None
-    write_normalization(tables.staging_dir(job.output, generation), generation, job.metric if job.labels else "none")
+    # auto: fitted from the table's label column (set by --labels, kept by --incremental runs)
+    write_normalization(tables.staging_dir(job.output, generation), generation, job.metric)
     manifest = tables.commit_tables(job.output, generation)
     seconds = time.perf_counter() - start
     sig = tables.read_table(job.output, "signatures")

@@ -162,6 +162,11 @@ def test_reindexing_replaces_the_metric(dirs, tmp_path):
                        incremental=True))
     new = tables.read_manifest(str(copy))["metric"]
     assert new != old and (copy / new).exists() and not (copy / old).exists()
+    # an incremental run without --labels keeps the table's labels, so the metric is refitted
+    run_index(IndexJob(inputs=[str(root / "clips" / "*")], output=str(copy), incremental=True))
+    newer = tables.read_manifest(str(copy))["metric"]
+    assert newer != new and tables.read_metric(str(copy)).info["n_clips"] == 15
+    new = newer
     run_index(IndexJob(inputs=[str(root / "clips" / "*")], output=str(copy), labels=str(root / "labels.csv"),
                        incremental=True, metric="none"))
     assert "metric" not in tables.read_manifest(str(copy)) and not (copy / new).exists()
