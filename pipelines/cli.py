@@ -361,7 +361,12 @@ def main(argv: list[str] | None = None) -> int:
     try:
         job_parser = _subparser(parser, args.command)
         beam_args = split_beam_args(args.command, rest, job_parser)
-        return _run(args, PipelineOptions(beam_args))
+        options = PipelineOptions(beam_args)
+        if not verbose and _runs_locally(options) and not any(a.startswith("--default_sdk_harness_log_level") for a in beam_args):
+            # local worker processes (--direct_running_mode=multi_processing) log INFO by default
+            beam_args = [*beam_args, "--default_sdk_harness_log_level=ERROR"]
+            options = PipelineOptions(beam_args)
+        return _run(args, options)
     except UsageError as exc:
         if verbose:
             logging.exception("usage error")
