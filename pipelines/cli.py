@@ -690,7 +690,7 @@ def _sample(args, options) -> int:
     from . import tables
     from .index import IndexJob, run_index
     from .query import QueryJob, run_query
-    from .sample import WALK_CROP, fetch_sample_data, shared_inputs
+    from .sample import WALK_CROP, fetch_sample_data, merge_labels, shared_inputs
 
     workdir = Path(args.workdir).resolve()
     data = fetch_sample_data(workdir)
@@ -700,10 +700,7 @@ def _sample(args, options) -> int:
     if found:
         patterns, manifest = found
         inputs += patterns
-        merged = workdir / "data" / "all_labels.csv"
-        with open(merged, "w") as out:
-            out.write(Path(labels).read_text())
-            out.write("".join(Path(manifest).read_text().splitlines(keepends=True)[1:]))
+        merged = merge_labels(labels, manifest, workdir / "data" / "all_labels.csv")
         labels = str(merged)
         _progress(f"indexing the sample clips and {shared}/data/mocap ...")
     else:

@@ -152,3 +152,16 @@ def test_sample_video_crop(tmp_path):
 def test_no_beam_import_noise():
     p = subprocess.run([sys.executable, "-m", "mocap_retrieval.pipelines.cli", "models", "where"], capture_output=True, text=True, timeout=120)
     assert p.returncode == 0 and p.stderr == "" and len(p.stdout.splitlines()) == 1
+
+
+def test_sample_labels_merge_by_column_name(tmp_path):
+    from mocap_retrieval.pipelines.index import load_labels
+    from mocap_retrieval.pipelines.sample import merge_labels
+
+    (tmp_path / "s.csv").write_text("path,label,performer,source\nhumanoid3d_walk.txt,walk,deepmimic,deepmimic\n")
+    (tmp_path / "m.csv").write_text("path,label,fine_label,source,format,performer\n"
+                                    "deepmimic/humanoid3d_walk.txt,walk,walk,deepmimic,txt,deepmimic_x\n"
+                                    "cmu/01_01.bvh,jump,jump_up,cmu,bvh,cmu01\n")
+    labels = load_labels(str(merge_labels(tmp_path / "s.csv", tmp_path / "m.csv", tmp_path / "all.csv")))
+    assert labels["humanoid3d_walk.txt"].label == "walk"  # one row, not ambiguous
+    assert (labels["01_01.bvh"].label, labels["01_01.bvh"].performer, labels["01_01.bvh"].dataset) == ("jump", "cmu01", "cmu")
