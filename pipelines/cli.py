@@ -498,9 +498,9 @@ def _runs_locally(options: PipelineOptions) -> bool:
 def check_models(args, query_files: list[str], options: PipelineOptions) -> None:
     """Video queries need the pose model: checked here when the pipeline runs on this machine
     (distributed workers resolve their own model directory)."""
-    from mocap_retrieval.transforms.query_reader import VIDEO_SUFFIXES
+    from mocap_retrieval.transforms.readers import is_video_name
 
-    videos = [f for f in query_files if f.lower().endswith(VIDEO_SUFFIXES)]
+    videos = [f for f in query_files if is_video_name(f)]
     if not videos or not (_runs_locally(options) or args.model_dir):
         return
     if args.model_dir and not _is_local(args.model_dir):
@@ -567,11 +567,11 @@ def _progress(message: str) -> None:
 
 def _video_frames(paths: list[str]) -> int | None:
     """Frames of the local video queries (read from the container header; None if unknown)."""
-    from mocap_retrieval.transforms.query_reader import VIDEO_SUFFIXES
+    from mocap_retrieval.transforms.readers import is_video_name
 
     total = 0
     for p in paths:
-        if not p.lower().endswith(VIDEO_SUFFIXES):
+        if not is_video_name(p):
             continue
         if not _is_local(p):
             return None
