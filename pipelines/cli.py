@@ -370,7 +370,12 @@ def main(argv: list[str] | None = None) -> int:
     try:
         job_parser = _subparser(parser, args.command)
         beam_args = split_beam_args(args.command, rest, job_parser)
-        return _run(args, PipelineOptions(beam_args))
+        options = PipelineOptions(beam_args)
+        if not verbose and _runs_locally(options) and not any(a.startswith("--default_sdk_harness_log_level") for a in beam_args):
+            # local worker processes (--direct_running_mode=multi_processing) log INFO by default
+            beam_args = [*beam_args, "--default_sdk_harness_log_level=ERROR"]
+            options = PipelineOptions(beam_args)
+        return _run(args, options)
     except UsageError as exc:
         if verbose:
             logging.exception("usage error")
@@ -707,7 +712,7 @@ def _sample(args, options) -> int:
     from . import tables
     from .index import IndexJob, run_index
     from .query import QueryJob, run_query
-    from .sample import WALK_CROP, fetch_sample_data, shared_inputs
+    from .sample import WALK_CROP, fetch_sample_data, merge_labels, shared_inputs
 
     workdir = Path(args.workdir).resolve()
     data = fetch_sample_data(workdir)
@@ -717,10 +722,7 @@ def _sample(args, options) -> int:
     if found:
         patterns, manifest = found
         inputs += patterns
-        merged = workdir / "data" / "all_labels.csv"
-        with open(merged, "w") as out:
-            out.write(Path(labels).read_text())
-            out.write("".join(Path(manifest).read_text().splitlines(keepends=True)[1:]))
+        merged = merge_labels(labels, manifest, workdir / "data" / "all_labels.csv")
         labels = str(merged)
         _progress(f"indexing the sample clips and {shared}/data/mocap ...")
     else:
