@@ -281,8 +281,9 @@ class IndexFileEvents(beam.PTransform):
 
 
 def merge_window(old: dict[str, list[dict]], items: Iterable[tuple[str, object]]) -> tuple[dict[str, list[dict]], dict]:
-    """The committed rows ({"signatures": [...], "errors": [...]}) with one window's events and
-    rows applied; returns (new rows, stats). See the module docstring for ordering."""
+    """The committed rows ({"signatures": rows, "errors": rows}; rows: a list of row dicts or a
+    pyarrow.Table) with one window's events and rows applied; returns (the same kind of rows,
+    stats). See the module docstring for ordering."""
     latest: dict[str, FileEvent] = {}
     fresh: dict[str, list[tuple[str, dict]]] = {}
     for kind, payload in items:
@@ -304,28 +305,44 @@ def merge_window(old: dict[str, list[dict]], items: Iterable[tuple[str, object]]
             newest = max(kr[1]["container_mtime"] for kr in got)
             match = [kr for kr in got if kr[1]["container_mtime"] == newest]
         new_rows[path] = match
-    out = {"signatures": [], "errors": []}
+    out: dict[str, object] = {}
     stats = {"upserts": 0, "deletes": 0, "kept": 0, "dropped": 0}
-    for table, rows in old.items():
-        for r in rows:
-            e = latest.get(r["container_path"])
+    for table, rows in old.items():  # a list of row dicts, or a pyarrow.Table (only two columns read)
+        arrow = not isinstance(rows, list)
+        paths = rows.column("container_path").to_pylist() if arrow else [r["container_path"] for r in rows]
+        mtimes = rows.column("container_mtime").to_pylist() if arrow else [r["container_mtime"] for r in rows]
+        keep = []
+        for path, old_mtime in zip(paths, mtimes):
+            e = latest.get(path)
             if e is None:
-                out[table].append(r)
-                stats["kept"] += 1
-                continue
-            old_mtime = r["container_mtime"] or 0.0
-            if e.kind == DELETE:
-                stats["dropped"] += 1
-            elif old_mtime <= e.file.mtime:  # replaced by the window's rows (none: no clips now)
-                stats["dropped"] += 1
+                keep.append(True)
+            elif e.kind == DELETE or (old_mtime or 0.0) <= e.file.mtime:  # deleted, or replaced by the window's rows
+                keep.append(False)
             else:  # the committed row is newer than this (late) window's: keep it, drop the window's
-                out[table].append(r)
+                keep.append(True)
                 new_rows[e.path] = []
-                stats["kept"] += 1
+        stats["kept"] += sum(keep)
+        stats["dropped"] += len(keep) - sum(keep)
+        if arrow:
+            import pyarrow as pa
+
+            out[table] = rows.filter(pa.array(keep, type=pa.bool_())) if rows.num_rows else rows
+        else:
+            out[table] = [r for r, k in zip(rows, keep) if k]
+    added: dict[str, list[dict]] = {"signatures": [], "errors": []}
     for path, rows in new_rows.items():
         for kind, r in rows:
-            out["signatures" if kind == SIGNATURE else "errors"].append(r)
+            added["signatures" if kind == SIGNATURE else "errors"].append(r)
         stats["upserts"] += 1 if rows else 0
+    for table, rows in added.items():
+        base = out.get(table, [])
+        if isinstance(base, list):
+            out[table] = base + rows
+        elif rows:
+            import pyarrow as pa
+
+            schema = base.schema
+            out[table] = pa.concat_tables([base, pa.Table.from_pylist([{k: r.get(k) for k in schema.names} for r in rows], schema=schema)])
     stats["deletes"] = sum(1 for e in latest.values() if e.kind == DELETE)
     stats["changed"] = bool(stats["dropped"] or stats["upserts"])
     return out, stats
@@ -340,22 +357,35 @@ def _schemas():
     return {"signatures": (sig, SIG_SORT), "errors": (err, ERR_SORT)}
 
 
-def _read_committed(directory: str) -> dict[str, list[dict]]:
+def _read_committed(directory: str) -> dict[str, object]:
+    """The committed tables as pyarrow Tables in the current schemas (row dicts for a table of an
+    older layout, which is then rewritten in the current one)."""
     from mocap_retrieval.pipelines import tables
 
-    return {t: tables.read_table(directory, t).to_pylist() for t in ("signatures", "errors")}
+    out: dict[str, object] = {}
+    for table, (schema, _) in _schemas().items():
+        t = tables.read_table(directory, table)
+        try:
+            out[table] = t.select(schema.names).cast(schema)
+        except Exception:
+            out[table] = t.to_pylist()
+    return out
 
 
-def _write_staged(stage: str, generation: str, rows: dict[str, list[dict]]) -> None:
-    """One Parquet file per table (rows sorted as the batch sink sorts them), into the stage."""
+def _write_staged(stage: str, generation: str, rows: dict[str, object]) -> None:
+    """One Parquet file per table (rows sorted by the batch sink's sort columns), into the stage."""
     import io
 
     import pyarrow as pa
     import pyarrow.parquet as pq
 
     for table, (schema, sort_by) in _schemas().items():
-        rs = sorted(rows[table], key=lambda r: tuple("" if r.get(c) is None else str(r.get(c)) for c in sort_by))
-        t = pa.Table.from_pylist([{k: r.get(k) for k in schema.names} for r in rs], schema=schema)
+        t = rows[table]
+        if isinstance(t, list):
+            rs = sorted(t, key=lambda r: tuple("" if r.get(c) is None else str(r.get(c)) for c in sort_by))
+            t = pa.Table.from_pylist([{k: r.get(k) for k in schema.names} for r in rs], schema=schema)
+        elif t.num_rows:
+            t = t.sort_by([(c, "ascending") for c in sort_by])
         buf = io.BytesIO()
         pq.write_table(t, buf)
         with FileSystems.create(FileSystems.join(stage, f"{table}-{generation}-00000-of-00001.parquet")) as f:
@@ -386,7 +416,8 @@ def commit_window(directory: str, items: Sequence[tuple[str, object]], window_en
     finally:
         COMMITTING.clear()
     Metrics.counter(NAMESPACE, "commits").inc()
-    return dict(stats, generation=generation, signatures=len(merged["signatures"]), errors=len(merged["errors"]))
+    n = {t: len(v) if isinstance(v, list) else v.num_rows for t, v in merged.items()}
+    return dict(stats, generation=generation, signatures=n["signatures"], errors=n["errors"])
 
 
 class _CommitWindowFn(beam.DoFn):
