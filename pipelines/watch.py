@@ -357,6 +357,12 @@ def run_watch_query(job, watch: WatchOptions, options: PipelineOptions | None = 
         return _query_pipeline_form(job, watch, options)
     start = time.time()
     state = _read_state(job.output)
+    from mocap_retrieval.transforms.streaming import ranked_paths
+
+    # queries with rows in the output but not in the state (killed between an append and the
+    # state write) are not ranked again
+    for path, v in ranked_paths(job.output).items():
+        state["files"].setdefault(path, v)
     deadline = start + watch.max_duration if watch.max_duration else None
     appends = 0
     last = float("-inf")
@@ -364,7 +370,7 @@ def run_watch_query(job, watch: WatchOptions, options: PipelineOptions | None = 
         while True:
             stopping = stopper.should_stop()
             files = list_files(job.queries)
-            seen = {p: tuple(v) for p, v in state["files"].items()}
+            seen = {p: tuple(v) if isinstance(v, list) else v for p, v in state["files"].items()}
             new = [e for e in snapshot_events(seen, files, time.time()) if e.kind == "upsert"]
             has_index = bool(tables.current_files(job.index, "signatures"))
             if new and has_index and (time.time() - last >= watch.commit_interval or stopping):

@@ -296,3 +296,24 @@ def test_query_pipeline_form_and_restart_does_not_rank_again(tmp_path):
     np.save(q / "q2.npy", random_walk_clip(seed=52))
     second = run_watch_query(job, opts)  # q0, q1 have rows already: only q2 is ranked
     assert second["queries"] == 3 and second["results"] == 6
+
+
+def test_stop_signals_first_finishes_the_pass_second_discards_it_but_never_a_switch_over():
+    import pytest
+
+    from mocap_retrieval.pipelines.watch import Stopper, _Discard
+    from mocap_retrieval.transforms.streaming import COMMITTING
+
+    s = Stopper(deadline=None)
+    s.in_pass = True
+    s._handle(15, None)  # SIGTERM: stop after this pass
+    assert s.should_stop()
+    COMMITTING.set()
+    try:
+        s._handle(2, None)  # a second signal during the _table.json switch: the switch completes
+    finally:
+        COMMITTING.clear()
+    with pytest.raises(_Discard):
+        s._handle(2, None)  # a second signal while rows are computed: the pass is discarded
+    s.in_pass = False
+    s._handle(2, None)  # between passes: just stop
