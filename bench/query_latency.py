@@ -193,9 +193,9 @@ def main(argv=None):
     if ok:
         print(f"\ntarget: default config <= 2 ms per query against 1k clips on one core: "
               f"{ok[0]['fast_ms']:.2f} ms -> {'met' if ok[0]['fast_ms'] <= 2 else 'NOT met'}")
-    ok = [r for r in results if r["n"] == 1000 and r["config"] == "paper"]
-    if ok:
-        x = ok[0]["numpy_ms"] / ok[0]["fast_ms"]
+    paper = [r for r in results if r["n"] == 1000 and r["config"] == "paper"]
+    if paper:
+        x = paper[0]["numpy_ms"] / paper[0]["fast_ms"]
         print(f"target: paper config >= 10x the numpy path per index clip: {x:.1f}x -> {'met' if x >= 10 else 'NOT met'}")
     lm = [r for r in results if r["n"] == 1000 and r["config"] == "default + learned metric"]
     if ok and lm:
