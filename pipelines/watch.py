@@ -171,7 +171,7 @@ def _index_pipeline_form(job, watch: WatchOptions, options: PipelineOptions) -> 
     (
         events
         | "Index" >> IndexFileEvents(labels, job.limits, job.reader_options, job.indexed_at)
-        | "Commit" >> CommitWindows(job.output, watch.commit_interval)
+        | "Commit" >> CommitWindows(job.output, watch.commit_interval, job.metric)
         | "Log" >> beam.Map(lambda s: _print(dict(s, event="commit")))
     )
     result = p.run()
@@ -200,7 +200,7 @@ def _index_pass(job, events, labels, options: PipelineOptions, commit_interval: 
     from mocap_retrieval.transforms.streaming import commit_window
 
     if not events:  # nothing listed yet: an empty table, so that readers find one
-        commit_window(job.output, [])
+        commit_window(job.output, [], metric=job.metric)
         return
     options.view_as(StandardOptions).streaming = False
     with beam.Pipeline(options=options) as p:
@@ -208,7 +208,7 @@ def _index_pass(job, events, labels, options: PipelineOptions, commit_interval: 
             p
             | "Events" >> beam.Create([TimestampedValue(e, 0) for e in events])
             | "Index" >> IndexFileEvents(labels, job.limits, job.reader_options, job.indexed_at)
-            | "Commit" >> CommitWindows(job.output, max(commit_interval, 1.0))
+            | "Commit" >> CommitWindows(job.output, max(commit_interval, 1.0), job.metric)
         )
 
 

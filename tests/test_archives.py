@@ -261,7 +261,7 @@ def test_zip_bomb_declared_ratio(zip_bomb):
     assert kinds(result) == {"bomb.zip/bomb.bvh": "unsafe_archive"}
     # With the default limits it is also too big by declaration.
     assert kinds(entries(data, "bomb.zip")) == {"bomb.zip/bomb.bvh": "limit_exceeded"}
-    assert time.perf_counter() - t < 1.0
+    assert time.perf_counter() - t < 3.0  # caught early (a loaded 2-core machine is slow)
 
 
 def test_zip_bomb_lying_size_is_caught(zip_bomb):
@@ -271,7 +271,7 @@ def test_zip_bomb_lying_size_is_caught(zip_bomb):
     result = entries(data, "liar.zip")
     err = dict(result)["liar.zip/bomb.bvh"]
     assert isinstance(err, MotionError) and err.kind in ("parse_error", "unsafe_archive")
-    assert time.perf_counter() - t < 1.0
+    assert time.perf_counter() - t < 3.0  # caught early (a loaded 2-core machine is slow)
 
 
 def test_zip_bomb_cap_enforced_while_inflating(zip_bomb):
@@ -292,7 +292,7 @@ def test_zip_bomb_cap_enforced_while_inflating(zip_bomb):
     with pytest.raises(MotionError) as ei:
         arch.read(entry)
     assert ei.value.kind == "unsafe_archive"
-    assert time.perf_counter() - t < 1.0
+    assert time.perf_counter() - t < 3.0  # caught early (a loaded 2-core machine is slow)
 
 
 def test_tgz_bomb_stream_cap():

@@ -392,7 +392,8 @@ def _write_staged(stage: str, generation: str, rows: dict[str, object]) -> None:
             f.write(buf.getvalue())
 
 
-def commit_window(directory: str, items: Sequence[tuple[str, object]], window_end: float | None = None) -> dict:
+def commit_window(directory: str, items: Sequence[tuple[str, object]], window_end: float | None = None,
+                  metric: str = "auto") -> dict:
     """Merge one window's events and rows into the committed table of `directory` and commit a
     new generation through `pipelines.tables.commit_tables` (nothing is written when the window
     changes nothing and a table exists). Returns a summary."""
@@ -408,7 +409,7 @@ def commit_window(directory: str, items: Sequence[tuple[str, object]], window_en
     stage = tables.staging_dir(directory, generation)
     FileSystems.mkdirs(stage)
     _write_staged(stage, generation, merged)
-    write_normalization(stage, generation)
+    write_normalization(stage, generation, metric)  # the same normalization (and metric) as a batch index
     extra = {"watch": {"window_end": window_end, "upserts": stats["upserts"], "deletes": stats["deletes"]}}
     COMMITTING.set()  # (a stop signal waits for the switch-over instead of interrupting it)
     try:
@@ -421,13 +422,14 @@ def commit_window(directory: str, items: Sequence[tuple[str, object]], window_en
 
 
 class _CommitWindowFn(beam.DoFn):
-    def __init__(self, directory: str):
+    def __init__(self, directory: str, metric: str = "auto"):
         self.directory = directory
+        self.metric = metric
 
     def process(self, element, w=beam.DoFn.WindowParam):
         _, items = element
         end = float(w.end) if hasattr(w, "end") and w.end.micros < 2**62 else None
-        summary = commit_window(self.directory, list(items), end)
+        summary = commit_window(self.directory, list(items), end, self.metric)
         summary["window_end"] = end
         log.info("window ending %s: %s", end, summary)
         yield summary
@@ -437,10 +439,11 @@ class CommitWindows(beam.PTransform):
     """("event", FileEvent) | ("signature"|"error", row) -> one committed generation per fixed
     window of `commit_interval` seconds that changes the table; emits each commit's summary."""
 
-    def __init__(self, directory: str, commit_interval: float):
+    def __init__(self, directory: str, commit_interval: float, metric: str = "auto"):
         super().__init__()
         self.directory = directory
         self.commit_interval = float(commit_interval)
+        self.metric = metric  # "auto" | "none", as the index job's --metric
 
     def expand(self, items):
         return (
@@ -448,7 +451,7 @@ class CommitWindows(beam.PTransform):
             | "Window" >> beam.WindowInto(window.FixedWindows(self.commit_interval))
             | "OneKey" >> beam.Map(lambda kr: ("commit", kr))
             | "PerWindow" >> beam.GroupByKey()
-            | "Commit" >> beam.ParDo(_CommitWindowFn(self.directory))
+            | "Commit" >> beam.ParDo(_CommitWindowFn(self.directory, self.metric))
         )
 
 
