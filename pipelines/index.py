@@ -32,7 +32,7 @@ def load_labels(path: str | None):
     if not path:
         return None
     with FileSystems.open(path) as f:
-        return parse_labels(f.read().decode("utf-8-sig"))
+        return parse_labels(f)  # streamed, line-bounded (a 1 GiB line costs 64 KiB)
 
 
 @dataclass

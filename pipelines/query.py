@@ -15,6 +15,7 @@ from mocap_retrieval.transforms.distance import resolve_config
 from mocap_retrieval.transforms.index import ERROR
 from mocap_retrieval.transforms.motion import Limits
 from mocap_retrieval.transforms.query import RESULT, QueriesFromFiles, RankQueries
+from mocap_retrieval.transforms.weights import check_weights_file
 
 from . import tables
 from .index import _counters, load_labels
@@ -54,7 +55,7 @@ def load_weights(path: str | None, config):
         data = json.loads(f.read().decode("utf-8"))
     if data.get("config") not in (None, cfg.name):
         raise ValueError(f"{path} holds weights for config {data.get('config')!r}, not {cfg.name!r}")
-    return cfg.with_weights(data["weights"], data.get("fallback_weights"))
+    return cfg.with_weights(*check_weights_file(data, cfg))  # finite, bounded, not all zero
 
 
 def build_query_pipeline(p: beam.Pipeline, job: QueryJob, generation: str):

@@ -236,6 +236,9 @@ class _RecordingOpener:
         if not meta:
             raise MotionError("missing_sibling", f"{basename} not found beside {self.task.source_path}")
         self.limits.check_bytes(meta[0].size_in_bytes)
+        from .readers.base import check_regular_file
+
+        check_regular_file(path, f"{path} (needed beside {posixpath.basename(self.task.source_path)})")  # a FIFO would block
         data = _read_file(path, self.limits.max_file_bytes)
         self.read.append((basename, data, f"{path}|{meta[0].size_in_bytes}|{float(meta[0].last_updated_in_seconds or 0.0)!r}"))
         return data

@@ -24,7 +24,8 @@ ERROR_KINDS = (
     "unsafe_archive",  # path traversal, absolute member names, links, zip bombs
     "missing_sibling",  # e.g. an AMC file without its ASF skeleton
     "no_motion",  # nothing moves (the signature's L == 0), or too few frames
-    "io_error",  # the file could not be opened or read
+    "io_error",  # the file could not be opened or read (also: not a regular file, e.g. a FIFO or a folder)
+    "crashed",  # native code (video decoder, HOG, pose model) crashed on it, in an isolated child process
     "internal_error",  # a bug: an exception the reader did not anticipate
 )
 
@@ -57,6 +58,16 @@ class Limits:
     max_archive_members: int = 20_000
     max_decompressed_bytes: int = 2 * 2**30  # sum over an archive's members
     max_compression_ratio: float = 200.0  # per member; a zip bomb is far above this
+    # Total bytes inflated from ONE archive (members, siblings): bounded by what a worker can
+    # hold, whatever the per-member ratio (2,047 members of 1 MiB zeros each pass the ratio floor).
+    max_inflated_bytes: int = 512 * 2**20
+    # Signature work: joint pairs x frames (the paper signature is O(J^2 F), ~4.5M pair-frames/s
+    # on one core). 512 joints x 2,000 frames = 2.6e8 took ~58 s; the largest shared clip is
+    # far below the default (see README "Input limits").
+    max_pair_frames: int = 100_000_000
+    max_coordinate_m: float = 1e5  # |coordinate| in metres; far past any capture volume, below float overflow
+    min_fps: float = 0.01  # a frame every 100 s
+    max_fps: float = 100_000.0
 
     def check(self, what: str, value: int | float, limit: int | float) -> None:
         if value > limit:
@@ -70,6 +81,41 @@ class Limits:
 
     def check_bytes(self, nbytes: int) -> None:
         self.check("file bytes", nbytes, self.max_file_bytes)
+
+    def check_pair_frames(self, joints: int, frames: int) -> None:
+        pairs = joints * (joints - 1) // 2
+        if pairs * frames > self.max_pair_frames:
+            raise MotionError(
+                "limit_exceeded",
+                f"signature work = {pairs} joint pairs x {frames} frames = {pairs * frames} exceeds the limit "
+                f"{self.max_pair_frames} (max_pair_frames; fewer joints or frames, or raise the limit)",
+            )
+
+    def check_fps(self, fps: float, what: str = "fps") -> None:
+        if not (self.min_fps <= fps <= self.max_fps):  # also False for NaN
+            raise MotionError(
+                "limit_exceeded", f"{what}: frame rate {fps:g} fps is outside [{self.min_fps:g}, {self.max_fps:g}] (min_fps, max_fps)"
+            )
+
+    def check_motion(self, motion: "Motion") -> None:
+        """What every reader's output must satisfy (frame rate, coordinates, signature work)."""
+        name = motion.source or "<motion>"
+        self.check_frames(motion.frame_count)
+        self.check_joints(motion.joint_count)
+        self.check_fps(motion.fps, name)
+        pos = motion.positions
+        if pos.size:
+            with np.errstate(invalid="ignore"):
+                big = float(np.nanmax(np.abs(pos))) if not np.isnan(pos).all() else 0.0
+            if not np.isfinite(big):
+                raise MotionError("parse_error", f"{name}: coordinates overflow to infinity (offsets or positions too large for float32)")
+            if big > self.max_coordinate_m:
+                raise MotionError(
+                    "limit_exceeded",
+                    f"{name}: a coordinate is {big:.3g} m, beyond max_coordinate_m = {self.max_coordinate_m:g} "
+                    "(huge offsets or positions, or wrong units)",
+                )
+        self.check_pair_frames(motion.joint_count, motion.frame_count)
 
     def replace(self, **changes) -> "Limits":
         return dataclasses.replace(self, **changes)

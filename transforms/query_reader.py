@@ -5,6 +5,13 @@ box by HOG, 3D pose by BlazePose through onnxruntime), or a sequence of 2D keypo
 3D (an `.npz` with `keypoints` [F, J, 2], or OpenPose's per-frame `*_keypoints.json` files in a
 `.zip`). The pose and lifter sessions are created on first use and then reused: hold one
 `QueryMotionReader` per worker.
+
+Videos are decoded and posed in a child process (`isolate_video=True`, the default; see
+transforms/isolate.py): OpenCV's decoders and HOG are native code, and a crash there (SIGSEGV)
+becomes MotionError("crashed") for that one video instead of killing the worker and every
+query on it. The child lives as long as the reader and holds the pose session; the parent
+writes the video's bytes to a temporary file that the child decodes. Cost, measured by
+`bench/video_isolation.py`: one child start per worker, and a few milliseconds per video.
 """
 
 from __future__ import annotations
@@ -50,14 +57,82 @@ def is_query_name(name: str) -> bool:
     return _is_video(name) or is_clip_name(name) or name.lower().endswith(".zip")
 
 
-class QueryMotionReader:
-    """MoCap, video and keypoint queries -> Motion, with model sessions made once."""
+class _VideoWorker:
+    """What runs in the isolated child: one pose estimator, made on first use."""
 
-    def __init__(self, model_dir: str | None = None, video_options=None):
+    def __init__(self, model_dir, video_options):
+        self.model_dir, self.video_options = model_dir, video_options
+        self._estimator = None
+
+    def motion_from_file(self, path: str, name: str) -> Motion:
+        if self._estimator is None:
+            from .video import VideoPoseEstimator
+
+            try:
+                self._estimator = VideoPoseEstimator(model_dir=self.model_dir, options=self.video_options)
+            except FileNotFoundError as exc:
+                raise MotionError("io_error", f"pose model not found ({exc}); run `mocap-retrieval models fetch` or pass --model-dir") from None
+        try:
+            return self._estimator.motion_from_video(path, source=name)
+        except MotionError as exc:
+            raise MotionError(exc.kind, exc.message.replace(str(path), name)) from None
+
+
+def _make_video_worker(model_dir, video_options) -> _VideoWorker:
+    return _VideoWorker(model_dir, video_options)
+
+
+class QueryMotionReader:
+    """MoCap, video and keypoint queries -> Motion, with model sessions made once.
+
+    isolate_video: decode and pose videos in a child process (module doc); False runs them in
+    this process (a native crash then ends it). video_timeout_s: bound on one video there."""
+
+    def __init__(self, model_dir: str | None = None, video_options=None, *, isolate_video: bool = True,
+                 video_timeout_s: float | None = None):
         self.model_dir = model_dir
         self.video_options = video_options
+        self.isolate_video = isolate_video
+        self.video_timeout_s = video_timeout_s
         self._estimator = None
         self._lifter = None
+        self._pool = None
+
+    @property
+    def video_pool(self):
+        if self._pool is None:
+            import functools
+
+            from .isolate import IsolatedPool
+
+            self._pool = IsolatedPool(functools.partial(_make_video_worker, self.model_dir, self.video_options),
+                                      timeout_s=self.video_timeout_s, what="video decoder / pose estimator")
+        return self._pool
+
+    def _video_motion(self, data: bytes, name: str) -> Motion:
+        if not self.isolate_video:
+            return self.estimator.motion_from_bytes(data, name)
+        import os
+        import tempfile
+
+        from .video.decode import VideoLimits, is_video_name
+
+        limits = VideoLimits()
+        if not is_video_name(name):
+            raise MotionError("unsupported_format", f"{name}: not a video file name")
+        if len(data) == 0:
+            raise MotionError("empty", f"{name}: file is empty")
+        if len(data) > limits.max_file_bytes:
+            raise MotionError("limit_exceeded", f"{name}: file bytes = {len(data)} exceeds {limits.max_file_bytes}")
+        with tempfile.TemporaryDirectory(prefix="mocap-video-") as tmp:
+            path = os.path.join(tmp, "clip" + os.path.splitext(name)[1].lower())
+            with open(path, "wb") as f:
+                f.write(data)
+            return self.video_pool.call("motion_from_file", path, name, source=name)
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.close()
 
     @property
     def estimator(self):
@@ -84,7 +159,7 @@ class QueryMotionReader:
     def read(self, data: bytes, name: str, *, limits: Limits | None = None, open_sibling=None, **options) -> Motion:
         limits = limits or Limits()
         if _is_video(name):
-            return self.estimator.motion_from_bytes(data, name)
+            return self._video_motion(data, name)
         lower = name.lower()
         if lower.endswith(".npz") and _is_keypoint_npz(data):
             from .video.keypoints import read_keypoints_npz
@@ -100,18 +175,19 @@ class QueryMotionReader:
 
 
 def _json_members(data: bytes, name: str, limits: Limits) -> list[tuple[str, bytes]]:
-    """The JSON frames of a zip, read with the archive module's size and traversal checks."""
+    """The JSON frames of a zip, read in one pass with the archive module's size, traversal and
+    inflated-bytes checks. (JSON members are not motion clips by name: reading them through the
+    clip-member API refused every one as "not a motion clip", so OpenPose zips never worked
+    through the query job.)"""
     from .readers import archives
 
     out = []
-    for info in archives.list_members(data, name, limits):
-        if not info.member:  # an archive-level problem (corrupt, too many members)
-            raise info.error or MotionError("parse_error", f"{name}: unreadable archive")
-        if not info.member.lower().endswith(".json"):
-            continue
-        if info.error is not None and info.error.kind != "not_a_clip":
-            raise info.error
-        out.append((info.source, archives.read_member_bytes(data, name, info.member, limits)[0]))
+    for source, member in archives.iter_members(data, name, limits, accept=lambda n: n.lower().endswith(".json")):
+        if isinstance(member, MotionError):
+            if member.kind == "not_a_clip":  # a non-JSON file beside the frames (README, ...)
+                continue
+            raise member
+        out.append((source, member[0]))
     if not out:
         raise MotionError("empty", f"{name}: no JSON keypoint frames in the archive")
     return out

@@ -65,21 +65,85 @@ class LabelInfo:
     dataset: str | None = None
 
 
-def parse_labels(text: str) -> dict[str, LabelInfo]:
+LABELS_MAX_LINE_BYTES = 64 * 2**10  # one labels CSV line
+LABELS_MAX_ROWS = 2_000_000
+
+
+def _label_lines(source, max_line: int):
+    """(line number, text) per physical line of a str, bytes or file object (binary or text),
+    read in 64 KiB pieces so a line of any length costs at most `max_line` bytes."""
+    if isinstance(source, (bytes, bytearray)):
+        source = io.BytesIO(bytes(source))
+    elif isinstance(source, str):
+        source = io.StringIO(source)
+    pending, number, first = None, 0, True
+    while True:
+        piece = source.read(65536)
+        if pending is None:
+            pending = piece[:0] if piece else ""
+        if not piece:
+            break
+        pending += piece
+        *lines, pending = pending.splitlines(keepends=True) if pending else [pending]
+        if pending and pending[-1:] in ("\n", b"\n", "\r", b"\r"):
+            lines.append(pending)
+            pending = pending[:0]
+        for line in lines:
+            number += 1
+            yield number, _decode_label_line(line, number, first, max_line)
+            first = False
+        if len(pending) > max_line:
+            raise ValueError(f"labels CSV line {number + 1} is longer than {max_line} bytes")
+    if pending:
+        yield number + 1, _decode_label_line(pending, number + 1, first, max_line)
+
+
+def _decode_label_line(line, number: int, first: bool, max_line: int) -> str:
+    if len(line) > max_line:
+        raise ValueError(f"labels CSV line {number} is longer than {max_line} bytes")
+    if isinstance(line, bytes):
+        try:
+            line = line.decode("utf-8-sig" if first else "utf-8")
+        except UnicodeDecodeError as exc:
+            raise ValueError(f"labels CSV line {number} is not UTF-8 ({exc})") from None
+    elif first:
+        line = line.lstrip("\ufeff")
+    return line
+
+
+def parse_labels(source) -> dict[str, LabelInfo]:
     """Labels CSV (columns path,label[,performer][,source]) -> {file name: LabelInfo}.
 
-    A clip matches the row whose file name equals the clip's file name (unique in the shared
-    data); a file name that appears twice with different labels is ambiguous and dropped.
+    `source`: the text, its bytes, or a file object (read line by line, at most
+    LABELS_MAX_LINE_BYTES per line and LABELS_MAX_ROWS rows). A clip matches the row whose file
+    name equals the clip's file name (unique in the shared data); a file name that appears twice
+    with different labels is ambiguous and dropped. Odd input is a ValueError naming the line,
+    never a silent skip: a quoted field that does not end on its line (an unterminated quote
+    would swallow the rows after it), a row without a path, more fields than columns.
     """
-    reader = csv.DictReader(io.StringIO(text))
-    if reader.fieldnames is None or "path" not in reader.fieldnames or "label" not in reader.fieldnames:
-        raise ValueError("labels CSV needs at least the columns 'path' and 'label'")
     out: dict[str, LabelInfo] = {}
     ambiguous: set[str] = set()
-    for row in reader:
-        name = posixpath.basename((row.get("path") or "").replace("\\", "/"))
-        if not name:
+    header = None
+    for number, line in _label_lines(source, LABELS_MAX_LINE_BYTES):
+        if not line.strip():
             continue
+        try:
+            fields = next(csv.reader([line], strict=True))
+        except csv.Error as exc:
+            raise ValueError(f"labels CSV line {number}: {exc} (an unterminated or misplaced quote?)") from None
+        if header is None:
+            header = [h.strip() for h in fields]
+            if "path" not in header or "label" not in header:
+                raise ValueError("labels CSV needs at least the columns 'path' and 'label'")
+            continue
+        if len(fields) > len(header):
+            raise ValueError(f"labels CSV line {number}: {len(fields)} fields, the header has {len(header)}")
+        row = dict(zip(header, fields))
+        name = posixpath.basename((row.get("path") or "").strip().replace("\\", "/"))
+        if not name:
+            raise ValueError(f"labels CSV line {number}: no file name in the 'path' column")
+        if len(out) >= LABELS_MAX_ROWS and name not in out:
+            raise ValueError(f"labels CSV has more than {LABELS_MAX_ROWS} rows")
         info = LabelInfo(
             label=(row.get("label") or None),
             performer=(row.get("performer") or None),
@@ -88,6 +152,8 @@ def parse_labels(text: str) -> dict[str, LabelInfo]:
         if name in out and out[name] != info:
             ambiguous.add(name)
         out[name] = info
+    if header is None:
+        raise ValueError("labels CSV needs at least the columns 'path' and 'label'")
     for name in ambiguous:
         del out[name]
     return out

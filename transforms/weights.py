@@ -36,7 +36,7 @@ from .distance import PackedSignatures, RetrievalConfig, feature_distances, feat
 from .metrics import mean_ap_matrix
 from .signature import FEATURE_NAMES, N_FEATURES, Signature
 
-__all__ = ["DEFAULT_GRID", "fit_weights", "feature_distance_matrix", "logo_objective"]
+__all__ = ["DEFAULT_GRID", "fit_weights", "feature_distance_matrix", "logo_objective", "check_weights", "check_weights_file", "MAX_WEIGHT"]
 
 DEFAULT_GRID = (0.0, 0.25, 0.5, 1.0, 2.0, 4.0)
 
@@ -210,3 +210,49 @@ def fit_weights(
         "registration_fixed": bool(cfg.registration),
         "trace": trace,
     }
+
+
+MAX_WEIGHT = 1e6  # weights are relative; past this, distances lose precision and then overflow to inf
+
+
+def check_weights(weights, *, histogram: bool = True, what: str = "weights") -> list[float]:
+    """A weight vector from a user's file, or ValueError saying what is wrong with it.
+
+    22 real numbers, each finite, >= 0 and <= MAX_WEIGHT (1e308 made every distance inf, and
+    the clips silently dropped out of the ranking), and at least one > 0 among the features
+    the configuration uses (all zeros made every distance 0: an arbitrary ranking). Weight 0
+    (the histogram's) is not used when `histogram` is False."""
+    if isinstance(weights, (str, bytes)) or not hasattr(weights, "__len__"):
+        raise ValueError(f"{what}: a list of {N_FEATURES} numbers is expected, got {type(weights).__name__}")
+    if len(weights) != N_FEATURES:
+        raise ValueError(f"{what}: {N_FEATURES} values are expected, got {len(weights)}")
+    out = []
+    for i, v in enumerate(weights):
+        name = "histogram" if i == 0 else FEATURE_NAMES[i]
+        if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)):
+            raise ValueError(f"{what}[{i}] ({name}) = {v!r} is not a number")
+        v = float(v)
+        if not np.isfinite(v) or v < 0:
+            raise ValueError(f"{what}[{i}] ({name}) = {v!r}: weights must be finite and >= 0")
+        if v > MAX_WEIGHT:
+            raise ValueError(f"{what}[{i}] ({name}) = {v:g} exceeds {MAX_WEIGHT:g}: weights are relative, scale them down "
+                             "(larger ones overflow the distances)")
+        out.append(v)
+    used = out if histogram else out[1:]
+    if not any(v > 0 for v in used):
+        raise ValueError(f"{what}: every weight the configuration uses is 0, so every distance would be 0 "
+                         "and the ranking arbitrary")
+    return out
+
+
+def check_weights_file(data, config) -> tuple[list[float], list[float] | None]:
+    """(weights, fallback_weights) of a parsed `fit-weights` JSON for `config`, validated with
+    `check_weights` (ValueError otherwise)."""
+    cfg = resolve_config(config)
+    if not isinstance(data, dict) or "weights" not in data:
+        raise ValueError("a weights file is a JSON object with a 'weights' list (as `fit-weights` writes)")
+    weights = check_weights(data["weights"], histogram=cfg.histogram)
+    fallback = data.get("fallback_weights")
+    if fallback is not None:
+        fallback = check_weights(fallback, histogram=cfg.fallback_histogram, what="fallback_weights")
+    return weights, fallback

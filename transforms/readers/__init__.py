@@ -110,6 +110,7 @@ def read_motion_bytes(
         raise MotionError("parse_error", f"{name}: {type(exc).__name__}: {exc}") from exc
     if motion.frame_count == 0 or motion.joint_count == 0:
         raise MotionError("empty", f"{name}: no frames or no joints")
+    limits.check_motion(motion)
     return motion
 
 
@@ -124,13 +125,9 @@ def read_motion(path: str | os.PathLike, *, limits: Limits | None = None, **opti
         archive_path, member = split
         data, opener = archives.read_member(archive_path, member, limits)
         return read_motion_bytes(data, path, limits=limits, open_sibling=opener, **options)
-    try:
-        size = os.path.getsize(path)
-    except OSError as exc:
-        raise MotionError("io_error", f"{path}: {exc.strerror or exc}") from None
-    limits.check_bytes(size)
-    with open(path, "rb") as f:
-        data = f.read()
+    from .base import read_regular_file
+
+    data = read_regular_file(path, limits.max_file_bytes)
     return read_motion_bytes(data, path, limits=limits, open_sibling=local_sibling_opener(path, limits), **options)
 
 
@@ -138,9 +135,10 @@ def iter_archive_motions(path: str, *, limits: Limits | None = None, **options) 
     """Every clip member of a local archive, as (source name, Motion or the MotionError)."""
     from . import archives
 
+    from .base import read_regular_file
+
     limits = limits or Limits()
-    with open(path, "rb") as f:
-        data = f.read()
+    data = read_regular_file(path, max(limits.max_file_bytes, limits.max_decompressed_bytes))
     for member_name, member in archives.iter_members(data, path, limits):
         if isinstance(member, MotionError):
             yield member_name, member

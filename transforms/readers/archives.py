@@ -33,7 +33,11 @@ Rules (the open choices are marked "choice"):
      whatever it declared (and CPython's zipfile stops at the declared size and checks the
      CRC, so a lying size header becomes a "parse_error");
   3. per archive, the members read add up to at most `max_decompressed_bytes`; past it,
-     "limit_exceeded" for that member and the rest are skipped with one entry.
+     "limit_exceeded" for that member and the rest are skipped with one entry;
+  4. per archive, EVERY byte inflated (members, and siblings read for them: one ASF read for
+     each of 2,000 AMC members counts 2,000 times) adds up to at most `max_inflated_bytes`,
+     the bound on what one worker holds (2,047 members of 1 MiB zeros each pass the ratio
+     floor of layer 1; together they would be 2 GiB, many times over once Beam copies them).
   For .tar.gz the gzip stream as a whole is capped at
   min(max_decompressed_bytes, max(64 MiB, compressed size x max_compression_ratio)), because
   tar headers between members are decompressed too; past it -> "unsafe_archive".
@@ -131,10 +135,13 @@ class _Entry:
 
 
 class _Budget:
-    """Decompressed bytes left for one archive."""
+    """Decompressed member bytes (`left`) and inflated bytes of any read (`inflated_left`) left
+    for one archive."""
 
-    def __init__(self, total: int):
+    def __init__(self, total: int, inflated: int | None = None):
         self.left = total
+        self.inflated_left = total if inflated is None else inflated
+        self.inflated_limit = self.inflated_left
 
 
 class _BoundedGzip(io.RawIOBase):
@@ -280,18 +287,14 @@ class _Archive:
         return self._all
 
     # -- reading
-    def read(self, entry: _Entry, budget: _Budget | None = None) -> bytes:
-        """A regular member's bytes, under every size and ratio limit."""
+    def read(self, entry: _Entry, budget: _Budget | None = None, *, sibling: bool = False) -> bytes:
+        """A regular member's bytes, under every size and ratio limit. `sibling`: a file read for
+        another member (counts against the inflated-bytes budget only)."""
         src = f"{self.name}/{_norm(entry.name)}"
         lim = self.limits
         lim_bytes = lim.max_file_bytes
         if entry.size > lim_bytes:
             raise MotionError("limit_exceeded", f"{src}: member declares {entry.size} bytes, limit {lim_bytes}")
-        if budget is not None and entry.size > budget.left:
-            raise MotionError(
-                "limit_exceeded",
-                f"{src}: archive decompressed-bytes limit {lim.max_decompressed_bytes} reached",
-            )
         if self.kind == "zip" and entry.size > RATIO_FLOOR_BYTES:
             ratio = entry.size / max(entry.csize, 1)
             if ratio > lim.max_compression_ratio:
@@ -299,7 +302,20 @@ class _Archive:
                     "unsafe_archive",
                     f"{src}: compression ratio {ratio:.0f} exceeds {lim.max_compression_ratio:g} (zip bomb?)",
                 )
-        cap = lim_bytes if budget is None else min(lim_bytes, budget.left)
+        if budget is None:
+            budget = _Budget(lim.max_decompressed_bytes, lim.max_inflated_bytes)
+        if entry.size > budget.inflated_left:
+            raise MotionError(
+                "limit_exceeded",
+                f"{src}: archive inflated-bytes limit {budget.inflated_limit} (max_inflated_bytes) reached",
+            )
+        if not sibling and entry.size > budget.left:
+            raise MotionError(
+                "limit_exceeded",
+                f"{src}: archive decompressed-bytes limit {lim.max_decompressed_bytes} reached",
+            )
+        room = budget.inflated_left if sibling else min(budget.left, budget.inflated_left)
+        cap = min(lim_bytes, room)
         ratio_cap = max(RATIO_FLOOR_BYTES, int(entry.csize * lim.max_compression_ratio)) if self.kind == "zip" else None
         chunks: list[bytes] = []
         total = 0
@@ -320,7 +336,8 @@ class _Archive:
                             f"{src}: inflates past {ratio_cap} bytes from {entry.csize} compressed (zip bomb?)",
                         )
                     if total > cap:
-                        kind_msg = "member size limit" if cap == lim_bytes else "archive decompressed-bytes limit"
+                        kind_msg = ("member size limit" if cap == lim_bytes else "archive inflated-bytes limit"
+                                    if cap == budget.inflated_left else "archive decompressed-bytes limit")
                         raise MotionError("limit_exceeded", f"{src}: inflates past the {kind_msg} ({cap} bytes)")
                     chunks.append(chunk)
         except MotionError:
@@ -329,7 +346,8 @@ class _Archive:
             raise MotionError("parse_error", f"{src}: {exc}") from None
         except _ERRORS as exc:
             raise _corrupt(src, exc) from None
-        if budget is not None:
+        budget.inflated_left -= total
+        if not sibling:
             budget.left -= total
         if entry.kind == "file" and self.kind == "tar" and total < entry.size:
             raise MotionError("truncated", f"{src}: member ends after {total} of {entry.size} bytes")
@@ -348,7 +366,7 @@ class _Archive:
         return None
 
 
-def _precheck(entry: _Entry, source: str) -> MotionError | None:
+def _precheck(entry: _Entry, source: str, accept: Callable[[str], bool] | None = None) -> MotionError | None:
     """The error a member gets before any byte of it is read, or None if it is readable."""
     reason = unsafe_member_reason(entry.name)
     if reason:
@@ -361,13 +379,16 @@ def _precheck(entry: _Entry, source: str) -> MotionError | None:
         return MotionError("parse_error", f"{source}: encrypted member")
     if is_archive_name(entry.name):
         return MotionError("unsupported_format", f"{source}: nested archive, not expanded (extract it to read its clips)")
-    if not is_clip_name(entry.name):
+    if not (accept(entry.name) if accept is not None else is_clip_name(entry.name)):
         return MotionError("not_a_clip", f"{source}: not a motion clip (by extension)")
     return None
 
 
-def _sibling_opener(get_archive: Callable[[], _Archive], member: str, limits: Limits) -> Callable[[str], bytes]:
+def _sibling_opener(get_archive: Callable[[], _Archive], member: str, limits: Limits,
+                    budget: _Budget | None = None) -> Callable[[str], bytes]:
     folder = posixpath.dirname(_norm(member))
+    if budget is None:
+        budget = _Budget(limits.max_decompressed_bytes, limits.max_inflated_bytes)
 
     def open_sibling(basename: str) -> bytes:
         arch = get_archive()
@@ -381,7 +402,7 @@ def _sibling_opener(get_archive: Callable[[], _Archive], member: str, limits: Li
         reason = unsafe_member_reason(entry.name)
         if reason or entry.kind != "file":
             raise MotionError("unsafe_archive", f"{source}: {reason or 'not a regular file'}")
-        return arch.read(entry)
+        return arch.read(entry, budget, sibling=True)
 
     def listing() -> list[str]:
         arch = get_archive()
@@ -406,6 +427,9 @@ def _open_bytes(data: bytes, archive_name: str, limits: Limits) -> _Archive:
 
 
 def _open_path(archive_path: str, limits: Limits) -> _Archive:
+    from .base import check_regular_file
+
+    check_regular_file(archive_path)  # a FIFO named x.zip would block in open
     try:
         size = os.path.getsize(archive_path)
         f = open(archive_path, "rb")
@@ -418,7 +442,11 @@ def _open_path(archive_path: str, limits: Limits) -> _Archive:
         raise
 
 
-def _read_one(arch: _Archive, member: str) -> bytes:
+def _new_budget(limits: Limits) -> _Budget:
+    return _Budget(limits.max_decompressed_bytes, limits.max_inflated_bytes)
+
+
+def _read_one(arch: _Archive, member: str, budget: _Budget) -> bytes:
     entry = arch.find(member)
     source = f"{arch.name}/{_norm(member)}"
     if entry is None:
@@ -429,7 +457,7 @@ def _read_one(arch: _Archive, member: str) -> bytes:
     err = _precheck(entry, source)
     if err is not None:
         raise err
-    return arch.read(entry, _Budget(arch.limits.max_decompressed_bytes))
+    return arch.read(entry, budget)
 
 
 def read_member(archive_path: str, member: str, limits: Limits | None = None) -> tuple[bytes, Callable[[str], bytes]]:
@@ -438,15 +466,16 @@ def read_member(archive_path: str, member: str, limits: Limits | None = None) ->
     The opener re-opens the archive on each call, so no file handle outlives this function."""
     limits = limits or Limits()
     arch = _open_path(archive_path, limits)
+    budget = _new_budget(limits)
     try:
-        data = _read_one(arch, member)
+        data = _read_one(arch, member, budget)
     finally:
         _close(arch)
 
     def get_archive() -> _Archive:
         return _open_path(archive_path, limits)
 
-    return data, _sibling_opener(get_archive, member, limits)
+    return data, _sibling_opener(get_archive, member, limits, budget)
 
 
 def read_member_bytes(
@@ -455,7 +484,8 @@ def read_member_bytes(
     """One member of an archive held in memory (e.g. read by a Beam worker), and its sibling opener."""
     limits = limits or Limits()
     arch = _open_bytes(data, archive_name, limits)
-    return _read_one(arch, member), _sibling_opener(lambda: arch, member, limits)
+    budget = _new_budget(limits)
+    return _read_one(arch, member, budget), _sibling_opener(lambda: arch, member, limits, budget)
 
 
 def _close(arch: _Archive) -> None:
@@ -479,7 +509,8 @@ class MemberInfo:
     error: MotionError | None = None
 
 
-def _walk(arch: _Archive, limits: Limits) -> Iterator[tuple[_Entry | None, str, MotionError | None]]:
+def _walk(arch: _Archive, limits: Limits, accept: Callable[[str], bool] | None = None
+          ) -> Iterator[tuple[_Entry | None, str, MotionError | None]]:
     """(entry, source, pre-read error) per member, then (None, archive, error) for skipped ones."""
     count = 0
     skipped = 0
@@ -497,7 +528,7 @@ def _walk(arch: _Archive, limits: Limits) -> Iterator[tuple[_Entry | None, str, 
             # Unsafe names keep their raw spelling in the source, so the report shows them as stored.
             shown = entry.name if unsafe_member_reason(entry.name) else _norm(entry.name)
             source = f"{arch.name}/{shown}"
-            err = _precheck(entry, source)
+            err = _precheck(entry, source, accept)
             if err is None and entry.size > limits.max_file_bytes:
                 err = MotionError("limit_exceeded", f"{source}: member declares {entry.size} bytes, limit {limits.max_file_bytes}")
             yield entry, source, err
@@ -532,38 +563,44 @@ def list_members(data: bytes, archive_name: str, limits: Limits | None = None) -
 
 
 def iter_members(
-    data: bytes, archive_name: str, limits: Limits | None = None
+    data: bytes, archive_name: str, limits: Limits | None = None, *, accept: Callable[[str], bool] | None = None
 ) -> Iterator[tuple[str, tuple[bytes, Callable[[str], bytes]] | MotionError]]:
     """Every non-directory member of an archive in memory: (source, (bytes, open_sibling)) or
-    (source, MotionError). A corrupt archive gives one error entry named after the archive."""
+    (source, MotionError). A corrupt archive gives one error entry named after the archive.
+    Members are read one at a time, as the iteration reaches them. `accept(member name)`
+    says which names are read (default: motion clip names; others are "not_a_clip")."""
     limits = limits or Limits()
     try:
         arch = _open_bytes(data, archive_name, limits)
     except MotionError as exc:
         yield archive_name, exc
         return
-    budget = _Budget(limits.max_decompressed_bytes)
+    budget = _new_budget(limits)
     exhausted = 0
-    for entry, source, err in _walk(arch, limits):
+    for entry, source, err in _walk(arch, limits, accept):
         if entry is None:
             yield source, err
             continue
         if err is not None:
             yield source, err
             continue
-        if budget.left <= 0:
+        if budget.left <= 0 or budget.inflated_left <= 0:
             exhausted += 1
             continue
         try:
             member_bytes = arch.read(entry, budget)
         except MotionError as exc:
-            if exc.kind == "limit_exceeded" and "decompressed-bytes" in exc.message:
-                budget.left = 0  # the rest are skipped, summarised below
+            if exc.kind == "limit_exceeded" and "inflated-bytes" in exc.message:
+                budget.inflated_left = 0  # the rest are skipped, summarised below
+            elif exc.kind == "limit_exceeded" and "decompressed-bytes" in exc.message:
+                budget.left = 0
             yield source, exc
             continue
-        yield source, (member_bytes, _sibling_opener(lambda: arch, entry.name, limits))
+        yield source, (member_bytes, _sibling_opener(lambda: arch, entry.name, limits, budget))
     if exhausted:
+        which = (f"inflated-bytes limit {limits.max_inflated_bytes} (max_inflated_bytes)" if budget.inflated_left <= 0
+                 else f"decompressed-bytes limit {limits.max_decompressed_bytes}")
         yield archive_name, MotionError(
             "limit_exceeded",
-            f"{archive_name}: decompressed-bytes limit {limits.max_decompressed_bytes} reached; {exhausted} members skipped",
+            f"{archive_name}: {which} reached; {exhausted} members skipped",
         )

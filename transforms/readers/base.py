@@ -8,7 +8,7 @@ from typing import Callable, Mapping
 
 from ..motion import Limits, MotionError
 
-__all__ = ["ReadContext", "ReaderFn", "local_sibling_opener"]
+__all__ = ["ReadContext", "ReaderFn", "local_sibling_opener", "read_regular_file", "check_regular_file"]
 
 
 @dataclass(frozen=True)
@@ -43,8 +43,72 @@ class ReadContext:
 ReaderFn = Callable[[bytes, ReadContext], "Motion"]  # noqa: F821
 
 
+def _not_regular(mode: int) -> str | None:
+    import stat
+
+    if stat.S_ISREG(mode):
+        return None
+    for test, what in ((stat.S_ISDIR, "a directory"), (stat.S_ISFIFO, "a FIFO (named pipe)"), (stat.S_ISSOCK, "a socket"),
+                       (stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device")):
+        if test(mode):
+            return what
+    return "not a regular file"
+
+
+def check_regular_file(path: str, what: str = "") -> None:
+    """MotionError("io_error") unless the local `path` is a regular file (symlinks followed).
+    Paths with a URL scheme (gs://, s3://, ...) are left to their filesystem."""
+    import os
+
+    if "://" in str(path):
+        return
+    try:
+        st = os.stat(path)
+    except OSError as exc:
+        raise MotionError("io_error", f"{what or path}: {exc.strerror or exc}") from None
+    kind = _not_regular(st.st_mode)
+    if kind:
+        raise MotionError("io_error", f"{what or path}: is {kind}; only regular files are read")
+
+
+def read_regular_file(path: str, limit: int, what: str = "") -> bytes:
+    """The bytes of a local regular file of at most `limit` bytes. Opened non-blocking and
+    checked with fstat on the open descriptor, so a FIFO (or a folder, a device) is an
+    io_error at once, never a read that blocks forever."""
+    import os
+
+    label = what or path
+    try:
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_CLOEXEC", 0))
+    except IsADirectoryError:
+        raise MotionError("io_error", f"{label}: is a directory; only regular files are read") from None
+    except OSError as exc:
+        raise MotionError("io_error", f"{label}: {exc.strerror or exc}") from None
+    try:
+        st = os.fstat(fd)
+        kind = _not_regular(st.st_mode)
+        if kind:
+            raise MotionError("io_error", f"{label}: is {kind}; only regular files are read")
+        if st.st_size > limit:
+            raise MotionError("limit_exceeded", f"{label}: file bytes = {st.st_size} exceeds the limit {limit}")
+        if hasattr(os, "set_blocking"):
+            os.set_blocking(fd, True)
+        with os.fdopen(fd, "rb", closefd=True) as f:
+            fd = -1
+            data = f.read(limit + 1)
+    except OSError as exc:
+        raise MotionError("io_error", f"{label}: {exc.strerror or exc}") from None
+    finally:
+        if fd >= 0:
+            os.close(fd)
+    if len(data) > limit:
+        raise MotionError("limit_exceeded", f"{label}: grew past the limit of {limit} bytes while read")
+    return data
+
+
 def local_sibling_opener(path: str, limits: Limits) -> Callable[[str], bytes]:
-    """Sibling opener for a plain local file."""
+    """Sibling opener for a plain local file (regular files only: a FIFO or a folder named like
+    the sibling is an io_error, never a blocking open)."""
     import os
 
     folder = os.path.dirname(os.path.abspath(path))
@@ -53,13 +117,9 @@ def local_sibling_opener(path: str, limits: Limits) -> Callable[[str], bytes]:
         if "/" in basename or "\\" in basename or basename in ("", ".", ".."):
             raise MotionError("missing_sibling", f"bad sibling name {basename!r}")
         candidate = os.path.join(folder, basename)
-        try:
-            size = os.path.getsize(candidate)
-        except OSError:
-            raise MotionError("missing_sibling", f"{basename} not found beside {path}") from None
-        limits.check_bytes(size)
-        with open(candidate, "rb") as f:
-            return f.read()
+        if not os.path.lexists(candidate):
+            raise MotionError("missing_sibling", f"{basename} not found beside {path}")
+        return read_regular_file(candidate, limits.max_file_bytes, f"{candidate} (needed beside {os.path.basename(path)})")
 
     open_sibling.list = lambda: sorted(os.listdir(folder))  # type: ignore[attr-defined]
     return open_sibling

@@ -154,50 +154,92 @@ def _parse_hierarchy(header: str, ctx: ReadContext) -> tuple[list[_Joint], int]:
     return joints, roots
 
 
-def _parse_values(text: bytes, frames: int, channels: int, ctx: ReadContext) -> tuple[np.ndarray, list[str]]:
-    """The motion block as [frames, channels] float64, parsed in C (np.loadtxt), with a
-    whitespace-split fallback for wrapped / ragged lines that also pinpoints bad tokens."""
+_FK_FRAMES = 4096  # frames per forward-kinematics block
+_VALUE_CHUNK = 4 << 20  # bytes of the motion block parsed at a time
+_WS = re.compile(rb"\s")
+_NON_WS = re.compile(rb"\S")
+
+
+def _parse_values(data: bytes, start: int, frames: int, channels: int, ctx: ReadContext) -> tuple[np.ndarray, list[str]]:
+    """The motion block (``data[start:]``) as [frames, channels] float64.
+
+    Streamed: the block is parsed in C (np.fromstring, whitespace-separated tokens, so wrapped
+    or ragged lines are fine) in ~4 MB pieces cut at whitespace, straight into the result
+    array, so memory is the file plus frames x channels x 8 bytes (no token lists, no copy of
+    the block). Values after the declared frames are ignored with a note."""
     notes: list[str] = []
     expected = frames * channels
     if channels == 0:
         return np.zeros((frames, 0)), notes
+    size = len(data) - start
     # Every value takes at least one character and one separator: cheap truncation check
     # before any allocation proportional to the declared frame count.
-    if len(text) < 2 * expected - 1:
+    if size < 2 * expected - 1:
         raise MotionError("truncated", f"{ctx.name}: motion block too short for {frames} frames x {channels} channels")
-    values = None
+    flat = np.empty(expected, dtype=np.float64)
+    view = memoryview(data)
+    n, pos, end_all = 0, start, len(data)
+    trailing = False
+    while pos < end_all and n < expected:
+        end = min(pos + _VALUE_CHUNK, end_all)
+        if end < end_all:  # cut after a line end (loadtxt needs whole lines), else at whitespace; never in a token
+            nl = data.find(b"\n", end, end + _VALUE_CHUNK)
+            if nl >= 0:
+                end = nl + 1
+            else:
+                m = _WS.search(data, end)
+                end = m.start() if m else end_all
+        chunk = bytes(view[pos:end])
+        pos = end
+        if chunk.isspace():
+            continue
+        need = expected - n
+        vals = _parse_chunk(chunk, need, ctx)
+        if vals.size > need:
+            trailing = True
+        take = min(vals.size, need)
+        flat[n : n + take] = vals[:take]
+        n += take
+    if n < expected:
+        raise MotionError("truncated", f"{ctx.name}: motion block has {n} values, header promises {expected}")
+    if trailing or _NON_WS.search(data, pos):
+        notes.append(f"ignored what follows the declared {frames} frames")
+    if not np.isfinite(flat).all():
+        raise MotionError("parse_error", f"{ctx.name}: NaN or infinite channel values")
+    return flat.reshape(frames, channels), notes
+
+
+def _parse_chunk(chunk: bytes, need: int, ctx: ReadContext) -> np.ndarray:
+    """The numbers of one piece of the motion block, in token order: np.loadtxt when its lines
+    are even (fastest), else np.fromstring (any whitespace layout), else token by token (garbage
+    after the last declared value is allowed; garbage before it is a parse_error)."""
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            arr = np.loadtxt(io.BytesIO(text), dtype=np.float64, ndmin=2, comments=None)
-        if arr.shape[1] == channels and arr.shape[0] >= frames:
-            values = arr
+            return np.loadtxt(io.BytesIO(chunk), dtype=np.float64, ndmin=2, comments=None).reshape(-1)
     except ValueError:
-        values = None
-    if values is None:
-        tokens = text.split()
-        if len(tokens) < expected:
-            # Tell truncation apart from garbage: garbage is a token that is not a number.
-            try:
-                np.array(tokens, dtype=np.float64)
-            except ValueError:
-                raise MotionError("parse_error", f"{ctx.name}: non-numeric value in the motion block") from None
-            raise MotionError(
-                "truncated", f"{ctx.name}: motion block has {len(tokens)} values, header promises {expected}"
-            )
-        try:
-            flat = np.array(tokens[:expected], dtype=np.float64)
-        except ValueError:
-            raise MotionError("parse_error", f"{ctx.name}: non-numeric value in the motion block") from None
-        values = flat.reshape(frames, channels)
-        if len(tokens) > expected:
-            notes.append(f"ignored {len(tokens) - expected} values after the declared {frames} frames")
-    elif values.shape[0] > frames:
-        notes.append(f"ignored {values.shape[0] - frames} rows after the declared {frames} frames")
-        values = values[:frames]
-    if not np.isfinite(values).all():
-        raise MotionError("parse_error", f"{ctx.name}: NaN or infinite channel values")
-    return values, notes
+        pass
+    try:
+        return np.fromstring(chunk, dtype=np.float64, sep=" ")
+    except ValueError:
+        pass
+    tokens = chunk.split(None, need)
+    try:
+        vals = np.array(tokens[:need], dtype=np.float64)
+    except ValueError:
+        bad = next((t for t in tokens[:need] if not _is_number(t)), b"?")
+        raise MotionError("parse_error", f"{ctx.name}: non-numeric value {bad[:20]!r} in the motion block") from None
+    if len(tokens) > need:  # something (ignored) follows the last declared value
+        vals = np.append(vals, np.nan)
+    return vals
+
+
+def _is_number(token: bytes) -> bool:
+    try:
+        float(token)
+        return True
+    except ValueError:
+        return False
 
 
 def parse_bvh(data: bytes, ctx: ReadContext):
@@ -228,8 +270,10 @@ def parse_bvh(data: bytes, ctx: ReadContext):
         raise MotionError("empty", f"{ctx.name}: 0 frames")
     if not (math.isfinite(frame_time) and frame_time > 0):
         raise MotionError("parse_error", f"{ctx.name}: Frame Time must be positive, got {frame_time}")
+    ctx.limits.check_fps(1.0 / frame_time, f"{ctx.name}: Frame Time {frame_time:g} s")
     channels = sum(len(j.channels) for j in joints)
-    values, notes = _parse_values(data[fm.end():], frames, channels, ctx)
+    ctx.limits.check_pair_frames(len(joints), frames)  # the signature's cost, known from the header
+    values, notes = _parse_values(data, fm.end(), frames, channels, ctx)
     return joints, roots, 1.0 / frame_time, values, notes
 
 
@@ -296,15 +340,23 @@ def infer_unit(rest_positions: np.ndarray, frame_positions: np.ndarray | None = 
 def read_bvh(data: bytes, ctx: ReadContext) -> Motion:
     """Parse a BVH clip into world-frame joint positions in metres (see the module doc)."""
     joints, roots, fps, values, notes = parse_bvh(data, ctx)
-    rotations, offsets = _local_transforms(joints, values)
     parents = [j.parent for j in joints]
-    positions = forward_kinematics(parents, rotations, offsets)  # file units, [F, J, 3]
+    # FK in blocks of frames: the per-joint rotation stacks (9 doubles per joint and frame, and
+    # as many again for the world rotations) exist for one block at a time.
+    frames = values.shape[0]
+    positions = np.empty((frames, len(joints), 3), dtype=np.float64)  # file units
+    with np.errstate(over="ignore", invalid="ignore"):  # overflow (1e308 offsets) is reported by Limits.check_motion
+        for a in range(0, frames, _FK_FRAMES):
+            block = values[a : a + _FK_FRAMES]
+            rotations, offsets = _local_transforms(joints, block)
+            positions[a : a + len(block)] = forward_kinematics(parents, rotations, offsets, frames=len(block))
 
     unit_opt = str(ctx.options.get("bvh_units", "auto")).lower()
     if unit_opt == "auto":
-        rest = forward_kinematics([j.parent for j in joints], [None] * len(joints),
-                                  [np.asarray(j.offset, dtype=np.float64) for j in joints], frames=1)[0]
-        unit, height, implied = infer_unit(rest, positions)
+        with np.errstate(over="ignore", invalid="ignore"):
+            rest = forward_kinematics([j.parent for j in joints], [None] * len(joints),
+                                      [np.asarray(j.offset, dtype=np.float64) for j in joints], frames=1)[0]
+            unit, height, implied = infer_unit(rest, positions)
         notes.append(
             f"units: auto -> {unit} (figure {height:.4g} file units tall; {unit} makes it {implied:.2f} m, "
             f"the candidate closest to {TARGET_HEIGHT_M} m by log ratio among {'/'.join(UNIT_SCALES)})"
@@ -327,8 +379,11 @@ def read_bvh(data: bytes, ctx: ReadContext) -> Motion:
     scale = UNIT_SCALES[unit]
     if roots > 1:
         notes.append(f"{roots} ROOT hierarchies combined into one forest; root = the first")
+    with np.errstate(over="ignore", invalid="ignore"):  # overflow is reported by Limits.check_motion
+        positions *= scale
+        positions = positions.astype(np.float32)
     return Motion(
-        positions=(positions * scale).astype(np.float32),
+        positions=positions,
         fps=float(fps),
         joint_names=tuple(j.name for j in joints),
         root=0,

@@ -36,6 +36,7 @@ Choices (open points of the format, or of this project):
 
 from __future__ import annotations
 
+import re
 import struct
 from dataclasses import dataclass, field
 
@@ -120,6 +121,9 @@ def _param_value(ptype: int, dims: tuple[int, ...], raw: bytes, codec: _Codec):
     return codec.floats(raw)
 
 
+_NAME_RE = re.compile(rb"[\x21-\x7e]+")  # group / parameter names: printable ASCII, no spaces inside
+
+
 def _parse_parameters(data: bytes, start: int, codec: _Codec, name: str) -> dict[str, dict[str, object]]:
     """Group and parameter records -> {GROUP: {PARAM: value}} (upper-case names)."""
     end = len(data)
@@ -138,7 +142,15 @@ def _parse_parameters(data: bytes, start: int, codec: _Codec, name: str) -> dict
         off_pos = pos + 2 + nlen
         if off_pos + 2 > end:
             raise MotionError("truncated", f"{name}: parameter section ends inside a record")
-        pname = data[pos + 2 : off_pos].decode("latin-1").strip().upper()
+        raw_name = data[pos + 2 : off_pos]
+        if not _NAME_RE.fullmatch(raw_name.strip(b" \x00")):
+            # Binary bytes where a name should be: the pointer (header word 1) is off, e.g. into the data.
+            raise MotionError(
+                "parse_error",
+                f"{name}: no valid parameter record at byte {pos} (name bytes 0x{raw_name[:12].hex()}, not printable "
+                f"ASCII); the parameter section pointer (block {start // 512 + 1}) does not point at parameters",
+            )
+        pname = raw_name.decode("ascii").strip(" \x00").upper()
         offset = codec.u16(data[off_pos : off_pos + 2])
         body = off_pos + 2
         if gid < 0:

@@ -10,7 +10,10 @@ returned fps is the effective sampled rate (source_fps / step when the step is i
 target_fps).
 
 Limits (`VideoLimits`): file bytes, sampled frames, pixels per frame, source frames read
-(so a hostile stream cannot make a worker decode forever). Failures are `MotionError`s:
+(so a hostile stream cannot make a worker decode forever). The pixel limit is checked from the
+declared size before decoding (a GIF's logical screen from its header; other containers from
+OpenCV's reported frame size before the first frame is read), then on every frame. Only
+regular files are opened (a FIFO is an io_error, not a blocking open). Failures are `MotionError`s:
   empty            zero-byte file, or no frame decodes
   parse_error      OpenCV cannot open / decode the content (garbage, unknown container)
   unsupported_format  a file name whose extension is not a video we accept (by name, bytes API)
@@ -77,12 +80,39 @@ def _sanitize_fps(fps: float, limits: VideoLimits) -> tuple[float, str | None]:
     return float(fps), None
 
 
-def _capture_frames(path: str) -> tuple[Iterator[np.ndarray], float, str | None]:
+def _gif_screen(head: bytes) -> tuple[int, int] | None:
+    """(width, height) of a GIF's logical screen, from its 13-byte header; None if not a GIF."""
+    if len(head) >= 10 and head[:6] in (b"GIF87a", b"GIF89a"):
+        return int.from_bytes(head[6:8], "little"), int.from_bytes(head[8:10], "little")
+    return None
+
+
+def _check_declared_size(path: str, limits: VideoLimits) -> None:
+    """Frame sizes a container declares in its first bytes, checked before decoding (a 62-byte
+    GIF declaring a 16000 x 16000 screen made the decoder allocate gigabytes). GIF: the logical
+    screen; other containers are checked from OpenCV's reported size before the first read."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(16)
+    except OSError as exc:
+        raise MotionError("io_error", f"{path}: {exc.strerror or exc}") from None
+    screen = _gif_screen(head)
+    if screen is not None:
+        w, h = screen
+        _check(f"pixels per frame (GIF screen {w} x {h})", w * h, limits.max_pixels)
+
+
+def _capture_frames(path: str, limits: VideoLimits | None = None) -> tuple[Iterator[np.ndarray], float, str | None]:
     cap = cv2.VideoCapture(path)
     if not cap.isOpened():
         cap.release()
         return iter(()), 0.0, "VideoCapture could not open it"
     fps = float(cap.get(cv2.CAP_PROP_FPS) or 0.0)
+    if limits is not None:
+        w, h = int(cap.get(cv2.CAP_PROP_FRAME_WIDTH) or 0), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT) or 0)
+        if w * h > limits.max_pixels:
+            cap.release()
+            raise MotionError("limit_exceeded", f"{path}: pixels per frame = {w} x {h} = {w * h} exceeds the limit {limits.max_pixels}")
 
     def gen():
         try:
@@ -129,15 +159,22 @@ class VideoStream:
     def __init__(self, path, *, target_fps: float | None = 30.0, limits: VideoLimits | None = None):
         self.limits = limits = limits or VideoLimits()
         self.name = name = str(path)
+        import stat
+
         try:
-            size = os.path.getsize(name)
+            st = os.stat(name)
         except OSError as exc:
-            raise MotionError("io_error", f"{name}: {exc}") from exc
+            raise MotionError("io_error", f"{name}: {exc.strerror or exc}") from None
+        if not stat.S_ISREG(st.st_mode):  # a FIFO would block OpenCV's open forever
+            what = "a directory" if stat.S_ISDIR(st.st_mode) else "a FIFO (named pipe)" if stat.S_ISFIFO(st.st_mode) else "not a regular file"
+            raise MotionError("io_error", f"{name}: is {what}; only regular files are read")
+        size = st.st_size
         if size == 0:
             raise MotionError("empty", f"{name}: file is empty")
         _check("file bytes", size, limits.max_file_bytes)
+        _check_declared_size(name, limits)  # before any decoder allocates a frame
         notes = []
-        frames_iter, src_fps, err = _capture_frames(name)
+        frames_iter, src_fps, err = _capture_frames(name, limits)
         first = next(frames_iter, None) if err is None else None
         if first is None and name.lower().endswith(".gif"):
             got = _gif_frames(name)

@@ -28,12 +28,14 @@ import io
 import json
 import re
 import zipfile
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from ..motion import MotionError
+from ..readers.base import check_regular_file, read_regular_file
 
 __all__ = [
     "LAYOUTS",
@@ -98,6 +100,9 @@ class KeypointLimits:
     max_members: int = 100_000
     max_decompressed_bytes: int = 2 * 2**30
     max_people: int = 100
+    max_joints: int = 512
+    max_array_values: int = 16_000_000  # elements of any one .npz array (from its .npy header, before loading;
+    #   128 MB as float64; 100k frames x 33 joints x 3 is 9.9M)
 
 
 @dataclass
@@ -166,19 +171,16 @@ def _openpose_items(src, limits: KeypointLimits):
             if isinstance(it, (tuple, list)) and len(it) == 2:
                 items.append((str(it[0]), bytes(it[1])))
             else:
-                p = Path(it)
-                items.append((str(p), p.read_bytes()))
+                items.append((str(it), _read_file(it, limits)))
         return sorted(items, key=lambda t: t[0])
     p = Path(src)
     if p.is_dir():
         files = sorted(p.glob("*_keypoints.json")) or sorted(p.glob("*.json"))
         if len(files) > limits.max_members:
             raise MotionError("limit_exceeded", f"{p}: {len(files)} files exceed {limits.max_members}")
-        for f in files:
-            if f.stat().st_size > limits.max_file_bytes:
-                raise MotionError("limit_exceeded", f"{f}: over {limits.max_file_bytes} bytes")
-        return [(str(f), f.read_bytes()) for f in files]
+        return [(str(f), _read_file(f, limits)) for f in files]  # regular files only: a FIFO never blocks
     if p.suffix.lower() == ".zip":
+        check_regular_file(str(p))
         try:
             zf = zipfile.ZipFile(p)
         except (zipfile.BadZipFile, OSError) as exc:
@@ -197,7 +199,11 @@ def _openpose_items(src, limits: KeypointLimits):
                     raise MotionError("limit_exceeded", f"{p}: decompressed size over {limits.max_decompressed_bytes}")
                 items.append((f"{p}/{i.filename}", zf.read(i)))
             return items
-    return [(str(p), p.read_bytes())]
+    return [(str(p), _read_file(p, limits))]
+
+
+def _read_file(path, limits: KeypointLimits) -> bytes:
+    return read_regular_file(str(path), limits.max_file_bytes)
 
 
 def read_openpose(src, *, fps: float = 30.0, width=None, height=None, limits: KeypointLimits | None = None) -> Keypoints2D:
@@ -237,17 +243,69 @@ def read_keypoints_npz(src, *, fps: float | None = None, width=None, height=None
                        name: str | None = None) -> Keypoints2D:  # fmt: skip
     limits = limits or KeypointLimits()
     name = name or (str(src) if not isinstance(src, (bytes, bytearray)) else "<bytes>.npz")
-    data = bytes(src) if isinstance(src, (bytes, bytearray)) else Path(src).read_bytes()
+    data = bytes(src) if isinstance(src, (bytes, bytearray)) else _read_file(src, limits)
     if len(data) == 0:
         raise MotionError("empty", f"{name}: file is empty")
     if len(data) > limits.max_file_bytes:
         raise MotionError("limit_exceeded", f"{name}: {len(data)} bytes exceed {limits.max_file_bytes}")
+    _check_npz_headers(data, name, limits)  # shapes and dtypes from the .npy headers, before any array is loaded
     try:
         z = np.load(io.BytesIO(data), allow_pickle=False)
     except Exception as exc:
         raise MotionError("parse_error", f"{name}: not a readable .npz ({exc})") from exc
     if not hasattr(z, "files") or "keypoints" not in z.files:
         raise MotionError("parse_error", f"{name}: an .npz with a 'keypoints' [F, J, 2] array is expected")
+    try:
+        return _keypoints_from_npz(z, name, fps, width, height, limits)
+    except (ValueError, zipfile.BadZipFile, OSError, EOFError) as exc:
+        raise MotionError("parse_error", f"{name}: corrupt .npz ({type(exc).__name__}: {exc})") from None
+
+
+def _check_npz_headers(data: bytes, name: str, limits: KeypointLimits) -> None:
+    """Every member's .npy header (no data read): plain numeric or string dtype (pickled object
+    arrays are refused), at most max_array_values values; `keypoints` [F, J, 2|3] within the
+    frame and joint limits."""
+    from ..readers.arrays import read_npy_header
+
+    try:
+        zf = zipfile.ZipFile(io.BytesIO(data))
+        infos = zf.infolist()
+    except (zipfile.BadZipFile, ValueError, OSError, EOFError) as exc:
+        raise MotionError("parse_error", f"{name}: not a readable .npz ({exc})") from None
+    if len(infos) > 64:
+        raise MotionError("limit_exceeded", f"{name}: {len(infos)} arrays in a keypoint .npz (at most 64)")
+    for info in infos:
+        key = info.filename[:-4] if info.filename.endswith(".npy") else info.filename
+        try:
+            with zf.open(info) as f:
+                shape, _, dtype = read_npy_header(f, f"{name}:{key}")
+        except MotionError:
+            raise
+        except (zipfile.BadZipFile, zlib.error, OSError, EOFError, RuntimeError, NotImplementedError) as exc:
+            raise MotionError("parse_error", f"{name}: corrupt member '{key}' ({exc})") from None
+        if dtype.hasobject:
+            raise MotionError("parse_error", f"{name}: array '{key}' holds pickled Python objects (dtype {dtype}); "
+                                             "only numeric and string arrays are read")
+        if dtype.fields is not None or dtype.kind not in "biufUS":
+            raise MotionError("parse_error", f"{name}: array '{key}' has dtype {dtype}, not numbers or strings")
+        values = int(np.prod(shape, dtype=object))
+        if values > limits.max_array_values:
+            raise MotionError("limit_exceeded", f"{name}: array '{key}' of shape {list(shape)} has {values} values, "
+                                                f"over max_array_values {limits.max_array_values}")
+        if info.file_size > limits.max_file_bytes:
+            raise MotionError("limit_exceeded", f"{name}: array '{key}' is {info.file_size} bytes, over max_file_bytes {limits.max_file_bytes}")
+        if key == "keypoints":
+            if len(shape) != 3 or shape[2] not in (2, 3):
+                raise MotionError("parse_error", f"{name}: keypoints must be [F, J, 2] (or 3 with confidence), got {tuple(shape)}")
+            if shape[0] > limits.max_frames:
+                raise MotionError("limit_exceeded", f"{name}: {shape[0]} frames exceed {limits.max_frames}")
+            if shape[1] > limits.max_joints:
+                raise MotionError("limit_exceeded", f"{name}: {shape[1]} joints exceed {limits.max_joints}")
+            if dtype.kind not in "iuf":
+                raise MotionError("parse_error", f"{name}: keypoints dtype {dtype} is not a number type")
+
+
+def _keypoints_from_npz(z, name, fps, width, height, limits) -> Keypoints2D:
     k = np.asarray(z["keypoints"], dtype=np.float64)
     if k.ndim != 3 or k.shape[2] not in (2, 3):
         raise MotionError("parse_error", f"{name}: keypoints must be [F, J, 2] (or 3 with confidence), got {k.shape}")
