@@ -129,14 +129,14 @@ def _npy(a) -> bytes:
 
 
 def case_bvh(tmp: Path, cap):
-    joints, frames = 40, 200_000
+    joints, frames = 28, 200_000  # 29 joints with the end site: 406 pairs x 200k frames, inside max_pair_frames
     channels = 6 + 3 * (joints - 1)
     lines = ["HIERARCHY", "ROOT j0", "{", " OFFSET 0 0 0", " CHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation"]
     for i in range(1, joints):
         lines += [f"JOINT j{i}", "{", " OFFSET 0 1 0", " CHANNELS 3 Zrotation Xrotation Yrotation"]
     lines += ["End Site", "{", " OFFSET 0 1 0", "}"] + ["}"] * joints + ["MOTION", f"Frames: {frames}", "Frame Time: 0.008333"]
     rng = np.random.default_rng(0)
-    block = "\n".join(" ".join(f"{v:.4f}" for v in row) for row in rng.uniform(-99, 99, (1000, channels))) + "\n"
+    block = "\n".join(" ".join(f"{v:.6f}" for v in row) for row in rng.uniform(-99, 99, (1000, channels))) + "\n"
     p = tmp / "big.bvh"
     with open(p, "w") as f:
         f.write("\n".join(lines) + "\n")

@@ -60,10 +60,10 @@ class Limits:
     max_compression_ratio: float = 200.0  # per member; a zip bomb is far above this
     # Total bytes inflated from ONE archive (members, siblings): bounded by what a worker can
     # hold, whatever the per-member ratio (2,047 members of 1 MiB zeros each pass the ratio floor).
-    max_inflated_bytes: int = 512 * 2**20
-    # Signature work: joint pairs x frames (the paper signature is O(J^2 F), ~4.5M pair-frames/s
-    # on one core). 512 joints x 2,000 frames = 2.6e8 took ~58 s; the largest shared clip is
-    # far below the default (see README "Input limits").
+    max_inflated_bytes: int = 256 * 2**20
+    # Signature work: joint pairs x frames (the paper signature is O(J^2 F)): 512 joints x 2,000
+    # frames = 2.6e8 took ~58 s (issue 8); bench/hostile_input.py measured 1.85M pair-frames/s
+    # on the busy 2-core machine. The largest shared clip is 5.6e6.
     max_pair_frames: int = 100_000_000
     max_coordinate_m: float = 1e5  # |coordinate| in metres; far past any capture volume, below float overflow
     min_fps: float = 0.01  # a frame every 100 s
