@@ -5,7 +5,7 @@ address-space cap (RLIMIT_AS, --cap-gb) and reports the child's peak RSS (VmHWM,
 imports) above its baseline, the error kind and the seconds taken. The target: no input under
 the file-size limit makes a worker exceed ~1 GB above its baseline.
 
-    python bench/hostile_input.py [--cases zip,npz,bvh,gif,labels,sibling,pairs] [--cap-gb 4]
+    python bench/hostile_input.py [--cases zip,zip_index,npz,bvh,gif,labels,sibling,pairs,shared] [--cap-gb 4]
 """
 
 from __future__ import annotations
@@ -217,8 +217,33 @@ def case_pairs(tmp: Path, cap):
     return "signature cost", res
 
 
+def case_shared(tmp: Path, cap):
+    """The largest joint pairs x frames among the shared clips (what max_pair_frames must admit)."""
+    res = run_child(
+        "import os\nfrom mocap_retrieval.transforms.readers import read_motion, is_archive_name\n"
+        "from mocap_retrieval.transforms.readers.archives import list_members\nfrom mocap_retrieval.transforms.motion import MotionError",
+        f"""
+        best, n = (0, ""), 0
+        for dp, _, fn in os.walk({str(REPO.parent / "shared" / "data" / "mocap")!r}):
+            for f in sorted(fn):
+                p = os.path.join(dp, f)
+                srcs = [m.source for m in list_members(open(p, "rb").read(), p) if m.error is None] if is_archive_name(p) else [p]
+                for s in srcs:
+                    try:
+                        m = read_motion(s)
+                    except MotionError:
+                        continue
+                    n += 1
+                    best = max(best, (m.joint_count * (m.joint_count - 1) // 2 * m.frame_count, f"{{s}} ({{m.joint_count}} x {{m.frame_count}})"))
+        out["kind"] = f"{{n}} clips; largest pairs x frames {{best[0]:.3g}}: {{best[1]}}"
+        """,
+        cap,
+    )
+    return "shared clips", res
+
+
 CASES = {"zip": case_zip, "zip_index": case_zip_index, "npz": case_npz, "bvh": case_bvh, "gif": case_gif,
-         "labels": case_labels, "sibling": case_sibling, "pairs": case_pairs}
+         "labels": case_labels, "sibling": case_sibling, "pairs": case_pairs, "shared": case_shared}
 
 
 def main(argv=None):
