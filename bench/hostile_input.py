@@ -5,7 +5,7 @@ address-space cap (RLIMIT_AS, --cap-gb) and reports the child's peak RSS (VmHWM,
 imports) above its baseline, the error kind and the seconds taken. The target: no input under
 the file-size limit makes a worker exceed ~1 GB above its baseline.
 
-    python bench/hostile_input.py [--cases zip,zip_index,npz,bvh,gif,labels,sibling,pairs,shared] [--cap-gb 4]
+    python bench/hostile_input.py [--cases zip,zip_index,npz,bvh,bvh_wrapped,gif,labels,sibling,pairs,shared] [--cap-gb 4]
 """
 
 from __future__ import annotations
@@ -128,7 +128,11 @@ def _npy(a) -> bytes:
     return b.getvalue()
 
 
-def case_bvh(tmp: Path, cap):
+def case_bvh_wrapped(tmp: Path, cap):
+    return case_bvh(tmp, cap, wrap=10)
+
+
+def case_bvh(tmp: Path, cap, wrap: int | None = None):
     joints, frames = 28, 200_000  # 29 joints with the end site: 406 pairs x 200k frames, inside max_pair_frames
     channels = 6 + 3 * (joints - 1)
     lines = ["HIERARCHY", "ROOT j0", "{", " OFFSET 0 0 0", " CHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation"]
@@ -136,7 +140,12 @@ def case_bvh(tmp: Path, cap):
         lines += [f"JOINT j{i}", "{", " OFFSET 0 1 0", " CHANNELS 3 Zrotation Xrotation Yrotation"]
     lines += ["End Site", "{", " OFFSET 0 1 0", "}"] + ["}"] * joints + ["MOTION", f"Frames: {frames}", "Frame Time: 0.008333"]
     rng = np.random.default_rng(0)
-    block = "\n".join(" ".join(f"{v:.6f}" for v in row) for row in rng.uniform(-99, 99, (1000, channels))) + "\n"
+    vals = rng.uniform(-99, 99, (1000, channels))
+    if wrap:  # ten values per line: lines no longer match frames (the old reader fell back to a token list)
+        flat = vals.reshape(-1)
+        block = "\n".join(" ".join(f"{v:.6f}" for v in flat[i : i + wrap]) for i in range(0, flat.size, wrap)) + "\n"
+    else:
+        block = "\n".join(" ".join(f"{v:.6f}" for v in row) for row in vals) + "\n"
     p = tmp / "big.bvh"
     with open(p, "w") as f:
         f.write("\n".join(lines) + "\n")
@@ -151,7 +160,8 @@ def case_bvh(tmp: Path, cap):
         """,
         cap,
     )
-    return f"BVH, {frames} frames x {channels} channels ({size / MiB:.0f} MiB motion block)", res
+    how = f", {wrap} values per line" if wrap else ""
+    return f"BVH, {frames} frames x {channels} channels ({size / MiB:.0f} MiB motion block{how})", res
 
 
 def case_gif(tmp: Path, cap):
@@ -242,7 +252,7 @@ def case_shared(tmp: Path, cap):
     return "shared clips", res
 
 
-CASES = {"zip": case_zip, "zip_index": case_zip_index, "npz": case_npz, "bvh": case_bvh, "gif": case_gif,
+CASES = {"zip": case_zip, "zip_index": case_zip_index, "npz": case_npz, "bvh": case_bvh, "bvh_wrapped": case_bvh_wrapped, "gif": case_gif,
          "labels": case_labels, "sibling": case_sibling, "pairs": case_pairs, "shared": case_shared}
 
 
