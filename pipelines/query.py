@@ -44,6 +44,7 @@ class QueryJob:
     model_dir: str | None = None
     export_skeletons: str | None = None
     shortlist: int | None = None  # K of the coarse stage (transforms/coarse.py); None = exact search
+    metric: str = "auto"  # "auto": the index's learned metric when it has one (transforms/metric.py); "none"
 
 
 def load_weights(path: str | None, config):
@@ -65,6 +66,9 @@ def build_query_pipeline(p: beam.Pipeline, job: QueryJob, generation: str):
         raise FileNotFoundError(f"no signature table in {job.index}")
     config = load_weights(job.weights, job.config)
     normalization = tables.read_normalization(job.index)
+    if job.metric not in ("auto", "none"):
+        raise ValueError(f"metric must be 'auto' or 'none', not {job.metric!r}")
+    metric = tables.read_metric(job.index) if job.metric == "auto" else None
     manifest = tables.read_manifest(job.index) or {}
     now = datetime.datetime.now(datetime.timezone.utc).replace(microsecond=0)
     # Resolved on each worker (explicit dir, else $MOCAP_RETRIEVAL_MODEL_DIR, ../shared/models,
@@ -87,6 +91,7 @@ def build_query_pipeline(p: beam.Pipeline, job: QueryJob, generation: str):
         force_mode=job.force_mode,
         index_token=manifest.get("generation", job.index),
         shortlist=job.shortlist,
+        metric=metric,
     )
     from mocap_retrieval.transforms.sinks import TableSpec, WriteTables
 
@@ -170,6 +175,10 @@ def run_evaluate(job: QueryJob, pipeline_options: PipelineOptions | None = None)
         rankings, query_labels, clip_labels, clip_sources=clip_sources, query_sources=query_sources,
         query_ids=queries, distances=[[r["distance"] for r in by_query[q]] for q in queries], n_relevant=n_relevant,
     )
+    # What the report may show: P@n only for n every ranking can fill; the own-source share
+    # only when the index has more than one source.
+    metrics["ranking_length"] = min((len(rk) for rk in rankings), default=0)
+    metrics["n_sources"] = len({s for s in clip_sources.values() if s})
     metrics["config"] = job.config
     metrics["index"] = job.index
     metrics["exclusions"] = {"exclude_self": job.exclude_self, "exclude_same_performer": job.exclude_same_performer}
