@@ -38,7 +38,7 @@ from .index import ERROR, SIGNATURE, IndexMotionFiles
 from .motion import MotionError
 from .rows import Provenance, error_row, signature_from_row
 
-__all__ = ["Query", "QueriesFromFiles", "RankQueries", "RESULT", "query_from_row"]
+__all__ = ["Query", "QueriesFromFiles", "MotionsToQueries", "RankQueries", "RESULT", "query_from_row"]
 
 RESULT = "result"
 NAMESPACE = "mocap_retrieval.query"
@@ -86,8 +86,19 @@ class QueriesFromFiles(beam.PTransform):
         return rows | "ToQuery" >> beam.Map(lambda kr: query_from_row(kr[1]) if kr[0] == SIGNATURE else (ERROR, dict(kr[1], stage="query:" + kr[1]["stage"])))
 
 
+def _metric_scorer(stored, metric, config):
+    """The MetricScorer (transforms/metric.py) of this stored index, built once per (metric, config)."""
+    from .metric import MetricScorer
+
+    key = (metric.checksum(), resolve_config(config).name)
+    cache = stored.__dict__.setdefault("_metric_scorers", {})
+    if key not in cache:
+        cache[key] = MetricScorer(metric, stored.index, config)
+    return cache[key]
+
+
 def _candidates(stored, q: Query, config, k: int | None, exclude_self: bool, exclude_same_performer: bool,
-                shortlist: int | None = None) -> list[tuple]:
+                shortlist: int | None = None, metric=None) -> list[tuple]:
     """[(distance, clip_id, clip_path, clip_label)] best first, at most k (all if k is None).
 
     shortlist: K of the coarse stage (transforms/coarse.py): exact distances only for the K
@@ -99,7 +110,12 @@ def _candidates(stored, q: Query, config, k: int | None, exclude_self: bool, exc
         keep &= (stored.clip_ids != q.clip_id) & (stored.paths != q.query_path)
     if exclude_same_performer and q.performer:
         keep &= stored.performers != q.performer
-    if shortlist is not None and shortlist > 0:
+    if metric is not None:  # learned metric (transforms/metric.py); exact on embedded clips
+        d = _metric_scorer(stored, metric, config).distances(
+            q.signatures, keep, shortlist if shortlist and shortlist > 0 else None,
+            stored.coarse if shortlist and shortlist > 0 else None,
+            min_per_group=k if k is not None else int(shortlist or 10))
+    elif shortlist is not None and shortlist > 0:
         from .coarse import shortlist as coarse_shortlist
         from .coarse import subset_index
 
@@ -162,8 +178,9 @@ class _RankWholeIndexFn(beam.DoFn):
     from the Parquet files into numpy (no per-row Python objects)."""
 
     def __init__(self, files, normalization, config, top_k, exclude_self, exclude_same_performer, indexed_at, index_token,
-                 shortlist=None):
+                 shortlist=None, metric=None):
         self.shortlist = shortlist
+        self.metric = metric
         self.files = list(files)
         self.normalization = normalization
         self.index_token = index_token
@@ -171,15 +188,15 @@ class _RankWholeIndexFn(beam.DoFn):
         self.top_k = top_k
         self.exclude_self, self.exclude_same_performer = exclude_self, exclude_same_performer
         self.indexed_at = indexed_at
-        self._shared = None
-        self._stored = None
-
-    def setup(self):
+        # Made here, not in setup(): the handle's key is pickled with the DoFn, so every copy
+        # of it in one process (one per thread) shares one loaded index, as RunInference does.
         from apache_beam.utils.shared import Shared
 
         self._shared = Shared()
+        self._stored = None
 
     def _load(self):
+        Metrics.counter(NAMESPACE, "index_loads").inc()
         from apache_beam.io.filesystems import FileSystems
 
         from .store import StoredIndex, read_tables
@@ -191,7 +208,7 @@ class _RankWholeIndexFn(beam.DoFn):
             self._stored = self._shared.acquire(self._load, tag=f"mocap-index-{self.index_token}")
         try:
             cands = _candidates(self._stored.value, q, self.config, self.top_k, self.exclude_self, self.exclude_same_performer,
-                                self.shortlist)
+                                self.shortlist, self.metric)
         except ValueError as exc:
             yield _query_error(q, MotionError("unsupported_format", str(exc)), self.indexed_at)
             return
@@ -232,9 +249,10 @@ class _ScoreShardFn(beam.DoFn):
     queries (all queries when there is one batch). The worker keeps the last shard it read (one
     shard in memory at a time), so consecutive units of one shard read it once."""
 
-    def __init__(self, normalization, config, top_k, exclude_self, exclude_same_performer, shortlist=None,
+    def __init__(self, normalization, config, top_k, exclude_self, exclude_same_performer, shortlist=None, metric=None,
                  query_batches: int = 1):
         self.shortlist = shortlist
+        self.metric = metric
         self.normalization = normalization
         self.config = resolve_config(config)
         self.top_k = top_k
@@ -263,7 +281,7 @@ class _ScoreShardFn(beam.DoFn):
         for q in todo:
             try:
                 cands = _candidates(stored, q, self.config, self.top_k, self.exclude_self, self.exclude_same_performer,
-                                    self.shortlist)
+                                    self.shortlist, self.metric)
             except ValueError:
                 cands = None  # the query has no comparable signature; reported once, below
             yield ((q.query_id, q.query_path), cands)
@@ -301,9 +319,10 @@ class RankQueries(beam.PTransform):
 
     def __init__(self, index_files, index_size: int, normalization=None, config="default", top_k: int | None = 10,
                  shard_size: int = 20_000, exclude_self=False, exclude_same_performer=False, indexed_at=None,
-                 force_mode: str | None = None, index_token: str = "", shortlist: int | None = None,
+                 force_mode: str | None = None, index_token: str = "", shortlist: int | None = None, metric=None,
                  query_batches: int | None = None):
         super().__init__()
+        self.metric = metric  # a transforms.metric.Metric (None: the configuration's own distance)
         # Sharded scoring: work units are (shard, query batch) pairs; None/0 = auto_query_batches.
         self.query_batches = int(query_batches) if query_batches else None
         self.shortlist = int(shortlist) if shortlist else None
@@ -324,7 +343,8 @@ class RankQueries(beam.PTransform):
         if self.mode == "whole_index":
             ranked = queries | "RankWholeIndex" >> beam.ParDo(
                 _RankWholeIndexFn(self.index_files, self.normalization, self.config, self.top_k, self.exclude_self,
-                                  self.exclude_same_performer, self.indexed_at, self.index_token, self.shortlist)
+                                  self.exclude_same_performer, self.indexed_at, self.index_token, self.shortlist,
+                                  self.metric)
             )
         else:
             from apache_beam.io.filesystems import FileSystems
@@ -337,7 +357,7 @@ class RankQueries(beam.PTransform):
             shards = items.pipeline | "ShardSpecs" >> beam.Create(units) | "SpreadShards" >> beam.Reshuffle()
             per_shard = shards | "ScoreShards" >> beam.ParDo(
                 _ScoreShardFn(self.normalization, self.config, self.top_k, self.exclude_self, self.exclude_same_performer,
-                              self.shortlist, batches),
+                              self.shortlist, self.metric, batches),
                 beam.pvalue.AsList(queries),
             )
             merged = per_shard | "MergeTopK" >> beam.CombinePerKey(_MergeTopK(self.top_k))
@@ -364,3 +384,58 @@ class RankQueries(beam.PTransform):
 def _comparable(q: Query, config_name: str) -> bool:
     cfg = resolve_config(config_name)
     return any(q.signatures.get(c) is not None for c in (cfg.signature, cfg.fallback) if c)
+
+
+# ---------------------------------------------------------------------------------------------
+# Queries from motions a user's pipeline already holds (their own reader or pose estimator)
+
+
+def motion_content_hash(motion) -> str:
+    """A content hash of a Motion (positions, fps, joint names): equal motions give equal query ids."""
+    import hashlib
+
+    h = hashlib.sha256(np.ascontiguousarray(motion.positions, dtype=np.float32).tobytes())
+    h.update(repr((round(float(motion.fps), 6), tuple(motion.joint_names))).encode("utf-8"))
+    return h.hexdigest()
+
+
+class _MotionToQueryFn(beam.DoFn):
+    def __init__(self, labels, indexed_at):
+        self.labels = labels or {}
+        self.indexed_at = indexed_at
+
+    def process(self, motion):
+        from .rows import lookup_label, signature_row, utc_now
+
+        now = self.indexed_at or utc_now()
+        source = motion.source or "motion"
+        prov = Provenance(source, source, 0, 0.0, content_hash=motion_content_hash(motion))
+        try:
+            row = signature_row(motion, prov, lookup_label(self.labels, source), now)
+        except MotionError as exc:
+            yield (ERROR, error_row(prov, "query:signature", exc, now))
+            return
+        except Exception as exc:  # never crash the pipeline on one motion
+            yield (ERROR, error_row(prov, "query:signature", MotionError("internal_error", f"{type(exc).__name__}: {exc}"), now))
+            return
+        yield query_from_row(row)
+
+
+class MotionsToQueries(beam.PTransform):
+    """`Motion` objects -> `Query` (all signature configurations computed), or ("error", row)
+    for a motion no signature can be computed from. Feed the result to `RankQueries`.
+
+    For users with their own reader or pose estimator: anything that yields `Motion`
+    (positions [F, J, 3] in metres, fps, joint names) can be ranked against an index.
+
+    Args:
+      labels: {file name: LabelInfo} for query labels (matched on `motion.source`'s file name).
+      indexed_at: the time written into error rows (fix it for byte-identical re-runs).
+    """
+
+    def __init__(self, labels=None, indexed_at=None):
+        super().__init__()
+        self.labels, self.indexed_at = labels, indexed_at
+
+    def expand(self, motions):
+        return motions | "SignMotions" >> beam.ParDo(_MotionToQueryFn(self.labels, self.indexed_at))
