@@ -198,6 +198,7 @@ def main(argv=None):
         x = paper[0]["numpy_ms"] / paper[0]["fast_ms"]
         print(f"target: paper config >= 10x the numpy path per index clip: {x:.1f}x -> {'met' if x >= 10 else 'NOT met'}")
     lm = [r for r in results if r["n"] == 1000 and r["config"] == "default + learned metric"]
+    ok = [r for r in results if r["n"] == 1000 and r["config"] == "default"]
     if ok and lm:
         ratio = lm[0]["fast_ms"] / ok[0]["fast_ms"]
         print(f"target: with the learned metric within 2x of the default config (1k clips, one core): "

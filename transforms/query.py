@@ -249,8 +249,8 @@ class _ScoreShardFn(beam.DoFn):
     queries (all queries when there is one batch). The worker keeps the last shard it read (one
     shard in memory at a time), so consecutive units of one shard read it once."""
 
-    def __init__(self, normalization, config, top_k, exclude_self, exclude_same_performer, shortlist=None,
-                 query_batches: int = 1, metric=None):
+    def __init__(self, normalization, config, top_k, exclude_self, exclude_same_performer, shortlist=None, metric=None,
+                 query_batches: int = 1):
         self.shortlist = shortlist
         self.metric = metric
         self.normalization = normalization
@@ -319,8 +319,8 @@ class RankQueries(beam.PTransform):
 
     def __init__(self, index_files, index_size: int, normalization=None, config="default", top_k: int | None = 10,
                  shard_size: int = 20_000, exclude_self=False, exclude_same_performer=False, indexed_at=None,
-                 force_mode: str | None = None, index_token: str = "", shortlist: int | None = None,
-                 query_batches: int | None = None, metric=None):
+                 force_mode: str | None = None, index_token: str = "", shortlist: int | None = None, metric=None,
+                 query_batches: int | None = None):
         super().__init__()
         self.metric = metric  # a transforms.metric.Metric (None: the configuration's own distance)
         # Sharded scoring: work units are (shard, query batch) pairs; None/0 = auto_query_batches.
@@ -357,7 +357,7 @@ class RankQueries(beam.PTransform):
             shards = items.pipeline | "ShardSpecs" >> beam.Create(units) | "SpreadShards" >> beam.Reshuffle()
             per_shard = shards | "ScoreShards" >> beam.ParDo(
                 _ScoreShardFn(self.normalization, self.config, self.top_k, self.exclude_self, self.exclude_same_performer,
-                              self.shortlist, batches, self.metric),
+                              self.shortlist, self.metric, batches),
                 beam.pvalue.AsList(queries),
             )
             merged = per_shard | "MergeTopK" >> beam.CombinePerKey(_MergeTopK(self.top_k))
