@@ -728,7 +728,9 @@ def _sample(args, options) -> int:
     else:
         _progress("indexing the 20 sample clips (no ../shared found) ...")
     index_dir = workdir / "index"
-    summary = run_index(IndexJob(inputs=inputs, output=str(index_dir), labels=labels), options)
+    # metric="none": a metric learned from these labels would rank with the answer key (the
+    # MoCap query's own label among them); the sample shows the signature distance alone.
+    summary = run_index(IndexJob(inputs=inputs, output=str(index_dir), labels=labels, metric="none"), options)
     print(f"index: {summary['signatures']} clips, {summary['errors']} error rows in {summary['seconds']} s -> {printing.show_path(str(index_dir))}")
     index_labels = [r["label"] for r in tables.read_table(str(index_dir), "signatures").select(["label"]).to_pylist()]
 
@@ -736,7 +738,7 @@ def _sample(args, options) -> int:
     out = workdir / "results-mocap"
     _progress(f"\nMoCap query: {Path(data['mocap_query']).name} (a walk), against the index without itself ...")
     q = run_query(QueryJob(index=str(index_dir), queries=[data["mocap_query"]], output=str(out), labels=labels, top_k=8,
-                           exclude_self=True), options)
+                           exclude_self=True, metric="none"), options)
     results = tables.read_table(str(out), "results").to_pylist()
     printing.print_rankings(results, sys.stdout, per_query=8)
     _expectation(results, "walk", index_labels.count("walk") - 1, sys.stdout)
@@ -750,7 +752,7 @@ def _sample(args, options) -> int:
         _progress(f"\nvideo query: {printing.show_path(data['video'])}: a woman walking from right to left across a lawn "
                   f"(frames {f0}-{f1 - 1} of the sports2d demo, cropped to the lawn); tracking {f1 - f0} frames ...")
         q = run_query(QueryJob(index=str(index_dir), queries=[data["video"]], output=str(out), top_k=8, model_dir=model_dir,
-                               export_skeletons=str(workdir / "skeletons")), options)
+                               export_skeletons=str(workdir / "skeletons"), metric="none"), options)
         results = tables.read_table(str(out), "results").to_pylist()
         printing.print_rankings(results, sys.stdout, per_query=8)
         if results:
