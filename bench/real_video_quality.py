@@ -39,7 +39,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import cache_dir, cached_video_poses, default_shared  # noqa: E402
 
 SIG_CONFIGS = ("paper", "generic", "canonical")
-CONFIGS = ("paper", "default", "learned")
+CONFIGS = ["paper", "default", "learned"]
+NOISE_WEIGHT = 1.0  # item 2 (bench/_degrade.py); fixed on the rendered videos' development fold (bd), not here
 
 
 def real_queries(shared: Path, index_classes) -> tuple[list[dict], list[dict]]:
@@ -64,7 +65,7 @@ def real_queries(shared: Path, index_classes) -> tuple[list[dict], list[dict]]:
 
 
 class WholeIndex:
-    def __init__(self, shared: Path, cache: Path):
+    def __init__(self, shared: Path, cache: Path, noise=False):
         from _clips import cached_signatures, read_manifest
 
         from mocap_retrieval.transforms.distance import RetrievalIndex, fit_normalization
@@ -81,12 +82,22 @@ class WholeIndex:
         have = [i for i, s in enumerate(sigs) if "canonical" in s]
         self.metric = fit_metric(feature_matrix([sigs[i]["canonical"] for i in have]), self.labels[have])
         self.metric.info["calibration"] = calibration_factor(self.metric, self.index, "default")
-        self.scorer = MetricScorer(self.metric, self.index, "default")
+        self.scorers = {"learned": MetricScorer(self.metric, self.index, "default")}
+        if noise:
+            from _degrade import degraded_features
+
+            deg = degraded_features(shared, [rows[i] for i in have], cache)
+            ok = ~np.isnan(deg[:, :, 0])
+            x = feature_matrix([sigs[i]["canonical"] for i in have])
+            clean = np.repeat(x[:, None, :], deg.shape[1], axis=1)[ok]
+            m = fit_metric(x, self.labels[have], noise=(clean, deg[ok]), noise_weight=NOISE_WEIGHT)
+            m.info["calibration"] = calibration_factor(m, self.index, "default")
+            self.scorers[f"learned+noise {NOISE_WEIGHT:g}"] = MetricScorer(m, self.index, "default")
 
     def distances(self, q, config):
         from mocap_retrieval.transforms.distance import clip_distances
 
-        return self.scorer.distances(q) if config == "learned" else clip_distances(q, self.index, config)
+        return self.scorers[config].distances(q) if config in self.scorers else clip_distances(q, self.index, config)
 
 
 def video_signatures(est, path, cache):
@@ -141,10 +152,16 @@ def main(argv=None) -> int:
     ap.add_argument("--cache", default=None)
     ap.add_argument("--min-valid-s", type=float, default=None, help="VideoOptions.min_valid_s (default: as shipped)")
     ap.add_argument("--json", default=None)
+    ap.add_argument("--noise", action="store_true", help="also the metric with the degraded-view noise term (item 2)")
+    ap.add_argument("--no-paper", action="store_true")
     args = ap.parse_args(argv)
     shared, cache = Path(args.shared), cache_dir(args.cache)
     t0 = time.perf_counter()
-    index = WholeIndex(shared, cache)
+    if args.noise:
+        CONFIGS.append(f"learned+noise {NOISE_WEIGHT:g}")
+    if args.no_paper:
+        CONFIGS.remove("paper")
+    index = WholeIndex(shared, cache, noise=args.noise)
     queries, unscored = real_queries(shared, set(index.labels.tolist()))
     opts = VideoOptions() if args.min_valid_s is None else VideoOptions(min_valid_s=args.min_valid_s)
     est = VideoPoseEstimator(options=opts)
