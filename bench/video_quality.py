@@ -41,6 +41,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import average_precision, cache_dir, cached_motion, cached_video_poses, default_shared  # noqa: E402
 
 ACTORS = ("bd", "bk", "dg")
+QUERY_ACTORS = list(ACTORS)  # --actors: the folds (query actors) to run
 VIEWS = ("front", "back", "left", "right")
 METRIC = "learned"  # the default config with the index's learned metric (transforms/metric.py), fitted per fold
 CONFIGS = ["paper", "default", METRIC]  # --mirror appends the default config with RetrievalConfig.mirror toggled
@@ -110,7 +111,7 @@ def load_videos(shared: Path, cache: Path, views, limit, log=print, options=None
     chosen = []
     for r in rows:
         actor = r["performer"].removeprefix("hdm05_")
-        if r["view"] not in views or actor not in ACTORS:
+        if r["view"] not in views or actor not in QUERY_ACTORS:
             continue
         if limit is not None and per[(actor, r["view"])] >= limit:
             continue
@@ -448,11 +449,14 @@ def main(argv=None) -> int:
     ap.add_argument("--mirror", action="store_true",
                     help="add a column: the default config with RetrievalConfig.mirror toggled")
     ap.add_argument("--no-whole", action="store_true", help="skip the whole-shared-index table")
+    ap.add_argument("--actors", default="", help="query actors (folds) to run, e.g. bd,bk (default all three)")
     ap.add_argument("--configs", default="", help=f"columns to run (default all: {','.join(CONFIGS)})")
     ap.add_argument("--noise-weights", default="",
                     help="item 2 experiment: comma-separated weights of the degraded-view noise covariance "
                          "(bench/_degrade.py) in the metric; one extra column each (choose on fold bd only)")
     args = ap.parse_args(argv)
+    if args.actors:  # before the videos are loaded: only these actors' videos are queries
+        QUERY_ACTORS[:] = [a for a in ACTORS if a in args.actors.split(",")]
     if args.mirror:
         add_mirror_variant()
     shared, cache = Path(args.shared), cache_dir(args.cache)
@@ -478,8 +482,8 @@ def main(argv=None) -> int:
         CONFIGS[:] = [c for c in CONFIGS if c in keep]
     nw = [float(v) for v in args.noise_weights.split(",") if v.strip()] if args.noise_weights else []
     CONFIGS.extend(noise_column(w) for w in nw)
-    folds = {a: Fold(a, mocap, noise_weights=nw, shared=shared, cache=cache) for a in ACTORS}
-    for a in ACTORS:
+    folds = {a: Fold(a, mocap, noise_weights=nw, shared=shared, cache=cache) for a in QUERY_ACTORS}
+    for a in QUERY_ACTORS:
         cal = folds[a].norm["calibration"].get("default", {}).get("factor")
         print(f"fold {a}: index {len(folds[a].clips)} clips of the other two actors; default calibration factor {cal:.4g}")
 
@@ -493,7 +497,7 @@ def main(argv=None) -> int:
         print(f"warning: {len(missing)} source clips not among the labelled MoCap: {missing[:3]}")
     sets["mocap source clips"] = [mocap_by_path[s] for s in srcs if s in mocap_by_path]
     if args.limit is None:
-        sets["mocap all clips (P1)"] = list(mocap)
+        sets["mocap all clips (P1)"] = [c for c in mocap if c["actor"] in QUERY_ACTORS]
     table = evaluate(folds, sets)
     order = list(sets)
     print_table("Macro MAP, leave-one-actor-out (index: the other two actors' MoCap; mean of the 3 folds)",
@@ -502,7 +506,7 @@ def main(argv=None) -> int:
     if not args.no_whole:
         whole = load_whole_index(shared, cache)
         wfolds = {a: Fold(a, None, clips=[c for c in whole if c["performer"] != f"hdm05_{a}"], noise_weights=nw,
-                          shared=shared, cache=cache) for a in ACTORS}
+                          shared=shared, cache=cache) for a in QUERY_ACTORS}
         wtable = evaluate(wfolds, wsets)
         print_table(f"Macro MAP against the WHOLE shared index (every labelled clip of {len(whole)} minus the query "
                     "actor's: a mixed archive; metric and normalization fitted on that index)", wtable, list(wsets))
