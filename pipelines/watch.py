@@ -171,7 +171,7 @@ def _index_pipeline_form(job, watch: WatchOptions, options: PipelineOptions) -> 
     (
         events
         | "Index" >> IndexFileEvents(labels, job.limits, job.reader_options, job.indexed_at)
-        | "Commit" >> CommitWindows(job.output, watch.commit_interval)
+        | "Commit" >> CommitWindows(job.output, watch.commit_interval, _metric(job))
         | "Log" >> beam.Map(lambda s: _print(dict(s, event="commit")))
     )
     result = p.run()
@@ -184,6 +184,11 @@ def _index_pipeline_form(job, watch: WatchOptions, options: PipelineOptions) -> 
     summary = _index_summary(job.output, form="pipeline", seconds=time.time() - start)
     _print(summary)
     return summary
+
+
+def _metric(job) -> str:
+    """The learned metric is fitted at each commit exactly when the batch job would fit it."""
+    return getattr(job, "metric", "none") if job.labels else "none"
 
 
 def _index_summary(output: str, **kw) -> dict:
@@ -200,7 +205,7 @@ def _index_pass(job, events, labels, options: PipelineOptions, commit_interval: 
     from mocap_retrieval.transforms.streaming import commit_window
 
     if not events:  # nothing listed yet: an empty table, so that readers find one
-        commit_window(job.output, [])
+        commit_window(job.output, [], metric=_metric(job))
         return
     options.view_as(StandardOptions).streaming = False
     with beam.Pipeline(options=options) as p:
@@ -208,7 +213,7 @@ def _index_pass(job, events, labels, options: PipelineOptions, commit_interval: 
             p
             | "Events" >> beam.Create([TimestampedValue(e, 0) for e in events])
             | "Index" >> IndexFileEvents(labels, job.limits, job.reader_options, job.indexed_at)
-            | "Commit" >> CommitWindows(job.output, max(commit_interval, 1.0))
+            | "Commit" >> CommitWindows(job.output, max(commit_interval, 1.0), _metric(job))
         )
 
 
@@ -327,7 +332,7 @@ def _query_pipeline_form(job, watch: WatchOptions, options: PipelineOptions) -> 
         | "Events" >> SnapshotsToEvents(job.output, seed="query")
         | "Queries" >> WatchQueries(job.index, job.output, watch.commit_interval, load_weights(job.weights, job.config), job.top_k,
                                     load_labels(job.labels), job.limits, job.reader_options, job.model_dir, job.exclude_self,
-                                    job.exclude_same_performer, job.shortlist)
+                                    job.exclude_same_performer, job.shortlist, metric=getattr(job, "metric", "auto"))
         | "Log" >> beam.Map(lambda s: _print(dict(s, event="append")))
     )
     result = p.run()

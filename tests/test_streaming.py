@@ -13,7 +13,7 @@ from apache_beam.options.pipeline_options import PipelineOptions, StandardOption
 from apache_beam.testing.test_stream import TestStream as _TestStream
 from apache_beam.transforms.window import TimestampedValue
 
-from conftest import random_walk_clip
+from conftest import KINECT, random_walk_clip, write_trc
 from mocap_retrieval.pipelines import tables
 from mocap_retrieval.pipelines.index import IndexJob, run_index
 from mocap_retrieval.transforms.index import FileInfo
@@ -317,3 +317,31 @@ def test_stop_signals_first_finishes_the_pass_second_discards_it_but_never_a_swi
         s._handle(2, None)  # a second signal while rows are computed: the pass is discarded
     s.in_pass = False
     s._handle(2, None)  # between passes: just stop
+
+
+def test_streaming_commit_fits_the_learned_metric_as_the_batch_index_does(tmp_path):
+    from mocap_retrieval.pipelines.index import load_labels
+
+    src = tmp_path / "watched"
+    src.mkdir()
+    lines = ["path,label,performer"]
+    for i in range(12):
+        write_trc(src / f"c{i:02d}.trc", random_walk_clip(frames=90, joints=20, seed=200 + i, scale=0.01 * (1 + i % 3)), names=KINECT)
+        lines.append(f"c{i:02d}.trc,class{i % 3},p{i % 4}")
+    (tmp_path / "labels.csv").write_text("\n".join(lines) + "\n")
+    labels = str(tmp_path / "labels.csv")
+    out = tmp_path / "index"
+    with beam.Pipeline(options=_streaming_options()) as p:
+        (
+            p
+            | _stream_of_listings([list_files([str(src / "*")])], 10.0)
+            | SnapshotsToEvents(str(out))
+            | WatchIndex(str(out), 10.0, labels=load_labels(labels), indexed_at=T, metric="auto")
+        )
+    batch = tmp_path / "batch"
+    run_index(IndexJob(inputs=[str(src / "*")], output=str(batch), labels=labels, indexed_at=T))
+    norm = {k: v for k, v in tables.read_normalization(str(out)).items() if k != "generation"}
+    assert norm == {k: v for k, v in tables.read_normalization(str(batch)).items() if k != "generation"}
+    assert ("metric" in tables.read_manifest(str(out))) == ("metric" in tables.read_manifest(str(batch)))
+    assert tables.read_manifest(str(out)).get("metric")  # fitted: 3 classes of 4 clips
+    assert tables.read_metric(str(out)).checksum() == tables.read_metric(str(batch)).checksum()

@@ -392,10 +392,11 @@ def _write_staged(stage: str, generation: str, rows: dict[str, object]) -> None:
             f.write(buf.getvalue())
 
 
-def commit_window(directory: str, items: Sequence[tuple[str, object]], window_end: float | None = None) -> dict:
+def commit_window(directory: str, items: Sequence[tuple[str, object]], window_end: float | None = None, metric: str = "none") -> dict:
     """Merge one window's events and rows into the committed table of `directory` and commit a
     new generation through `pipelines.tables.commit_tables` (nothing is written when the window
-    changes nothing and a table exists). Returns a summary."""
+    changes nothing and a table exists). metric="auto": also fit the learned metric on the
+    table's labelled rows, as the batch `index --labels` does. Returns a summary."""
     from mocap_retrieval.pipelines import tables
     from mocap_retrieval.pipelines.index import write_normalization
 
@@ -408,7 +409,7 @@ def commit_window(directory: str, items: Sequence[tuple[str, object]], window_en
     stage = tables.staging_dir(directory, generation)
     FileSystems.mkdirs(stage)
     _write_staged(stage, generation, merged)
-    write_normalization(stage, generation)
+    write_normalization(stage, generation, metric)
     extra = {"watch": {"window_end": window_end, "upserts": stats["upserts"], "deletes": stats["deletes"]}}
     COMMITTING.set()  # (a stop signal waits for the switch-over instead of interrupting it)
     try:
@@ -421,13 +422,13 @@ def commit_window(directory: str, items: Sequence[tuple[str, object]], window_en
 
 
 class _CommitWindowFn(beam.DoFn):
-    def __init__(self, directory: str):
-        self.directory = directory
+    def __init__(self, directory: str, metric: str = "none"):
+        self.directory, self.metric = directory, metric
 
     def process(self, element, w=beam.DoFn.WindowParam):
         _, items = element
         end = float(w.end) if hasattr(w, "end") and w.end.micros < 2**62 else None
-        summary = commit_window(self.directory, list(items), end)
+        summary = commit_window(self.directory, list(items), end, self.metric)
         summary["window_end"] = end
         log.info("window ending %s: %s", end, summary)
         yield summary
@@ -437,9 +438,9 @@ class CommitWindows(beam.PTransform):
     """("event", FileEvent) | ("signature"|"error", row) -> one committed generation per fixed
     window of `commit_interval` seconds that changes the table; emits each commit's summary."""
 
-    def __init__(self, directory: str, commit_interval: float):
+    def __init__(self, directory: str, commit_interval: float, metric: str = "none"):
         super().__init__()
-        self.directory = directory
+        self.directory, self.metric = directory, metric
         self.commit_interval = float(commit_interval)
 
     def expand(self, items):
@@ -448,23 +449,24 @@ class CommitWindows(beam.PTransform):
             | "Window" >> beam.WindowInto(window.FixedWindows(self.commit_interval))
             | "OneKey" >> beam.Map(lambda kr: ("commit", kr))
             | "PerWindow" >> beam.GroupByKey()
-            | "Commit" >> beam.ParDo(_CommitWindowFn(self.directory))
+            | "Commit" >> beam.ParDo(_CommitWindowFn(self.directory, self.metric))
         )
 
 
 class WatchIndex(beam.PTransform):
     """FileEvent -> committed table generations in `directory` (IndexFileEvents + CommitWindows)."""
 
-    def __init__(self, directory: str, commit_interval: float, labels=None, limits=None, reader_options=None, indexed_at=None):
+    def __init__(self, directory: str, commit_interval: float, labels=None, limits=None, reader_options=None, indexed_at=None,
+                 metric: str = "none"):
         super().__init__()
-        self.directory, self.commit_interval = directory, commit_interval
+        self.directory, self.commit_interval, self.metric = directory, commit_interval, metric
         self.labels, self.limits, self.reader_options, self.indexed_at = labels, limits, reader_options, indexed_at
 
     def expand(self, events):
         return (
             events
             | "Index" >> IndexFileEvents(self.labels, self.limits, self.reader_options, self.indexed_at)
-            | "Commit" >> CommitWindows(self.directory, self.commit_interval)
+            | "Commit" >> CommitWindows(self.directory, self.commit_interval, self.metric)
         )
 
 
@@ -476,11 +478,11 @@ class _RankLatestIndexFn(beam.DoFn):
     """Query | ("error", row) -> ("result", row)s | ("error", row), against the generation that
     `index_dir/_table.json` names when the query arrives (reloaded when it changes, so index
     commits are picked up without a restart). Whole index per worker (as RankQueries' whole-index
-    mode)."""
+    mode). metric="auto": the learned metric of that generation, as the batch query uses it."""
 
     def __init__(self, index_dir: str, config="default", top_k: int | None = 10, exclude_self=False,
-                 exclude_same_performer=False, shortlist: int | None = None, indexed_at=None):
-        self.index_dir = index_dir
+                 exclude_same_performer=False, shortlist: int | None = None, indexed_at=None, metric: str = "auto"):
+        self.index_dir, self.metric_mode, self.metric = index_dir, metric, None
         self.config, self.top_k, self.shortlist, self.indexed_at = config, top_k if top_k and top_k > 0 else None, shortlist, indexed_at
         self.exclude_self, self.exclude_same_performer = exclude_self, exclude_same_performer
         self.generation = None
@@ -502,6 +504,7 @@ class _RankLatestIndexFn(beam.DoFn):
             except (FileNotFoundError, OSError):
                 time.sleep(0.2 * (attempt + 1))
                 continue
+            self.metric = tables.read_metric(self.index_dir) if self.metric_mode == "auto" else None
             self._stored, self.generation = stored, gen
             Metrics.counter(NAMESPACE, "index_loads").inc()
             return
@@ -517,7 +520,8 @@ class _RankLatestIndexFn(beam.DoFn):
         self._load()
         cfg = resolve_config(self.config)
         try:
-            cands = _candidates(self._stored, item, cfg, self.top_k, self.exclude_self, self.exclude_same_performer, self.shortlist)
+            cands = _candidates(self._stored, item, cfg, self.top_k, self.exclude_self, self.exclude_same_performer, self.shortlist,
+                                self.metric)
         except ValueError as exc:
             yield _query_error(item, MotionError("unsupported_format", str(exc)), self.indexed_at)
             return
@@ -590,8 +594,10 @@ class WatchQueries(beam.PTransform):
     like QueriesFromFiles reads them: MoCap, video, 2D keypoints; deletes are ignored)."""
 
     def __init__(self, index_dir: str, output: str, interval: float, config="default", top_k=10, labels=None, limits=None,
-                 reader_options=None, model_dir=None, exclude_self=False, exclude_same_performer=False, shortlist=None, indexed_at=None):
+                 reader_options=None, model_dir=None, exclude_self=False, exclude_same_performer=False, shortlist=None, indexed_at=None,
+                 metric: str = "auto"):
         super().__init__()
+        self.metric = metric
         self.index_dir, self.output, self.interval = index_dir, output, interval
         self.config, self.top_k, self.shortlist = config, top_k, shortlist
         self.labels, self.limits, self.reader_options, self.model_dir = labels, limits or Limits(), reader_options or {}, model_dir
@@ -613,6 +619,6 @@ class WatchQueries(beam.PTransform):
             | "ReadQueries" >> IndexClips(self.labels, self.limits, self.reader_options, self.indexed_at, query_mode=True, model_dir=self.model_dir)
             | "ToQuery" >> beam.Map(to_query)
             | "Rank" >> beam.ParDo(_RankLatestIndexFn(self.index_dir, self.config, self.top_k, self.exclude_self,
-                                                      self.exclude_same_performer, self.shortlist, self.indexed_at))
+                                                      self.exclude_same_performer, self.shortlist, self.indexed_at, self.metric))
             | "Append" >> WriteWindowedTables(self.output, self.interval, resolve_config(self.config).name)
         )
