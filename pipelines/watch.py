@@ -187,8 +187,8 @@ def _index_pipeline_form(job, watch: WatchOptions, options: PipelineOptions) -> 
 
 
 def _metric(job) -> str:
-    """The learned metric is fitted at each commit exactly when the batch job would fit it."""
-    return getattr(job, "metric", "none") if job.labels else "none"
+    """The learned metric is fitted at each commit exactly as the batch job fits it (its --metric)."""
+    return getattr(job, "metric", "auto")
 
 
 def _index_summary(output: str, **kw) -> dict:

@@ -392,7 +392,7 @@ def _write_staged(stage: str, generation: str, rows: dict[str, object]) -> None:
             f.write(buf.getvalue())
 
 
-def commit_window(directory: str, items: Sequence[tuple[str, object]], window_end: float | None = None, metric: str = "none") -> dict:
+def commit_window(directory: str, items: Sequence[tuple[str, object]], window_end: float | None = None, metric: str = "auto") -> dict:
     """Merge one window's events and rows into the committed table of `directory` and commit a
     new generation through `pipelines.tables.commit_tables` (nothing is written when the window
     changes nothing and a table exists). metric="auto": also fit the learned metric on the
@@ -422,7 +422,7 @@ def commit_window(directory: str, items: Sequence[tuple[str, object]], window_en
 
 
 class _CommitWindowFn(beam.DoFn):
-    def __init__(self, directory: str, metric: str = "none"):
+    def __init__(self, directory: str, metric: str = "auto"):
         self.directory, self.metric = directory, metric
 
     def process(self, element, w=beam.DoFn.WindowParam):
@@ -438,7 +438,7 @@ class CommitWindows(beam.PTransform):
     """("event", FileEvent) | ("signature"|"error", row) -> one committed generation per fixed
     window of `commit_interval` seconds that changes the table; emits each commit's summary."""
 
-    def __init__(self, directory: str, commit_interval: float, metric: str = "none"):
+    def __init__(self, directory: str, commit_interval: float, metric: str = "auto"):
         super().__init__()
         self.directory, self.metric = directory, metric
         self.commit_interval = float(commit_interval)
@@ -457,7 +457,7 @@ class WatchIndex(beam.PTransform):
     """FileEvent -> committed table generations in `directory` (IndexFileEvents + CommitWindows)."""
 
     def __init__(self, directory: str, commit_interval: float, labels=None, limits=None, reader_options=None, indexed_at=None,
-                 metric: str = "none"):
+                 metric: str = "auto"):
         super().__init__()
         self.directory, self.commit_interval, self.metric = directory, commit_interval, metric
         self.labels, self.limits, self.reader_options, self.indexed_at = labels, limits, reader_options, indexed_at
