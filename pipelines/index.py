@@ -104,7 +104,8 @@ def write_normalization(stage: str, generation: str, metric: str = "none") -> di
         from mocap_retrieval.transforms.metric import fit_metric_from_tables, metric_path, save_metric
 
         fitted, why = fit_metric_from_tables(files, FileSystems.open, norm)
-        norm["metric"] = why
+        if why:
+            norm["metric"] = why
         if fitted is not None:
             save_metric(fitted, metric_path(stage, generation), generation)
     with FileSystems.create(FileSystems.join(stage, f"normalization-{generation}.json")) as f:

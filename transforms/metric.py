@@ -536,6 +536,8 @@ def fit_metric_from_tables(signature_files: Sequence[str], open_file=None, norma
         f3 = flat.astype(np.float64).reshape(lab.num_rows, CANONICAL_PAIRS, NF)
         xs.append(f3[:, :, 1:].reshape(lab.num_rows, -1))
         ys.extend(lab.column("label").to_pylist())
+    if not ys:  # an unlabelled table: nothing to say (its normalization stays as without a metric)
+        return None, ""
     ok, why = metric_eligible(ys)
     if not ok:
         return None, why
