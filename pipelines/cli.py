@@ -55,6 +55,11 @@ def build_parser() -> argparse.ArgumentParser:
     ix.add_argument("--amc-fps", type=float, default=None, help="frame rate of AMC files (default: from a _<fps>.amc suffix, else 120)")
     ix.add_argument("--indexed-at", default=None, help="ISO time to write as time_indexed (default: now)")
     ix.add_argument("--num-shards", type=int, default=0, help="output shards (0 = runner decides)")
+    g = ix.add_argument_group("nightly job safety (README: Nightly job safety)")
+    g.add_argument("--allow-empty", action="store_true", help="an --input pattern that matches nothing is not an error")
+    g.add_argument("--max-delete-fraction", type=float, default=0.2, metavar="F", help="--incremental refuses to drop more than this share of the table's rows (default %(default)s)")
+    g.add_argument("--prune", action="store_true", help="confirm an --incremental run that drops more than --max-delete-fraction")
+    g.add_argument("--keep-generations", type=int, default=1, metavar="N", help="previous generations kept for readers and rollback (default %(default)s)")
     _add_limits(ix)
 
     for name, help_text in (
@@ -132,8 +137,20 @@ def main(argv: list[str] | None = None) -> int:
             reader_options=_reader_options(args),
             indexed_at=datetime.datetime.fromisoformat(args.indexed_at) if args.indexed_at else None,
             num_shards=args.num_shards,
+            allow_empty=args.allow_empty,
+            max_delete_fraction=args.max_delete_fraction,
+            prune=args.prune,
+            keep_generations=args.keep_generations,
         )
-        summary = run_index(job, options)
+        from mocap_retrieval.transforms.index import InputMatchError
+
+        from .tables import TableError
+
+        try:
+            summary = run_index(job, options)
+        except (InputMatchError, TableError) as exc:  # an operator's mistake or a refused commit: nothing committed
+            print(f"mocap-retrieval index: {exc}", file=sys.stderr)
+            return 2
         json.dump(summary, sys.stdout, indent=2, default=str)
         sys.stdout.write("\n")
         return 0
@@ -158,7 +175,15 @@ def main(argv: list[str] | None = None) -> int:
             export_skeletons=args.export_skeletons,
             shortlist=getattr(args, "shortlist", None),
         )
-        summary = (run_query if args.command == "query" else run_evaluate)(job, options)
+        from mocap_retrieval.transforms.index import InputMatchError
+
+        from .tables import TableError
+
+        try:
+            summary = (run_query if args.command == "query" else run_evaluate)(job, options)
+        except (InputMatchError, TableError) as exc:  # no query file matched, or a broken index file (named)
+            print(f"mocap-retrieval {args.command}: {exc}", file=sys.stderr)
+            return 2
         json.dump(summary, sys.stdout, indent=2, default=str)
         sys.stdout.write("\n")
         return 0

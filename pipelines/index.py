@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import contextlib
 import datetime
 import logging
+import os
 import time
 from dataclasses import dataclass, field
 
@@ -23,7 +25,10 @@ from mocap_retrieval.transforms.rows import parse_labels
 
 from . import tables
 
-__all__ = ["IndexJob", "run_index", "load_labels", "read_existing_rows"]
+__all__ = ["IndexJob", "run_index", "load_labels", "read_existing_rows", "commit_index_generation", "check_inputs",
+           "deletion_check", "DEFAULT_MAX_DELETE_FRACTION"]
+
+DEFAULT_MAX_DELETE_FRACTION = 0.2
 
 log = logging.getLogger(__name__)
 
@@ -45,21 +50,29 @@ class IndexJob:
     reader_options: dict = field(default_factory=dict)
     indexed_at: datetime.datetime | None = None
     num_shards: int = 0
+    allow_empty: bool = False  # a pattern that matches nothing is an error unless this is set
+    max_delete_fraction: float = DEFAULT_MAX_DELETE_FRACTION  # --incremental refuses to drop more rows than this share
+    prune: bool = False  # confirms a larger drop
+    keep_generations: int = tables.DEFAULT_KEEP_GENERATIONS  # previous generations kept for readers and rollback
 
 
 class ReadExistingRows(beam.PTransform):
-    """The current signature and error tables of a directory as ("signature"|"error", row)."""
+    """The current signature and error tables of a directory as ("signature"|"error", row).
 
-    def __init__(self, directory: str):
+    files: {table: [paths]} to read (default: the current manifest's); `readable_files`
+    leaves out the files that cannot be read, so that --incremental re-indexes their clips."""
+
+    def __init__(self, directory: str, files: dict[str, list[str]] | None = None):
         super().__init__()
         self.directory = directory
+        self.files = files
 
     def expand(self, pbegin):
         from apache_beam.io.parquetio import ReadAllFromParquet
 
         parts = []
         for table, kind in (("signatures", SIGNATURE), ("errors", ERROR)):
-            files = tables.current_files(self.directory, table)
+            files = self.files[table] if self.files is not None else tables.current_files(self.directory, table)
             # Create + ReadAll rather than ReadFromParquet: works on runners without Read support.
             rows = (
                 pbegin
@@ -75,14 +88,37 @@ def read_existing_rows(directory: str):
     return ReadExistingRows(directory)
 
 
-def build_index_pipeline(p: beam.Pipeline, job: IndexJob, generation: str):
+def readable_files(directory: str, manifest: dict | None) -> tuple[dict[str, list[str]], list[str]]:
+    """({table: files whose Parquet footer reads}, [problems]) of a manifest's tables."""
+    import pyarrow.parquet as pq
+
+    out, problems = {}, []
+    for table in tables.TABLES:
+        names = ((manifest or {}).get("files") or {}).get(table, [])
+        ok = []
+        for name in names:
+            path = FileSystems.join(directory, name)
+            try:
+                with FileSystems.open(path) as f:
+                    pq.ParquetFile(f).metadata  # noqa: B018 (reads the footer)
+                ok.append(path)
+            except Exception as exc:
+                problems.append(f"{path}: {type(exc).__name__}: {exc}")
+        out[table] = ok
+    return out, problems
+
+
+def build_index_pipeline(p: beam.Pipeline, job: IndexJob, generation: str, existing_files: dict[str, list[str]] | None = None):
     labels = load_labels(job.labels)
     indexed_at = job.indexed_at or datetime.datetime.now(datetime.timezone.utc).replace(microsecond=0)
-    if job.incremental and tables.current_files(job.output, "signatures") + tables.current_files(job.output, "errors"):
-        existing = p | "Existing" >> ReadExistingRows(job.output)
-        rows = p | "Incremental" >> IncrementalIndex(job.inputs, existing, labels, job.limits, job.reader_options, indexed_at)
+    if existing_files is None and job.incremental:
+        existing_files = {t: tables.current_files(job.output, t) for t in tables.TABLES}
+    if job.incremental and any(existing_files.values()):
+        existing = p | "Existing" >> ReadExistingRows(job.output, existing_files)
+        rows = p | "Incremental" >> IncrementalIndex(job.inputs, existing, labels, job.limits, job.reader_options, indexed_at,
+                                                     allow_empty=job.allow_empty)
     else:
-        rows = p | "Index" >> IndexMotionFiles(job.inputs, labels, job.limits, job.reader_options, indexed_at)
+        rows = p | "Index" >> IndexMotionFiles(job.inputs, labels, job.limits, job.reader_options, indexed_at, allow_empty=job.allow_empty)
     rows | "Write" >> WriteIndexTables(tables.staging_dir(job.output, generation), num_shards=job.num_shards, generation=generation)
     return rows
 
@@ -94,12 +130,70 @@ def write_normalization(stage: str, generation: str) -> dict:
 
     from mocap_retrieval.transforms.distance import normalization_from_tables
 
-    files = sorted(m.path for m in FileSystems.match([FileSystems.join(stage, "signatures-*.parquet")])[0].metadata_list)
+    files = tables.list_paths(FileSystems.join(stage, "signatures-*.parquet"))
     norm = normalization_from_tables(files, open_file=FileSystems.open)
     norm["generation"] = generation
-    with FileSystems.create(FileSystems.join(stage, f"normalization-{generation}.json")) as f:
-        f.write(json.dumps(norm, indent=1, sort_keys=True).encode("utf-8"))
+    tables.write_durable(FileSystems.join(stage, f"normalization-{generation}.json"),
+                         json.dumps(norm, indent=1, sort_keys=True).encode("utf-8"))
     return norm
+
+
+def _container_counts(files: list[str]) -> dict[str, int]:
+    import pyarrow.parquet as pq
+
+    counts: dict[str, int] = {}
+    for path in files:
+        with FileSystems.open(path) as f:
+            for p in pq.read_table(f, columns=["container_path"]).column("container_path").to_pylist():
+                counts[p] = counts.get(p, 0) + 1
+    return counts
+
+
+def deletion_check(old_files: dict[str, list[str]], stage: str, max_delete_fraction: float, prune: bool) -> dict:
+    """Rows of the previous table whose file is not in the staged one: {"dropped", "of"}.
+    Raises CommitRefused when more than `max_delete_fraction` of the rows would go, unless prune."""
+    old: dict[str, int] = {}
+    for files in old_files.values():
+        for p, n in _container_counts(files).items():
+            old[p] = old.get(p, 0) + n
+    new = set()
+    for t in tables.TABLES:
+        new.update(_container_counts(tables.list_paths(FileSystems.join(stage, f"{t}-*.parquet"))))
+    total = sum(old.values())
+    dropped = sum(n for p, n in old.items() if p not in new)
+    gone = sorted(p for p in old if p not in new)
+    if total and dropped / total > max_delete_fraction and not prune:
+        raise tables.CommitRefused(
+            f"this run would drop {dropped} of {total} rows ({dropped / total:.0%}; files no longer matched, e.g. {gone[0]}), "
+            f"more than --max-delete-fraction {max_delete_fraction:g}; nothing committed: check --input, or pass --prune to confirm")
+    return {"dropped": dropped, "of": total}
+
+
+def commit_index_generation(directory: str, generation: str, *, expected_base=None, previous_files=None,
+                            max_delete_fraction: float | None = None, prune: bool = False,
+                            keep_generations: int = tables.DEFAULT_KEEP_GENERATIONS) -> dict:
+    """Commit a staged index generation (`.staging-<generation>/` holding the signature and
+    error tables): the normalization file, the deletion bound (when max_delete_fraction is
+    set: rows of `previous_files` whose file is gone), the optimistic base check, the switch.
+    Call it while holding `tables.table_lock(directory)`. Returns the manifest, with
+    "deletions" when the bound was checked. Raises (nothing committed) on any failure."""
+    stage = tables.staging_dir(directory, generation)
+    deletions = None
+    if max_delete_fraction is not None and previous_files:
+        deletions = deletion_check(previous_files, stage, max_delete_fraction, prune)
+    write_normalization(stage, generation)
+    manifest = tables.commit_tables(directory, generation, keep_generations=keep_generations, expected_base=expected_base)
+    if deletions is not None:
+        manifest["deletions"] = deletions
+    return manifest
+
+
+def check_inputs(patterns: list[str], allow_empty: bool) -> None:
+    """Fails before any work when an input pattern matches nothing (or cannot be listed)."""
+    from mocap_retrieval.transforms.index import match_pattern
+
+    for pattern in patterns:
+        match_pattern(pattern, allow_empty)
 
 
 def _counters(result) -> dict[str, int]:
@@ -112,23 +206,95 @@ def _counters(result) -> dict[str, int]:
     return dict(sorted(out.items()))
 
 
+DEAD_WORKER_GRACE_S = 5.0
+
+
+@contextlib.contextmanager
+def fail_fast_on_dead_worker(on_abort=None, grace_s: float = DEAD_WORKER_GRACE_S):
+    """The multi-process DirectRunner waits forever when a worker process is killed (its
+    watcher thread raises `RuntimeError: Worker subprocess exited with return code 137` and
+    nothing tells the main thread). Inside this block such an error ends the process with
+    exit status 1 unless the pipeline finishes within `grace_s` (a worker stopped at
+    teardown): `on_abort()` runs first (removes the run's staging folder; nothing was
+    committed, and the lock of a dead process is taken over by the next run)."""
+    import sys
+    import threading
+
+    state = {"finished": False}
+    previous = threading.excepthook
+
+    def hook(args):
+        if isinstance(args.exc_value, RuntimeError) and "Worker subprocess exited" in str(args.exc_value):
+            def abort():
+                time.sleep(grace_s)
+                if state["finished"]:
+                    return
+                sys.stderr.write(f"mocap-retrieval: a worker process died ({args.exc_value}); the job failed, nothing was committed\n")
+                sys.stderr.flush()
+                try:
+                    if on_abort:
+                        on_abort()
+                finally:
+                    os._exit(1)
+
+            threading.Thread(target=abort, daemon=True, name="dead-worker-abort").start()
+        previous(args)
+
+    threading.excepthook = hook
+    try:
+        yield state
+    finally:
+        state["finished"] = True
+        threading.excepthook = previous
+
+
 def run_index(job: IndexJob, pipeline_options: PipelineOptions | None = None) -> dict:
-    """Run the index job and commit its tables; returns a summary (counts, seconds, runner)."""
-    FileSystems.mkdirs(job.output) if not FileSystems.exists(job.output) else None
+    """Run the index job and commit its tables; returns a summary (counts, seconds, runner).
+
+    Under the directory's writer lock: cleans what killed runs left, checks the inputs, runs
+    the pipeline into a staging folder, then `commit_index_generation`. Any failure leaves
+    the previous generation current (and removes this run's staging folder)."""
+    if not FileSystems.exists(job.output):
+        FileSystems.mkdirs(job.output)
     generation = tables.new_generation()
     options = pipeline_options or PipelineOptions()
     start = time.perf_counter()
-    with beam.Pipeline(options=options) as p:
-        build_index_pipeline(p, job, generation)
-    result = p.result if hasattr(p, "result") else None
-    write_normalization(tables.staging_dir(job.output, generation), generation)
-    manifest = tables.commit_tables(job.output, generation)
+    repaired: list[str] = []
+    with tables.table_lock(job.output) as lock:
+        cleanup = tables.clean_stale(job.output, job.keep_generations, current_run=generation)
+        base_manifest, problem = tables.usable_manifest(job.output)
+        if problem:
+            log.warning("%s: repairing from the kept generation %s", problem, base_manifest.get("generation"))
+            repaired.append(problem)
+        existing, unreadable = readable_files(job.output, base_manifest)
+        repaired += unreadable
+        if unreadable and job.incremental:
+            log.warning("unreadable table files (their clips are re-indexed): %s", "; ".join(unreadable))
+        check_inputs(job.inputs, job.allow_empty)
+        try:
+            def abort():
+                tables.delete_tree(tables.staging_dir(job.output, generation))
+                tables.release_lock(job.output, lock)
+
+            with fail_fast_on_dead_worker(abort), beam.Pipeline(options=options) as p:
+                build_index_pipeline(p, job, generation, existing)
+            result = p.result if hasattr(p, "result") else None
+            manifest = commit_index_generation(
+                job.output, generation, expected_base=(base_manifest or {}).get("generation"),
+                previous_files=existing if job.incremental else None,
+                max_delete_fraction=job.max_delete_fraction if job.incremental else None, prune=job.prune,
+                keep_generations=job.keep_generations,
+            )
+        except BaseException:
+            tables.delete_tree(tables.staging_dir(job.output, generation))
+            raise
     seconds = time.perf_counter() - start
     sig = tables.read_table(job.output, "signatures")
     err = tables.read_table(job.output, "errors")
     summary = {
         "output": job.output,
         "generation": generation,
+        "previous_generation": (base_manifest or {}).get("generation"),
         "signatures": sig.num_rows,
         "errors": err.num_rows,
         "seconds": round(seconds, 2),
@@ -136,6 +302,12 @@ def run_index(job: IndexJob, pipeline_options: PipelineOptions | None = None) ->
         "counters": _counters(result) if result is not None else {},
         "files": manifest["files"],
     }
+    if manifest.get("deletions"):
+        summary["deletions"] = manifest["deletions"]
+    if repaired:
+        summary["repaired"] = repaired
+    if cleanup or manifest.get("cleanup_errors"):
+        summary["cleanup_errors"] = cleanup + manifest.get("cleanup_errors", [])
     if err.num_rows:
         kinds: dict[str, int] = {}
         for k in err.column("error_kind").to_pylist():

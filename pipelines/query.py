@@ -60,11 +60,11 @@ def load_weights(path: str | None, config):
 def build_query_pipeline(p: beam.Pipeline, job: QueryJob, generation: str):
     from mocap_retrieval.schemas import ERROR_SCHEMA, RESULT_SCHEMA, schema_with_metadata
 
-    if not tables.current_files(job.index, "signatures"):
-        raise FileNotFoundError(f"no signature table in {job.index}")
+    # One read of _table.json: the files, their row count and the normalization all come from
+    # the same generation (a commit in between cannot mix two), and that generation's files
+    # stay until the next commit after it (--keep-generations).
+    manifest, index_files, index_rows, normalization = tables.load_index(job.index)
     config = load_weights(job.weights, job.config)
-    normalization = tables.read_normalization(job.index)
-    manifest = tables.read_manifest(job.index) or {}
     now = datetime.datetime.now(datetime.timezone.utc).replace(microsecond=0)
     # Resolved on each worker (explicit dir, else $MOCAP_RETRIEVAL_MODEL_DIR, ../shared/models,
     # the user cache): the launcher's own paths need not exist on a distributed worker.
@@ -74,8 +74,8 @@ def build_query_pipeline(p: beam.Pipeline, job: QueryJob, generation: str):
     queries = p | "Queries" >> QueriesFromFiles(job.queries, load_labels(job.labels), job.limits, job.reader_options, now,
                                                 model_dir=model_dir, export_skeletons=job.export_skeletons)
     ranked = queries | "Rank" >> RankQueries(
-        tables.current_files(job.index, "signatures"),
-        tables.table_rows(job.index, "signatures"),
+        index_files,
+        index_rows,
         normalization=normalization,
         config=config,
         top_k=job.top_k,

@@ -29,7 +29,8 @@ __all__ = [
     "ResultRow",
 ]
 
-TABLE_FORMAT_VERSION = "mocap-tables/1"
+# 2: `index_options` in the signature and error tables (what --incremental compares).
+TABLE_FORMAT_VERSION = "mocap-tables/2"
 # Layout of the `coarse_vector` column (transforms/coarse.py); stored in that field's metadata
 # ("version"), so a reader recomputes the vectors from the signatures when it differs.
 COARSE_FORMAT_VERSION = "mocap-coarse/1"
@@ -46,6 +47,10 @@ def signature_columns(config: str) -> list[pa.Field]:
         pa.field(f"{config}_error", pa.string(), nullable=True, metadata={"doc": "why this configuration has no signature"}),
     ]
 
+
+_INDEX_OPTIONS = pa.field("index_options", pa.string(), nullable=True, metadata={
+    "doc": "JSON of the reader options and input limits that shaped the row; --incremental re-indexes rows whose "
+           "options differ from the run's (null in tables before mocap-tables/2)"})
 
 _PROVENANCE = [
     pa.field("source_path", pa.string(), nullable=False, metadata={"doc": "file path, or <archive>/<member>"}),
@@ -82,6 +87,7 @@ SIGNATURE_SCHEMA = pa.schema(
                    "null in tables written before it (then computed when the index is loaded)",
             "version": COARSE_FORMAT_VERSION,
         }),
+        _INDEX_OPTIONS,
     ]
 )
 
@@ -93,6 +99,7 @@ ERROR_SCHEMA = pa.schema(
         pa.field("message", pa.string(), nullable=False),
         pa.field("signature_version", pa.string(), nullable=False),
         pa.field("time_indexed", pa.timestamp("us", tz="UTC"), nullable=False),
+        _INDEX_OPTIONS,
     ]
 )
 

@@ -99,10 +99,13 @@ def test_rerun_into_same_directory_replaces_the_table(clip_dir, tmp_path):
     first = set(os.listdir(out))
     _run([str(clip_dir / "**")], out)
     second = set(os.listdir(out))
-    parquet = [f for f in second if f.endswith(".parquet")]
+    assert first <= second, "the previous generation is kept until the next commit (--keep-generations 1)"
+    _run([str(clip_dir / "**")], out)
+    third = set(os.listdir(out))
+    parquet = [f for f in third if f.endswith(".parquet")]
     assert len([f for f in parquet if f.startswith("signatures-")]) >= 1
-    assert not (first & second) - {"_table.json"}, "old generation files must be gone"
-    assert not [f for f in second if f.startswith(".staging")]
+    assert not (first & third) - {"_table.json"}, "generations beyond the kept one must be gone"
+    assert not [f for f in third if f.startswith((".staging", "._table", "_lock"))]
 
 
 def test_incremental_touches_exactly_the_changed_files(clip_dir, tmp_path):
@@ -157,7 +160,7 @@ def test_real_files_of_every_format(mocap_dir, tmp_path):
     """A few real files per format, the archive member naming, and labels from the manifest."""
     inputs = [
         str(mocap_dir / "cmu" / "01_01.bvh"),
-        str(mocap_dir / "hdm05" / "bd" / "HDM_bd_jumpingJack*_001_120.amc"),
+        str(mocap_dir / "hdm05" / "bd" / "HDM_bd_depositFloorR*_001_120.amc"),
         str(mocap_dir / "hdm05" / "bd" / "HDM_bd.asf"),
         str(mocap_dir / "utd_mhad" / "a1_s1_t1.trc"),
         str(mocap_dir / "c3d" / "85_02.c3d"),

@@ -28,7 +28,7 @@ from apache_beam.metrics import Metrics
 from ..schemas import ERROR_SCHEMA, SIGNATURE_SCHEMA, schema_with_metadata
 from .motion import Limits, MotionError
 from .readers import format_for_name, is_archive_name, read_motion_bytes
-from .rows import LabelInfo, Provenance, content_hash, error_row, lookup_label, signature_row
+from .rows import LabelInfo, Provenance, content_hash, error_row, index_options, lookup_label, row_is_finite, signature_row
 from .signature import SIGNATURE_FORMAT_VERSION
 
 __all__ = [
@@ -59,6 +59,7 @@ class FileInfo:
     size: int
     mtime: float
     sha256: str | None = None  # set once the file's bytes have been read
+    problem: tuple[str, str] | None = None  # (error kind, message): not a regular file, odd name, ...
 
 
 @dataclass(frozen=True)
@@ -79,30 +80,152 @@ def _provenance(task_or_file, source_path: str | None = None) -> Provenance:
     )
 
 
-def _match_pattern(pattern: str) -> Iterable[FileInfo]:
+class InputMatchError(ValueError):
+    """An input pattern matched nothing (without allow_empty), or could not be listed."""
+
+
+def _escaped(path: str) -> str:
+    """A path that can be written to a table: undecodable bytes of a file name become \\xNN."""
     try:
-        results = FileSystems.match([pattern])
-    except Exception as exc:  # a pattern that matches nothing is not a file: log it, do not fail
-        log.warning("input pattern %s matched nothing (%s)", pattern, exc)
-        return
-    for m in results[0].metadata_list:
-        if m.path.endswith("/"):
-            continue
-        yield FileInfo(path=m.path, size=int(m.size_in_bytes), mtime=float(m.last_updated_in_seconds or 0.0))
+        path.encode("utf-8")
+        return path
+    except UnicodeEncodeError:
+        return path.encode("utf-8", "surrogateescape").decode("utf-8", "backslashreplace")
+
+
+def _odd(path: str, message: str) -> FileInfo:
+    return FileInfo(path=_escaped(path), size=0, mtime=0.0, problem=("io_error", f"{_escaped(path)}: {message}"))
+
+
+def _local_match(pattern: str) -> list[FileInfo]:
+    """Local patterns with Beam's glob semantics (`*` within a name, `**` across folders), but
+    following symlinked folders (once: loops are reported), reporting dangling links, FIFOs,
+    devices and sockets as problems (never opened), and undecodable names escaped."""
+    import os
+    import re
+    import stat as st
+
+    from apache_beam.io.filesystem import FileSystem
+
+    if not any(c in pattern for c in "*?["):
+        roots, regex = [pattern], None
+    else:
+        first = min(i for i in (pattern.find(c) for c in "*?[") if i >= 0)
+        root = pattern[: pattern.rfind("/", 0, first) + 1] or "."
+        roots, regex = [root], re.compile(FileSystem.translate_pattern(pattern))
+    out: list[FileInfo] = []
+
+    def visit(path: str, real_seen: frozenset):
+        try:
+            lst = os.lstat(path)
+        except FileNotFoundError:
+            return
+        if st.S_ISLNK(lst.st_mode):
+            try:
+                target = os.stat(path)
+            except FileNotFoundError:
+                if regex is None or regex.match(path):
+                    out.append(_odd(path, "a dangling symbolic link"))
+                return
+            except OSError as exc:  # ELOOP
+                if regex is None or regex.match(path):
+                    out.append(_odd(path, f"a symbolic link that cannot be followed ({exc.strerror})"))
+                return
+        else:
+            target = lst
+        if st.S_ISDIR(target.st_mode):
+            real = os.path.realpath(path)
+            if real in real_seen:
+                if regex is None or regex.match(path + "/x") or regex.match(path):
+                    out.append(_odd(path, "a symbolic link loop (a folder that contains itself)"))
+                return
+            try:
+                names = sorted(os.listdir(path))
+            except OSError as exc:
+                raise InputMatchError(f"cannot list {path} (pattern {pattern}): {exc}") from exc
+            for name in names:
+                child = name if path == "." else path.rstrip("/") + "/" + name
+                if regex is not None and not _could_match(pattern, child):
+                    continue
+                visit(child, real_seen | {real})
+            return
+        if regex is not None and not regex.match(path):
+            return
+        if path != _escaped(path):
+            out.append(_odd(path, "a file name that is not valid UTF-8 (shown escaped); rename it"))
+        elif not st.S_ISREG(target.st_mode):
+            kind = "a FIFO" if st.S_ISFIFO(target.st_mode) else "a socket" if st.S_ISSOCK(target.st_mode) else "a device or special file"
+            out.append(_odd(path, f"{kind}, not a regular file (not opened)"))
+        else:
+            out.append(FileInfo(path=path, size=int(target.st_size), mtime=float(target.st_mtime)))
+
+    for r in roots:
+        if regex is None:
+            if os.path.lexists(r) and not os.path.isdir(r):
+                visit(r, frozenset())
+            elif os.path.isdir(r):  # a folder named as it is: its files (Beam matches nothing here)
+                pass
+        else:
+            if os.path.isdir(r):
+                visit(r if r == "." else (r.rstrip("/") or "/"), frozenset())
+    return out
+
+
+def _could_match(pattern: str, path: str) -> bool:
+    """Whether files under the folder `path` can match `pattern` (prunes the walk)."""
+    import fnmatch
+
+    p_parts, parts = pattern.split("/"), path.split("/")
+    for i, part in enumerate(parts):
+        if i >= len(p_parts):
+            return False
+        if "**" in p_parts[i]:
+            return True
+        if not fnmatch.fnmatchcase(part, p_parts[i]):
+            return False
+    return True
+
+
+def match_pattern(pattern: str, allow_empty: bool = False) -> list[FileInfo]:
+    """One input pattern -> FileInfo per entry (odd entries carry a `problem`). Nothing matched
+    is an InputMatchError unless allow_empty; a listing failure is always one."""
+    if "://" not in pattern:
+        found = _local_match(pattern)
+    else:
+        try:
+            results = FileSystems.match([pattern])
+        except Exception as exc:
+            raise InputMatchError(f"cannot list input pattern {pattern}: {exc}") from exc
+        found = [FileInfo(path=m.path, size=int(m.size_in_bytes), mtime=float(m.last_updated_in_seconds or 0.0))
+                 for m in results[0].metadata_list if not m.path.endswith("/")]
+    if not found and not allow_empty:
+        raise InputMatchError(f"input pattern {pattern} matched no file; check --input (or pass --allow-empty)")
+    if not found:
+        log.warning("input pattern %s matched nothing", pattern)
+    return found
+
+
+def _match_pattern(pattern: str, allow_empty: bool = False) -> Iterable[FileInfo]:
+    yield from match_pattern(pattern, allow_empty)
 
 
 class MatchInputFiles(beam.PTransform):
-    """File patterns (any Beam filesystem) -> one FileInfo per distinct matched file."""
+    """File patterns (any Beam filesystem) -> one FileInfo per distinct matched file.
 
-    def __init__(self, patterns: Iterable[str]):
+    A pattern that matches nothing fails the pipeline (InputMatchError) unless allow_empty;
+    entries that are not regular files (FIFOs, dangling links, ...) come out with a
+    `problem` and become error rows downstream."""
+
+    def __init__(self, patterns: Iterable[str], allow_empty: bool = False):
         super().__init__()
         self.patterns = list(patterns)
+        self.allow_empty = allow_empty
 
     def expand(self, pbegin):
         return (
             pbegin
             | "Patterns" >> beam.Create(self.patterns)
-            | "Match" >> beam.FlatMap(_match_pattern)
+            | "Match" >> beam.FlatMap(_match_pattern, self.allow_empty)
             | "ByPath" >> beam.Map(lambda f: (f.path, f))
             | "Dedupe" >> beam.CombinePerKey(lambda fs: min(fs, key=lambda f: (f.size, f.mtime)) if fs else None)
             | "Values" >> beam.Values()
@@ -132,7 +255,9 @@ class _ExpandClipsFn(beam.DoFn):
         self.files.inc()
         from .query_reader import VIDEO_SUFFIXES
 
-        if self.query_mode and f.path.lower().endswith(VIDEO_SUFFIXES):
+        if f.problem is not None:
+            yield (ERROR, error_row(_provenance(f), "match", MotionError(*f.problem), self._now()))
+        elif self.query_mode and f.path.lower().endswith(VIDEO_SUFFIXES):
             yield ClipTask(source_path=f.path, container=f)
         elif is_archive_name(f.path):
             self.archives.inc()
@@ -213,9 +338,9 @@ class _RecordingOpener:
             return sorted(self._archive)
         folder = posixpath.dirname(self.task.source_path)
         try:
-            found = FileSystems.match([FileSystems.join(folder, "*")])[0].metadata_list
-        except Exception:
-            return []
+            found = _match_literal(FileSystems.join(glob_escape(folder), "*"))
+        except Exception as exc:  # a listing failure is not "no siblings"
+            raise MotionError("io_error", f"cannot list {folder}: {exc}") from exc
         return sorted(posixpath.basename(m.path) for m in found)
 
     def __call__(self, basename: str) -> bytes:
@@ -229,16 +354,34 @@ class _RecordingOpener:
             self.read.append((basename, data, f"{path}|{len(data)}|0"))
             return data
         path = FileSystems.join(posixpath.dirname(self.task.source_path), basename)
-        try:
-            meta = FileSystems.match([path])[0].metadata_list
-        except Exception:
-            meta = []
+        meta = _stat(path)
         if not meta:
             raise MotionError("missing_sibling", f"{basename} not found beside {self.task.source_path}")
         self.limits.check_bytes(meta[0].size_in_bytes)
         data = _read_file(path, self.limits.max_file_bytes)
         self.read.append((basename, data, f"{path}|{meta[0].size_in_bytes}|{float(meta[0].last_updated_in_seconds or 0.0)!r}"))
         return data
+
+
+def glob_escape(path: str) -> str:
+    """A literal path as a Beam match pattern (`*`, `?` and `[` of folder or file names)."""
+    return "".join(f"[{c}]" if c in "*?[" else c for c in path)
+
+
+def _match_literal(pattern: str):
+    import warnings
+
+    with warnings.catch_warnings():  # "[[]" is a valid class; re warns about nested sets
+        warnings.simplefilter("ignore", FutureWarning)
+        return FileSystems.match([pattern])[0].metadata_list
+
+
+def _stat(path: str) -> list:
+    """Metadata of one literal path ([] if absent); a listing failure raises an io_error."""
+    try:
+        return [m for m in _match_literal(glob_escape(path)) if m.path == path]
+    except Exception as exc:
+        raise MotionError("io_error", f"cannot look up {path}: {exc}") from exc
 
 
 def _NOW() -> datetime.datetime:
@@ -376,14 +519,16 @@ class IndexMotionFiles(beam.PTransform):
     """
 
     def __init__(self, patterns, labels=None, limits=None, reader_options=None, indexed_at=None,
-                 query_mode: bool = False, model_dir: str | None = None, export_skeletons: str | None = None):
+                 query_mode: bool = False, model_dir: str | None = None, export_skeletons: str | None = None,
+                 allow_empty: bool = False):
         super().__init__()
         self.patterns = list(patterns)
         self.labels, self.limits, self.reader_options, self.indexed_at = labels, limits or Limits(), reader_options, indexed_at
         self.query_mode, self.model_dir, self.export_skeletons = query_mode, model_dir, export_skeletons
+        self.allow_empty = allow_empty
 
     def expand(self, pbegin):
-        files = pbegin | "MatchFiles" >> MatchInputFiles(self.patterns)
+        files = pbegin | "MatchFiles" >> MatchInputFiles(self.patterns, self.allow_empty)
         return files | "FromFiles" >> _IndexFiles(self.labels, self.limits, self.reader_options, self.indexed_at,
                                                   self.query_mode, self.model_dir, self.export_skeletons)
 
@@ -402,7 +547,13 @@ class _IndexFiles(beam.PTransform):
             | "Spread" >> beam.Reshuffle()
             | "IndexClips" >> IndexClips(self.labels, self.limits, self.reader_options, self.indexed_at,
                                          self.query_mode, self.model_dir, self.export_skeletons)
+            | "StampOptions" >> beam.Map(_stamp_options, index_options(self.reader_options, self.limits))
         )
+
+
+def _stamp_options(kind_row, options: str):
+    kind, row = kind_row
+    return kind, dict(row, index_options=options)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -428,9 +579,9 @@ def _dependencies_unchanged(rows: list[dict]) -> bool:
             if mtime == "0":  # inside the same archive: covered by the container's own check
                 continue
             try:
-                meta = FileSystems.match([path])[0].metadata_list
-            except Exception:
-                return False
+                meta = _stat(path)
+            except MotionError:
+                return False  # cannot tell: re-index
             if not meta or meta[0].size_in_bytes != int(size) or repr(float(meta[0].last_updated_in_seconds or 0.0)) != mtime:
                 return False
     return True
@@ -439,9 +590,20 @@ def _dependencies_unchanged(rows: list[dict]) -> bool:
 class _DecideFn(beam.DoFn):
     """Per container path: reuse stored rows, or send the file to be (re)indexed."""
 
-    def __init__(self, limits: Limits):
+    def __init__(self, limits: Limits, options: str | None = None, labels=None):
         self.limits = limits
-        self.counters = {k: Metrics.counter(NAMESPACE, f"incremental_{k}") for k in ("new", "changed", "unchanged", "touched", "deleted")}
+        self.options = options
+        self.labels = labels
+        self.counters = {k: Metrics.counter(NAMESPACE, f"incremental_{k}")
+                         for k in ("new", "changed", "unchanged", "touched", "deleted", "options_changed", "non_finite")}
+
+    def _relabel(self, kind_row):
+        """A reused signature row gets the current run's labels (--labels may have changed)."""
+        kind, row = kind_row
+        if kind != SIGNATURE:
+            return kind_row
+        info = lookup_label(self.labels, row["source_path"])
+        return kind, dict(row, label=info.label, performer=info.performer, dataset=info.dataset)
 
     def process(self, element):
         path, grouped = element
@@ -450,17 +612,25 @@ class _DecideFn(beam.DoFn):
             self.counters["deleted"].inc()
             return
         f = files[0]
-        if not old:
+        if not old or f.problem is not None:
             self.counters["new"].inc()
             yield ("process", f)
             return
         rows = [r for _, r in old]
+        if self.options is not None and any(r.get("index_options") != self.options for r in rows):
+            self.counters["options_changed"].inc()  # other --bvh-units, limits, ...: re-index
+            yield ("process", f)
+            return
+        if not all(row_is_finite(r) for k, r in old if k == SIGNATURE):
+            self.counters["non_finite"].inc()
+            yield ("process", f)
+            return
         current_version = all(r.get("signature_version") == SIGNATURE_FORMAT_VERSION for r in rows)
         same_stat = all(r["container_size"] == f.size and r["container_mtime"] == f.mtime for r in rows)
         if current_version and same_stat and _dependencies_unchanged(rows):
             self.counters["unchanged"].inc()
             for kind_row in old:
-                yield ("reuse", kind_row)
+                yield ("reuse", self._relabel(kind_row))
             return
         if current_version and _dependencies_unchanged(rows) and all(r["container_size"] == f.size for r in rows):
             # Same size, new mtime: compare content before recomputing anything.
@@ -472,7 +642,7 @@ class _DecideFn(beam.DoFn):
             if now is not None and stored == {now}:
                 self.counters["touched"].inc()
                 for kind, r in old:
-                    yield ("reuse", (kind, dict(r, container_mtime=f.mtime)))
+                    yield ("reuse", self._relabel((kind, dict(r, container_mtime=f.mtime))))
                 return
         self.counters["changed"].inc()
         yield ("process", f)
@@ -485,20 +655,22 @@ class IncrementalIndex(beam.PTransform):
     existing: PCollection of ("signature" | "error", row) from the current tables.
     """
 
-    def __init__(self, patterns, existing, labels=None, limits=None, reader_options=None, indexed_at=None):
+    def __init__(self, patterns, existing, labels=None, limits=None, reader_options=None, indexed_at=None,
+                 allow_empty: bool = False):
         super().__init__()
         self.patterns = list(patterns)
         self.existing = existing
         self.labels, self.limits, self.reader_options, self.indexed_at = labels, limits or Limits(), reader_options, indexed_at
+        self.allow_empty = allow_empty
 
     def expand(self, pbegin):
-        files = pbegin | "MatchFiles" >> MatchInputFiles(self.patterns)
+        files = pbegin | "MatchFiles" >> MatchInputFiles(self.patterns, self.allow_empty)
         keyed_files = files | "KeyFiles" >> beam.Map(lambda f: (f.path, f))
         keyed_old = self.existing | "KeyOld" >> beam.Map(lambda kr: (kr[1]["container_path"], kr))
         decisions = (
             {"files": keyed_files, "old": keyed_old}
             | "Join" >> beam.CoGroupByKey()
-            | "Decide" >> beam.ParDo(_DecideFn(self.limits)).with_input_types(tuple)
+            | "Decide" >> beam.ParDo(_DecideFn(self.limits, index_options(self.reader_options, self.limits), self.labels)).with_input_types(tuple)
         )
         # Two Filters rather than tagged outputs: some runners do not separate tags.
         reused = decisions | "Reused" >> beam.Filter(lambda d: d[0] == "reuse") | "ReusedRows" >> beam.Map(lambda d: d[1])

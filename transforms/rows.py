@@ -129,7 +129,10 @@ def signature_row(
     that the default retrieval can use (paper and generic both fail)."""
     from .canonical import canonical_family
 
-    sigs = compute_signatures(motion, configs)
+    sigs = dict(compute_signatures(motion, configs))
+    for c, sig in list(sigs.items()):  # a NaN/inf signature never gets into a table
+        if isinstance(sig, Signature) and not (np.all(np.isfinite(sig.features)) and np.all(np.isfinite(sig.histogram))):
+            sigs[c] = MotionError("parse_error", f"{provenance.source_path}: non-finite values in the {c} signature (NaN or inf in the motion)")
     usable = [c for c in ("paper", "generic") if c in sigs and not isinstance(sigs[c], MotionError)]
     if not usable:
         first = next(v for v in sigs.values() if isinstance(v, MotionError))
@@ -155,6 +158,7 @@ def signature_row(
         canonical_family=fam[0] if fam else None,
         signature_version=SIGNATURE_FORMAT_VERSION,
         time_indexed=indexed_at,
+        index_options=None,  # set by the index transforms (index_options())
     )
     for c in SIGNATURE_CONFIG_NAMES:
         sig = sigs.get(c)
@@ -170,6 +174,28 @@ def signature_row(
     return row
 
 
+def row_is_finite(row: dict) -> bool:
+    """False when a stored signature row holds NaN or inf features (an older table's row)."""
+    for c in SIGNATURE_CONFIG_NAMES:
+        for col in (f"{c}_features", f"{c}_histogram"):
+            v = row.get(col)
+            if v is not None and len(v) and not np.all(np.isfinite(np.asarray(v, dtype=np.float64))):
+                return False
+    return True
+
+
+def index_options(reader_options: dict | None, limits=None) -> str:
+    """The options that shaped a row (reader options, input limits), as canonical JSON: stored
+    in `index_options`, compared by `--incremental`."""
+    import dataclasses
+    import json
+
+    opts = {"reader_options": {k: v for k, v in sorted((reader_options or {}).items()) if v is not None}}
+    if limits is not None:
+        opts["limits"] = dataclasses.asdict(limits)
+    return json.dumps(opts, sort_keys=True, separators=(",", ":"))
+
+
 def error_row(provenance: Provenance, stage: str, exc: MotionError, indexed_at: datetime.datetime) -> dict:
     row = provenance.base()
     row.update(
@@ -178,6 +204,7 @@ def error_row(provenance: Provenance, stage: str, exc: MotionError, indexed_at: 
         message=exc.message,
         signature_version=SIGNATURE_FORMAT_VERSION,
         time_indexed=indexed_at,
+        index_options=None,
     )
     return row
 

@@ -7,6 +7,7 @@ the Parquet row groups that cover it, so a worker never loads more than its shar
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 from typing import Callable, Sequence
 
@@ -20,6 +21,8 @@ from .signature import N_FEATURES
 
 __all__ = ["ShardSpec", "shard_specs", "read_shard", "read_tables", "StoredIndex", "META_COLUMNS", "stored_coarse"]
 
+log = logging.getLogger(__name__)
+
 META_COLUMNS = ("clip_id", "source_path", "label", "performer", "dataset")
 COARSE_COLUMN = "coarse_vector"
 _CONFIGS = ("paper", "generic", "canonical")
@@ -27,6 +30,17 @@ _CONFIGS = ("paper", "generic", "canonical")
 
 def _open(path: str):
     return open(path, "rb")
+
+
+class TableFileError(IOError):
+    """A file of a signature table that cannot be read; the message names it."""
+
+
+def _named(path: str, exc: Exception) -> Exception:
+    if isinstance(exc, (FileNotFoundError, TableFileError)):
+        return exc
+    return TableFileError(f"{path}: not a readable signature table file ({type(exc).__name__}: {exc}); "
+                          "re-run `index --incremental` to repair the table")
 
 
 @dataclass(frozen=True)
@@ -44,8 +58,11 @@ def shard_specs(files: Sequence[str], shard_size: int, open_file: Callable = _op
     """Row ranges of at most `shard_size` rows covering every file (from the Parquet footers)."""
     specs = []
     for path in sorted(files):
-        with open_file(path) as f:
-            n = pq.ParquetFile(f).metadata.num_rows
+        try:
+            with open_file(path) as f:
+                n = pq.ParquetFile(f).metadata.num_rows
+        except Exception as exc:
+            raise _named(path, exc) from exc
         for start in range(0, n, shard_size):
             specs.append(ShardSpec(path, start, min(n, start + shard_size)))
     return specs
@@ -60,6 +77,13 @@ def _columns(configs) -> list[str]:
 
 def read_shard(spec: ShardSpec, open_file: Callable = _open, configs=_CONFIGS) -> pa.Table:
     """Only the row groups that overlap the shard's rows, then the exact slice."""
+    try:
+        return _read_shard(spec, open_file, configs)
+    except Exception as exc:
+        raise _named(spec.path, exc) from exc
+
+
+def _read_shard(spec: ShardSpec, open_file: Callable, configs) -> pa.Table:
     with open_file(spec.path) as f:
         pf = pq.ParquetFile(f)
         groups, first_row, row = [], None, 0
@@ -77,10 +101,13 @@ def read_shard(spec: ShardSpec, open_file: Callable = _open, configs=_CONFIGS) -
 def read_tables(files: Sequence[str], open_file: Callable = _open, configs=_CONFIGS) -> pa.Table:
     parts = []
     for path in sorted(files):
-        with open_file(path) as f:
-            pf = pq.ParquetFile(f)
-            names = set(pf.schema_arrow.names)
-            parts.append(pf.read(columns=[c for c in _columns(configs) if c in names]))
+        try:
+            with open_file(path) as f:
+                pf = pq.ParquetFile(f)
+                names = set(pf.schema_arrow.names)
+                parts.append(pf.read(columns=[c for c in _columns(configs) if c in names]))
+        except Exception as exc:
+            raise _named(path, exc) from exc
     return pa.concat_tables(parts, promote_options="default") if parts else pa.table({c: [] for c in META_COLUMNS})
 
 
@@ -88,7 +115,15 @@ def _packed(table: pa.Table, config: str) -> tuple[PackedSignatures | None, np.n
     if f"{config}_rows" not in table.column_names:
         return None, np.zeros(0, np.int64)
     rows_col = table.column(f"{config}_rows")
-    valid = pc.is_valid(rows_col).to_numpy(zero_copy_only=False)
+    valid = pc.is_valid(rows_col).to_numpy(zero_copy_only=False).copy()
+    feat_col = table.column(f"{config}_features").combine_chunks()
+    if len(feat_col):
+        flat = pc.list_flatten(feat_col).to_numpy(zero_copy_only=False)
+        bad = ~np.isfinite(flat)
+        if bad.any():  # a row of an older table with NaN/inf: left out of this config, never in every distance
+            rows_bad = np.unique(pc.list_parent_indices(feat_col).to_numpy(zero_copy_only=False)[bad])
+            valid[rows_bad] = False
+            log.warning("%d %s signature(s) with non-finite values left out (re-run index --incremental)", rows_bad.size, config)
     members = np.flatnonzero(valid).astype(np.int64)
     if members.size == 0:
         return None, members

@@ -22,6 +22,8 @@ INDEX_COMMAND = [
     "--input=/data/mocap/**",
     "--labels=/data/mocap/manifest.csv",
     "--output=/data/index",
+    "--max-delete-fraction=0.2",  # README: Nightly job safety (same command as the CronJob)
+    "--keep-generations=2",
     "--direct_running_mode=multi_processing",
     "--direct_num_workers=0",
 ]

@@ -2,6 +2,10 @@
 # reused, rows of deleted files dropped; the new table replaces the old one atomically
 # (_table.json). One pod, the DirectRunner on all its cores (--direct_num_workers=0). For a
 # bigger archive point the same command at Dask or Flink (see deploy/README.md).
+# Safety (README: Nightly job safety): an --input that matches nothing or cannot be listed
+# fails the job (no --allow-empty here); a run that would drop more than 20% of the rows
+# refuses to commit (rerun by hand with --prune after checking); two previous generations are
+# kept for queries in flight and for rollback; _lock.json keeps a second writer out.
 apiVersion: batch/v1
 kind: CronJob
 metadata:
@@ -31,6 +35,8 @@ spec:
                 - --input=/data/mocap/**
                 - --labels=/data/mocap/manifest.csv
                 - --output=/data/index
+                - --max-delete-fraction=0.2
+                - --keep-generations=2
                 - --direct_running_mode=multi_processing
                 - --direct_num_workers=0
               resources:
