@@ -622,3 +622,20 @@ def test_a_stored_nan_row_does_not_break_queries():
     t = pa.Table.from_pylist(rows)
     idx = StoredIndex(t, None)
     assert list(idx.index.members["generic"]) == [0, 2]
+
+
+def test_a_fifo_in_the_query_pattern_is_an_error_row(tmp_path, hang_guard):
+    from apache_beam.options.pipeline_options import PipelineOptions
+
+    from mocap_retrieval.pipelines.query import QueryJob, run_query
+
+    clips, out = _small_index(tmp_path, 2)
+    q = tmp_path / "queries"
+    q.mkdir()
+    shutil.copy(clips / "walk_0.npy", q)
+    os.mkfifo(q / "cam.mp4")
+    os.mkfifo(q / "frames.zip")
+    summary = run_query(QueryJob(index=str(out), queries=[str(q / "*")], output=str(tmp_path / "res")), PipelineOptions([]))
+    errors = {os.path.basename(r["source_path"]): r for r in tables.read_table(str(tmp_path / "res"), "errors").to_pylist()}
+    assert summary["queries"] == 1 and set(errors) == {"cam.mp4", "frames.zip"}
+    assert all("FIFO" in r["message"] for r in errors.values())
