@@ -68,20 +68,28 @@ class ReadExistingRows(beam.PTransform):
         self.files = files
 
     def expand(self, pbegin):
-        from apache_beam.io.parquetio import ReadAllFromParquet
-
         parts = []
         for table, kind in (("signatures", SIGNATURE), ("errors", ERROR)):
             files = self.files[table] if self.files is not None else tables.current_files(self.directory, table)
-            # Create + ReadAll rather than ReadFromParquet: works on runners without Read support.
+            # Create + a FlatMap rather than ReadFromParquet: works on runners without Read support,
+            # and reads without Arrow's thread pools (tables.read_parquet says why).
             rows = (
                 pbegin
                 | f"{table}Files" >> beam.Create(files)
-                | f"Read{table}" >> ReadAllFromParquet()
+                | f"Read{table}" >> beam.FlatMap(_read_rows)
                 | f"Tag{table}" >> beam.Map(lambda r, k=kind: (k, r))
             )
             parts.append(rows)
         return tuple(parts) | "AllExisting" >> beam.Flatten()
+
+
+def _read_rows(path: str):
+    import pyarrow.parquet as pq
+
+    with FileSystems.open(path) as f:
+        pf = pq.ParquetFile(f, pre_buffer=False)
+        for batch in pf.iter_batches(batch_size=256, use_threads=False):
+            yield from batch.to_pylist()
 
 
 def read_existing_rows(directory: str):
@@ -100,7 +108,7 @@ def readable_files(directory: str, manifest: dict | None) -> tuple[dict[str, lis
             path = FileSystems.join(directory, name)
             try:
                 with FileSystems.open(path) as f:
-                    pq.ParquetFile(f).metadata  # noqa: B018 (reads the footer)
+                    pq.ParquetFile(f, pre_buffer=False).metadata  # noqa: B018 (reads the footer)
                 ok.append(path)
             except Exception as exc:
                 problems.append(f"{path}: {type(exc).__name__}: {exc}")
@@ -139,12 +147,10 @@ def write_normalization(stage: str, generation: str) -> dict:
 
 
 def _container_counts(files: list[str]) -> dict[str, int]:
-    import pyarrow.parquet as pq
-
     counts: dict[str, int] = {}
     for path in files:
         with FileSystems.open(path) as f:
-            for p in pq.read_table(f, columns=["container_path"]).column("container_path").to_pylist():
+            for p in tables.read_parquet(f, columns=["container_path"]).column("container_path").to_pylist():
                 counts[p] = counts.get(p, 0) + 1
     return counts
 

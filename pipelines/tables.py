@@ -370,9 +370,13 @@ def commit_tables(directory: str, generation: str, extra: dict | None = None, ta
         write_durable(tmp, body)
         fsync_path(directory, directory=True)
         FileSystems.rename([tmp], [FileSystems.join(directory, MANIFEST)])  # the switch-over
-    except BaseException:
-        _delete(moved, [])  # unreferenced; what fails here the next run's clean_stale removes
-        raise
+    except BaseException as exc:
+        current = _is_current(directory, generation)  # a rename that failed after copying did switch
+        if current is not True:
+            if current is False:  # unreferenced: delete (what fails, or what we cannot tell, clean_stale removes)
+                _delete(moved, [])
+            raise
+        log.warning("the switch to %s reported %s but took place", generation, exc)
     # Committed. What follows only removes what no kept generation needs: it never fails the
     # commit (the next run's clean_stale retries it).
     errors: list[str] = []
@@ -386,6 +390,14 @@ def commit_tables(directory: str, generation: str, extra: dict | None = None, ta
     if errors:
         manifest["cleanup_errors"] = errors
     return manifest
+
+
+def _is_current(directory: str, generation: str) -> bool | None:
+    """Whether `generation` is the current one (None: cannot tell)."""
+    try:
+        return (_read_manifest(directory) or {}).get("generation") == generation
+    except Exception:
+        return None
 
 
 # ---------------------------------------------------------------------------------------------
@@ -563,6 +575,15 @@ def read_normalization(directory: str) -> dict | None:
                          "re-run index to rebuild the table") from exc
 
 
+def read_parquet(f, columns=None):
+    """A whole Parquet file from an open (Python) file object without Arrow's thread pools:
+    pool threads started by a read outlive the pipeline and can abort the process at exit
+    (`terminate called without an active exception`, exit 134; apache/arrow#34314)."""
+    import pyarrow.parquet as pq
+
+    return pq.ParquetFile(f, pre_buffer=False).read(columns=columns, use_threads=False)
+
+
 def _open_parquet(path: str):
     import pyarrow.parquet as pq
 
@@ -573,7 +594,7 @@ def _open_parquet(path: str):
             raise FileNotFoundError(path) from exc
         raise TableError(f"{path}: cannot be opened ({exc})") from exc
     try:
-        return f, pq.ParquetFile(f)
+        return f, pq.ParquetFile(f, pre_buffer=False)
     except Exception as exc:
         f.close()
         raise TableError(f"{path}: not a readable Parquet file ({type(exc).__name__}: {exc}); "
@@ -608,7 +629,7 @@ def read_table(directory: str, table: str = "signatures"):
             f, pf = _open_parquet(path)
             with f:
                 try:
-                    parts.append(pf.read())
+                    parts.append(pf.read(use_threads=False))
                 except Exception as exc:
                     raise TableError(f"{path}: not a readable Parquet file ({type(exc).__name__}: {exc})") from exc
         return parts

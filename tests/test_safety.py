@@ -639,3 +639,13 @@ def test_a_fifo_in_the_query_pattern_is_an_error_row(tmp_path, hang_guard):
     errors = {os.path.basename(r["source_path"]): r for r in tables.read_table(str(tmp_path / "res"), "errors").to_pylist()}
     assert summary["queries"] == 1 and set(errors) == {"cam.mp4", "frames.zip"}
     assert all("FIFO" in r["message"] for r in errors.values())
+
+
+def test_a_folder_given_as_input_says_how_to_match_its_files(tmp_path):
+    from mocap_retrieval.transforms.index import InputMatchError, match_pattern
+
+    d = _clips(tmp_path / "mocap", 1)
+    with pytest.raises(InputMatchError, match=r"is a folder.*mocap/\*\*"):
+        match_pattern(str(d))
+    assert [os.path.basename(f.path) for f in match_pattern(str(d / "**"))] == ["walk_0.npy"]
+

@@ -1034,7 +1034,7 @@ def normalization_from_tables(signature_files: Sequence[str], open_file=None, co
     sample: list = []
     for path in signature_files:
         with open_file(path) as f:
-            table = pq.read_table(f)
+            table = pq.ParquetFile(f, pre_buffer=False).read(use_threads=False)  # no Arrow pool threads left at exit
         for c in ("paper", "generic", "canonical"):
             col = f"{c}_features"
             if col not in table.column_names:

@@ -199,6 +199,10 @@ def match_pattern(pattern: str, allow_empty: bool = False) -> list[FileInfo]:
         found = [FileInfo(path=m.path, size=int(m.size_in_bytes), mtime=float(m.last_updated_in_seconds or 0.0))
                  for m in results[0].metadata_list if not m.path.endswith("/")]
     if not found and not allow_empty:
+        import os
+
+        if "://" not in pattern and os.path.isdir(pattern):
+            raise InputMatchError(f"input pattern {pattern} is a folder, not a file pattern; use {pattern.rstrip('/')}/** for every file under it")
         raise InputMatchError(f"input pattern {pattern} matched no file; check --input (or pass --allow-empty)")
     if not found:
         log.warning("input pattern %s matched nothing", pattern)

@@ -177,16 +177,22 @@ class _FinalizeFn(beam.DoFn):
 
 
 def _delete_tree(folder: str) -> None:
+    """Deletes the temporary folder. Not fatal when it fails (the rows are written; the folder
+    lies inside the run's staging folder, which the commit or the next run removes), but said."""
+    import logging
+
+    log = logging.getLogger(__name__)
     try:
         leftovers = [m.path for m in FileSystems.match([FileSystems.join(folder, "*")])[0].metadata_list]
-    except Exception:
-        leftovers = []
+    except Exception as exc:  # a listing failure is not "nothing there": keep the folder, say so
+        log.warning("could not list %s to delete it: %s", folder, exc)
+        return
     for paths in (leftovers, [folder]):  # object stores have no folders: delete the objects first
         try:
-            if paths:
+            if paths and (paths is leftovers or FileSystems.exists(folder)):
                 FileSystems.delete(paths)
-        except Exception:
-            pass
+        except Exception as exc:
+            log.warning("could not delete %s: %s", paths[0] if len(paths) == 1 else folder, exc)
 
 
 class WriteTables(beam.PTransform):

@@ -60,7 +60,7 @@ def shard_specs(files: Sequence[str], shard_size: int, open_file: Callable = _op
     for path in sorted(files):
         try:
             with open_file(path) as f:
-                n = pq.ParquetFile(f).metadata.num_rows
+                n = pq.ParquetFile(f, pre_buffer=False).metadata.num_rows
         except Exception as exc:
             raise _named(path, exc) from exc
         for start in range(0, n, shard_size):
@@ -85,7 +85,7 @@ def read_shard(spec: ShardSpec, open_file: Callable = _open, configs=_CONFIGS) -
 
 def _read_shard(spec: ShardSpec, open_file: Callable, configs) -> pa.Table:
     with open_file(spec.path) as f:
-        pf = pq.ParquetFile(f)
+        pf = pq.ParquetFile(f, pre_buffer=False)  # no Arrow pool threads (they can abort the process at exit)
         groups, first_row, row = [], None, 0
         for g in range(pf.metadata.num_row_groups):
             n = pf.metadata.row_group(g).num_rows
@@ -94,7 +94,7 @@ def _read_shard(spec: ShardSpec, open_file: Callable, configs) -> pa.Table:
                 first_row = row if first_row is None else first_row
             row += n
         names = set(pf.schema_arrow.names)
-        table = pf.read_row_groups(groups, columns=[c for c in _columns(configs) if c in names])
+        table = pf.read_row_groups(groups, columns=[c for c in _columns(configs) if c in names], use_threads=False)
     return table.slice(spec.start - first_row, spec.rows)
 
 
@@ -103,9 +103,9 @@ def read_tables(files: Sequence[str], open_file: Callable = _open, configs=_CONF
     for path in sorted(files):
         try:
             with open_file(path) as f:
-                pf = pq.ParquetFile(f)
+                pf = pq.ParquetFile(f, pre_buffer=False)
                 names = set(pf.schema_arrow.names)
-                parts.append(pf.read(columns=[c for c in _columns(configs) if c in names]))
+                parts.append(pf.read(columns=[c for c in _columns(configs) if c in names], use_threads=False))
         except Exception as exc:
             raise _named(path, exc) from exc
     return pa.concat_tables(parts, promote_options="default") if parts else pa.table({c: [] for c in META_COLUMNS})
