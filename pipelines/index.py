@@ -50,6 +50,7 @@ class IndexJob:
     reader_options: dict = field(default_factory=dict)
     indexed_at: datetime.datetime | None = None
     num_shards: int = 0
+    metric: str = "auto"  # "auto": fit the learned metric when --labels cover enough classes; "none"
     allow_empty: bool = False  # a pattern that matches nothing is an error unless this is set
     max_delete_fraction: float = DEFAULT_MAX_DELETE_FRACTION  # --incremental refuses to drop more rows than this share
     prune: bool = False  # confirms a larger drop
@@ -131,9 +132,11 @@ def build_index_pipeline(p: beam.Pipeline, job: IndexJob, generation: str, exist
     return rows
 
 
-def write_normalization(stage: str, generation: str) -> dict:
+def write_normalization(stage: str, generation: str, metric: str = "none") -> dict:
     """Per-feature scales (and the generic->canonical calibration) of the staged signature
-    table, written beside it as normalization-<generation>.json; committed with the table."""
+    table, written beside it as normalization-<generation>.json; committed with the table.
+    metric="auto": also the learned metric (transforms/metric.py) on the table's labelled rows,
+    as metric-<generation>.npz, when the labels cover enough classes."""
     import json
 
     from mocap_retrieval.transforms.distance import normalization_from_tables
@@ -141,6 +144,13 @@ def write_normalization(stage: str, generation: str) -> dict:
     files = tables.list_paths(FileSystems.join(stage, "signatures-*.parquet"))
     norm = normalization_from_tables(files, open_file=FileSystems.open)
     norm["generation"] = generation
+    if metric == "auto":
+        from mocap_retrieval.transforms.metric import fit_metric_from_tables, metric_path, save_metric
+
+        fitted, why = fit_metric_from_tables(files, FileSystems.open, norm)
+        norm["metric"] = why
+        if fitted is not None:
+            save_metric(fitted, metric_path(stage, generation), generation)
     tables.write_durable(FileSystems.join(stage, f"normalization-{generation}.json"),
                          json.dumps(norm, indent=1, sort_keys=True).encode("utf-8"))
     return norm
@@ -177,7 +187,7 @@ def deletion_check(old_files: dict[str, list[str]], stage: str, max_delete_fract
 
 def commit_index_generation(directory: str, generation: str, *, expected_base=None, previous_files=None,
                             max_delete_fraction: float | None = None, prune: bool = False,
-                            keep_generations: int = tables.DEFAULT_KEEP_GENERATIONS) -> dict:
+                            keep_generations: int = tables.DEFAULT_KEEP_GENERATIONS, metric: str = "none") -> dict:
     """Commit a staged index generation (`.staging-<generation>/` holding the signature and
     error tables): the normalization file, the deletion bound (when max_delete_fraction is
     set: rows of `previous_files` whose file is gone), the optimistic base check, the switch.
@@ -187,7 +197,7 @@ def commit_index_generation(directory: str, generation: str, *, expected_base=No
     deletions = None
     if max_delete_fraction is not None and previous_files:
         deletions = deletion_check(previous_files, stage, max_delete_fraction, prune)
-    write_normalization(stage, generation)
+    write_normalization(stage, generation, metric)
     manifest = tables.commit_tables(directory, generation, keep_generations=keep_generations, expected_base=expected_base)
     if deletions is not None:
         manifest["deletions"] = deletions
@@ -289,7 +299,7 @@ def run_index(job: IndexJob, pipeline_options: PipelineOptions | None = None) ->
                 job.output, generation, expected_base=(base_manifest or {}).get("generation"),
                 previous_files=existing if job.incremental else None,
                 max_delete_fraction=job.max_delete_fraction if job.incremental else None, prune=job.prune,
-                keep_generations=job.keep_generations,
+                keep_generations=job.keep_generations, metric=job.metric if job.labels else "none",
             )
         except BaseException:
             tables.delete_tree(tables.staging_dir(job.output, generation))

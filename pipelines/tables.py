@@ -39,7 +39,7 @@ from apache_beam.io.filesystems import FileSystems
 
 __all__ = [
     "new_generation", "staging_dir", "commit_tables", "current_files", "read_table", "read_manifest",
-    "read_normalization", "table_rows", "TableError", "CommitRefused", "LockHeld", "table_lock", "clean_stale",
+    "read_normalization", "read_metric", "table_rows", "TableError", "CommitRefused", "LockHeld", "table_lock", "clean_stale",
     "generations", "rollback", "list_paths",
 ]
 
@@ -235,8 +235,9 @@ def _referenced(manifests) -> set[str]:
     for m in manifests:
         for files in (m.get("files") or {}).values():
             names.update(files)
-        if m.get("normalization"):
-            names.add(m["normalization"])
+        for key in ("normalization", "metric"):  # files of the generation beside its tables
+            if m.get(key):
+                names.add(m[key])
     return names
 
 
@@ -274,6 +275,7 @@ def clean_stale(directory: str, keep_generations: int = DEFAULT_KEEP_GENERATIONS
     for t in table_names:
         stale += [p for p in _legacy_files(directory, t) if posixpath.basename(p) not in keep_names]
     stale += [p for p in list_paths(FileSystems.join(directory, "normalization-*.json")) if posixpath.basename(p) not in keep_names]
+    stale += [p for p in list_paths(FileSystems.join(directory, "metric-*.npz")) if posixpath.basename(p) not in keep_names]
     stale += [p for p in list_paths(FileSystems.join(directory, f"{HISTORY_PREFIX}*.json"))
               if posixpath.basename(p)[len(HISTORY_PREFIX):-len(".json")] not in kept_gens
               and posixpath.basename(p)[len(HISTORY_PREFIX):-len(".json")] != current_run]
@@ -362,6 +364,13 @@ def commit_tables(directory: str, generation: str, extra: dict | None = None, ta
             FileSystems.rename([staged_norm], [FileSystems.join(directory, norm_name)])
             moved.append(FileSystems.join(directory, norm_name))
             manifest["normalization"] = norm_name
+        metric_name = f"metric-{generation}.npz"  # the learned metric of the same generation (transforms/metric.py)
+        staged_metric = FileSystems.join(stage, metric_name)
+        if FileSystems.exists(staged_metric):
+            fsync_path(staged_metric)
+            FileSystems.rename([staged_metric], [FileSystems.join(directory, metric_name)])
+            moved.append(FileSystems.join(directory, metric_name))
+            manifest["metric"] = metric_name
         manifest.update(extra or {})
         body = json.dumps(manifest, indent=2, sort_keys=True).encode("utf-8")
         write_durable(_history_path(directory, generation), body)
@@ -582,6 +591,22 @@ def read_parquet(f, columns=None):
     import pyarrow.parquet as pq
 
     return pq.ParquetFile(f, pre_buffer=False).read(columns=columns, use_threads=False)
+
+
+def read_metric(directory: str, manifest: dict | None = None):
+    """The learned metric committed with the signature table (transforms/metric.py), or None
+    when the table has none (indexed without labels, or --metric none). `manifest`: the one
+    the caller read (so that the metric is of the same generation as its files)."""
+    manifest = manifest if manifest is not None else (_read_manifest(directory) or {})
+    name = manifest.get("metric")
+    if not name:
+        return None
+    from mocap_retrieval.transforms.metric import load_metric
+
+    path = FileSystems.join(directory, name)
+    if not FileSystems.exists(path):
+        raise TableError(f"{path}: the metric file named in {MANIFEST} is missing; re-run index (or query --metric none)")
+    return load_metric(path, expect_generation=manifest.get("generation"))
 
 
 def _open_parquet(path: str):

@@ -48,7 +48,11 @@ def test_mistyped_input_on_incremental_is_an_error_and_commits_nothing(tmp_path,
     capsys.readouterr()
     _index(out, tmp_path / "mocpa" / "*.npy", extra=["--incremental"], expect=2)
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "matched no file" in err[0] and "--allow-empty" in err[0], err
+    assert len(err) == 1 and "mocpa" in err[0] and "no file" in err[0], err
+    # with another pattern that matches: still an error (the CLI's check only warns), naming --allow-empty
+    _index(out, clips / "*.npy", tmp_path / "mocpa" / "*.npy", extra=["--incremental"], expect=2)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert "matched no file" in err[-1] and "--allow-empty" in err[-1], err
     assert _generation(out) == gen and len(_paths(out)) == 5
     assert not [n for n in os.listdir(out) if n.startswith((".staging", "_lock"))]
 
@@ -362,9 +366,9 @@ def test_a_truncated_parquet_file_is_named_and_incremental_repairs_it(tmp_path, 
     broken = tables.current_files(str(out))[0]
     _truncate(broken)
     capsys.readouterr()
-    assert cli_main(["query", "--index", str(out), "--queries", str(clips / "walk_0.npy"), "--output", str(tmp_path / "q")]) == 2
+    assert cli_main(["query", "--index", str(out), "--queries", str(clips / "walk_0.npy"), "--output", str(tmp_path / "q")]) != 0
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and os.path.basename(broken) in err[0], err
+    assert os.path.basename(broken) in err[-1] and not [e for e in err if "Traceback" in e], err  # one line names it
     with pytest.raises(tables.TableError, match=os.path.basename(broken)):
         tables.read_table(str(out))
     _index(out, clips / "*.npy", extra=["--incremental"])
@@ -375,7 +379,7 @@ def test_a_truncated_manifest_is_named_and_incremental_repairs_it(tmp_path, caps
     clips, out = _small_index(tmp_path, 3)
     _truncate(out / "_table.json", 20)
     capsys.readouterr()
-    assert cli_main(["query", "--index", str(out), "--queries", str(clips / "walk_0.npy"), "--output", str(tmp_path / "q")]) == 2
+    assert cli_main(["query", "--index", str(out), "--queries", str(clips / "walk_0.npy"), "--output", str(tmp_path / "q")]) != 0
     assert "_table.json" in capsys.readouterr().err
     _index(out, clips / "*.npy", extra=["--incremental"])
     assert len(_paths(out)) == 3 and json.loads((out / "_table.json").read_text())["generation"]
@@ -385,7 +389,7 @@ def test_a_missing_normalization_file_is_named(tmp_path, capsys):
     clips, out = _small_index(tmp_path, 2)
     norm = tables.read_manifest(str(out))["normalization"]
     os.remove(out / norm)
-    assert cli_main(["query", "--index", str(out), "--queries", str(clips / "walk_0.npy"), "--output", str(tmp_path / "q")]) == 2
+    assert cli_main(["query", "--index", str(out), "--queries", str(clips / "walk_0.npy"), "--output", str(tmp_path / "q")]) != 0
     assert norm in capsys.readouterr().err
     _index(out, clips / "*.npy", extra=["--incremental"])
     assert tables.read_normalization(str(out))

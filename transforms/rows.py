@@ -190,7 +190,8 @@ def index_options(reader_options: dict | None, limits=None) -> str:
     import dataclasses
     import json
 
-    opts = {"reader_options": {k: v for k, v in sorted((reader_options or {}).items()) if v is not None}}
+    given = {"bvh_units": "auto", **(reader_options or {})}  # the readers' default, spelled out or not
+    opts = {"reader_options": {k: v for k, v in sorted(given.items()) if v is not None}}
     if limits is not None:
         opts["limits"] = dataclasses.asdict(limits)
     return json.dumps(opts, sort_keys=True, separators=(",", ":"))
