@@ -158,6 +158,11 @@ class IndexOptions(JobOptions):
         parser.add_argument("--indexed-at", default=None, help="ISO time to write as time_indexed (default: now)")
         parser.add_argument("--num-shards", type=int, default=0, help="output shards (0 = runner decides)")
         parser.add_argument("--metric", default="auto", choices=["auto", "none"], help="learned metric from --labels (auto: when they cover enough classes; see README)")
+        g = parser.add_argument_group("nightly job safety (README: Nightly job safety)")
+        g.add_argument("--allow-empty", action="store_true", help="an --input pattern that matches nothing is not an error")
+        g.add_argument("--max-delete-fraction", type=float, default=0.2, metavar="F", help="--incremental refuses to drop more than this share of the table's rows (default %(default)s)")
+        g.add_argument("--prune", action="store_true", help="confirm an --incremental run that drops more than --max-delete-fraction")
+        g.add_argument("--keep-generations", type=int, default=1, metavar="N", help="previous generations kept for readers and rollback (default %(default)s)")
         _add_limits(parser)
         _add_verbose(parser)
         from .watch import add_watch_options  # --watch ... (README: Streaming)
@@ -533,7 +538,8 @@ def preflight(args, options: PipelineOptions) -> dict:
         check_output_dir("--output", args.output)
         check_labels("--labels", args.labels)
         # A watched folder may start empty: files are picked up as they land.
-        found["inputs"] = [] if getattr(args, "watch", False) else check_patterns("--input", args.input)
+        found["inputs"] = ([] if getattr(args, "watch", False) or getattr(args, "allow_empty", False)
+                           else check_patterns("--input", args.input))
     elif args.command in ("query", "evaluate"):
         check_index("--index", args.index)
         check_output_dir("--output", args.output)
@@ -611,6 +617,10 @@ def _run(args, options: PipelineOptions) -> int:
             indexed_at=_iso_time("--indexed-at", args.indexed_at),
             num_shards=args.num_shards,
             metric=args.metric,
+            allow_empty=args.allow_empty,
+            max_delete_fraction=args.max_delete_fraction,
+            prune=args.prune,
+            keep_generations=args.keep_generations,
         )
         if args.watch:  # streaming: one JSON line per commit, then a summary line
             from .watch import run_watch_index, watch_options
@@ -618,7 +628,14 @@ def _run(args, options: PipelineOptions) -> int:
             run_watch_index(job, watch_options(args), options)
             return 0
         _progress(f"index: {len(found['inputs'])} files matched by --input; reading and indexing them ...")
-        summary = run_index(job, options)
+        from mocap_retrieval.transforms.index import InputMatchError
+
+        from .tables import TableError
+
+        try:
+            summary = run_index(job, options)
+        except (InputMatchError, TableError) as exc:  # an operator's mistake or a refused commit: nothing committed
+            raise UsageError(str(exc)) from exc
         if as_json:
             _print_summary(summary)
         else:
