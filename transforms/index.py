@@ -613,9 +613,10 @@ class _DecideFn(beam.DoFn):
                          for k in ("new", "changed", "unchanged", "touched", "deleted", "options_changed", "non_finite")}
 
     def _relabel(self, kind_row):
-        """A reused signature row gets the current run's labels (--labels may have changed)."""
+        """A reused signature row gets the current run's labels (--labels may have changed); a run
+        without --labels keeps the labels the table has (a nightly run need not repeat them)."""
         kind, row = kind_row
-        if kind != SIGNATURE:
+        if kind != SIGNATURE or self.labels is None:
             return kind_row
         info = lookup_label(self.labels, row["source_path"])
         return kind, dict(row, label=info.label, performer=info.performer, dataset=info.dataset)
