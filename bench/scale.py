@@ -108,7 +108,7 @@ class BenchShard:
     """What transforms.query._candidates reads from a StoredIndex, built from arrays."""
 
     def __init__(self, index, clip_ids, coarse):
-        from mocap_retrieval.transforms.coarse import CoarseIndex
+        from mocap_retrieval.transforms.shortlist import CoarseIndex
 
         self.index = index
         self.clip_ids = clip_ids

@@ -22,7 +22,7 @@ bin means and L1, so it is applied at query time (`CoarseIndex`).
 Coarse distance of one configuration: 2 / B * sum_b sum_l (W_l / sigma_l) |q_bl - x_bl|, plus
 W_0 * D_H when the configuration uses the histogram (D_H is cheap and exact).
 
-Shortlist (`shortlist`): the candidate clips (exclusions applied) fall into two groups, the clips
+Shortlist (`transforms/shortlist.py`, which also needs the exact distance): the candidate clips (exclusions applied) fall into two groups, the clips
 scored with the primary signature and those scored with the fallback one (see
 `distance.clip_distances`; their coarse distances are not on one scale); each group gets its
 share of K in proportion to its size (at least the top-k asked for) and contributes its best
@@ -48,9 +48,6 @@ __all__ = [
     "coarse_segment",
     "coarse_vector",
     "split_coarse",
-    "CoarseIndex",
-    "shortlist",
-    "subset_index",
 ]
 
 COARSE_VERSION = COARSE_FORMAT_VERSION
@@ -148,132 +145,3 @@ def split_coarse(flat_values: np.ndarray, row_offsets: np.ndarray, present: Mapp
         start += length * present[config].astype(np.int64)
         out[config] = seg
     return out
-
-
-def _query_segment(sig: Signature, config: str) -> np.ndarray:
-    f = np.asarray(sig.features, dtype=np.float32)
-    return coarse_segment(f, np.array([0, f.shape[0]]), sig.layout, COARSE_BINS[config])[0]
-
-
-class CoarseIndex:
-    """The coarse vectors of one RetrievalIndex: coarse[c] is [len(members[c]), length], row r
-    belonging to index position members[c][r]. Weighted copies (active features only, times
-    W_l / sigma_l, float32) are cached per (config, weights), one at a time."""
-
-    def __init__(self, coarse: Mapping[str, np.ndarray]):
-        self.coarse = {c: np.asarray(v, dtype=np.float32) for c, v in coarse.items()}
-        self._cache: dict = {}
-
-    @classmethod
-    def from_packed(cls, packed: Mapping) -> "CoarseIndex":
-        return cls({c: coarse_segment(p.features, p.offsets, p.layout, COARSE_BINS[c]) for c, p in packed.items()})
-
-    def _weighted(self, config: str, mult: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        key = (config, mult.tobytes())
-        hit = self._cache.get(key)
-        if hit is None:
-            for k in [k for k in self._cache if k[0] == config]:
-                del self._cache[k]
-            full = np.tile(mult, COARSE_BINS[config])  # bin-major
-            cols = np.flatnonzero(full > 0)
-            # the same rounding as the query's vector below: identical clips get coarse distance 0
-            x = (self.coarse[config][:, cols].astype(np.float64) * full[cols]).astype(np.float32)
-            hit = (np.ascontiguousarray(x), cols, full[cols])
-            self._cache[key] = hit
-        return hit[0], hit[1], hit[2]
-
-    def distances(self, query: Signature, index, config: str, weights, histogram: bool, rows=None) -> np.ndarray:
-        """Coarse distance of the query to the clips of configuration `config` (rows of
-        coarse[config], all or those in `rows`), float64."""
-        w = np.asarray(weights, dtype=np.float64)
-        sigma = np.asarray(index.scales[config], dtype=np.float64)
-        mult = w[1:] / sigma[1:]
-        x, cols, m = self._weighted(config, mult)
-        if rows is not None:
-            x = x[rows]
-        q = (_query_segment(query, config)[cols].astype(np.float64) * m).astype(np.float32)
-        bins = COARSE_BINS[config]
-        out = np.empty(x.shape[0], dtype=np.float32)
-        step = max(1, (1 << 16) // max(1, x.shape[1]))  # float32 blocks that stay in cache
-        buf = np.empty((min(step, x.shape[0]), x.shape[1]), dtype=np.float32)
-        for a in range(0, x.shape[0], step):
-            b = min(x.shape[0], a + step)
-            blk = buf[: b - a]
-            np.subtract(x[a:b], q, out=blk)
-            np.abs(blk, out=blk)
-            blk.sum(axis=1, out=out[a:b])
-        out = out.astype(np.float64) * (2.0 / bins)
-        if histogram and w[0] > 0:
-            from .distance import histogram_distance
-
-            p = index.packed[config]
-            if p.histograms is not None and query.histogram is not None and np.asarray(query.histogram).size == p.histograms.shape[1]:
-                h = p.histograms if rows is None else p.histograms[rows]
-                out += w[0] * histogram_distance(query.histogram, h)
-        return out
-
-
-def _smallest(d: np.ndarray, k: int) -> np.ndarray:
-    """Positions of the k smallest values, ties by position; sorted by position."""
-    if k >= d.size:
-        return np.arange(d.size)
-    part = np.argpartition(d, k - 1)[:k]
-    kth = d[part].max()
-    cand = np.flatnonzero(d <= kth)
-    if cand.size > k:
-        cand = cand[np.lexsort((cand, d[cand]))][:k]
-    return np.sort(cand)
-
-
-def shortlist(query_signatures: Mapping[str, object], index, coarse: CoarseIndex, config, k: int,
-              keep: np.ndarray | None = None, min_per_group: int = 10) -> np.ndarray:
-    """Index positions (ascending) of the shortlist of about k candidates: the candidates (keep:
-    bool [n] of the clips allowed, default all) split into the clips scored with the primary
-    signature and those scored with the fallback one (as `distance.clip_distances` does); each
-    group gets its share of k in proportion to its size, at least `min_per_group` (the top-k
-    asked for), and contributes its clips with the smallest coarse distances (ties by position).
-    With k >= the number of candidates every candidate is in. Raises ValueError if the query has
-    no usable signature."""
-    from .distance import query_signature_pair, resolve_config
-
-    cfg = resolve_config(config)
-    keep = np.ones(index.n, dtype=bool) if keep is None else keep
-    q_main, q_fb = query_signature_pair(query_signatures, cfg)
-    groups = []  # (query signature, config name, weights, histogram, members, rows of the group)
-    if q_main is not None and cfg.signature in index.packed:
-        members = index.members[cfg.signature]
-        groups.append((q_main, cfg.signature, cfg.weights, cfg.histogram, members, np.flatnonzero(keep[members])))
-        need = ~index.has(cfg.signature)
-    else:
-        need = np.ones(index.n, dtype=bool)
-    if q_fb is not None and cfg.fallback in index.packed:
-        members = index.members[cfg.fallback]
-        fw = cfg.fallback_weights if cfg.fallback_weights is not None else cfg.weights
-        groups.append((q_fb, cfg.fallback, fw, cfg.fallback_histogram, members, np.flatnonzero(keep[members] & need[members])))
-    total = sum(g[5].size for g in groups)
-    picked = []
-    for q, name, weights, histogram, members, rows in groups:
-        if not rows.size:
-            continue
-        share = max(-(-int(k) * rows.size // max(total, 1)), min(int(k), int(min_per_group)))
-        d = coarse.distances(q, index, name, weights, histogram, rows if rows.size < members.size else None)
-        picked.append(members[rows[_smallest(d, share)]])
-    return np.unique(np.concatenate(picked)) if picked else np.zeros(0, np.int64)
-
-
-def subset_index(index, positions: np.ndarray):
-    """A RetrievalIndex of the clips at `positions` (ascending) with the parent's scales and
-    calibration, so exact distances on it equal the parent's for those clips."""
-    from .distance import RetrievalIndex
-
-    positions = np.asarray(positions, dtype=np.int64)
-    packed, members = {}, {}
-    for c, p in index.packed.items():
-        m = index.members[c]
-        sel = np.flatnonzero(np.isin(m, positions))
-        if sel.size:
-            packed[c] = p.subset(sel)
-            members[c] = np.searchsorted(positions, m[sel])
-    norm = dict(index.normalization)
-    norm["scale"] = {c: np.asarray(s).tolist() for c, s in index.scales.items()}
-    return RetrievalIndex(positions.size, packed, members, norm)

@@ -468,7 +468,7 @@ class MetricScorer:
 
     def _others_index(self):
         if self._others is None:
-            from .coarse import subset_index
+            from .shortlist import subset_index
 
             self._others = subset_index(self.index, self.others)
         return self._others
@@ -481,8 +481,8 @@ def _config_distances(query_signatures, index, config, keep, shortlist, coarse, 
 
     if not shortlist or coarse is None:
         return clip_distances(query_signatures, index, config)
-    from .coarse import shortlist as coarse_shortlist
-    from .coarse import subset_index
+    from .shortlist import shortlist as coarse_shortlist
+    from .shortlist import subset_index
 
     keep = np.ones(index.n, dtype=bool) if keep is None else keep
     picked = coarse_shortlist(query_signatures, index, coarse, config, int(shortlist), keep, min_per_group=min_per_group)

@@ -116,8 +116,8 @@ def _candidates(stored, q: Query, config, k: int | None, exclude_self: bool, exc
             stored.coarse if shortlist and shortlist > 0 else None,
             min_per_group=k if k is not None else int(shortlist or 10))
     elif shortlist is not None and shortlist > 0:
-        from .coarse import shortlist as coarse_shortlist
-        from .coarse import subset_index
+        from .shortlist import shortlist as coarse_shortlist
+        from .shortlist import subset_index
 
         picked = coarse_shortlist(q.signatures, stored.index, stored.coarse, config, int(shortlist), keep,
                                   min_per_group=k if k is not None else int(shortlist))

@@ -205,7 +205,8 @@ def stored_coarse(table: pa.Table) -> dict | None:
 
 
 def _coarse_index(index: RetrievalIndex, stored: np.ndarray | None):
-    from .coarse import COARSE_BINS, CoarseIndex, coarse_segment
+    from .coarse import COARSE_BINS, coarse_segment
+    from .shortlist import CoarseIndex
 
     segments = stored or {}
     out = {}
