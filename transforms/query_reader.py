@@ -98,8 +98,12 @@ class QueryMotionReader:
             import functools
 
             from .isolate import IsolatedPool
+            from .video.models import local_model_dir
 
-            self._pool = IsolatedPool(functools.partial(_make_video_worker, self.model_dir, self.video_options),
+            # A model dir on a Beam filesystem is copied to the local model cache here, so the child
+            # (which has no Beam filesystem registrations of its own to rely on) opens local files.
+            self._pool = IsolatedPool(functools.partial(_make_video_worker, str(local_model_dir(self.model_dir)),
+                                                        self.video_options),
                                       timeout_s=self.video_timeout_s, what="video decoder / pose estimator")
         return self._pool
 

@@ -1,12 +1,18 @@
 """Where the pose models live, and how a fresh machine obtains them (Beam-free).
 
 Resolution order of `default_model_dir(explicit)`:
-  1. an explicit directory (the CLI's ``--model-dir``),
+  1. an explicit directory (the CLI's ``--model-dir``): a local path or any Beam filesystem URI
+     (``gs://``, ``s3://``, ...; see `local_model_dir`),
   2. the environment variable ``MOCAP_RETRIEVAL_MODEL_DIR``,
   3. ``../shared/models`` beside the repository (the development / CI fast path), when it holds
      the BlazePose model,
   4. the user cache ``$XDG_CACHE_HOME/mocap-retrieval/models`` (``~/.cache/...`` by default),
      which `fetch_models` fills.
+
+A model directory on a Beam filesystem is read through ``FileSystems`` and copied once per
+machine into the model cache (``<user cache>/remote/<hash of the URI>/``, the same layout), because
+onnxruntime and OpenCV open local files; the copy is atomic (temporary file + rename) and re-used
+while its size matches the remote file's.
 
 Layout inside a model dir (the same as ../shared/models):
   blazepose/pose_landmark_full.onnx, blazepose/pose_landmark_lite.onnx,
@@ -52,6 +58,9 @@ __all__ = [
     "landmark_model_path",
     "lifter_model_path",
     "fetch_models",
+    "is_remote",
+    "remote_file_size",
+    "local_model_dir",
     "ModelNotFound",
 ]
 
@@ -75,6 +84,8 @@ MEDIAPIPE_WHEEL = {
     },
 }
 CONVERTER_REQUIREMENTS = ("tf2onnx==1.17.*", "tensorflow-cpu==2.21.*")
+MODEL_FILES = (LANDMARK_FULL, LANDMARK_LITE, LANDMARK_FULL_TFLITE, LIFTER)
+MAX_MODEL_BYTES = 1 << 30  # a remote model file larger than this is refused, never copied
 FETCH_TOLERANCE_PX = 1e-2  # converted ONNX vs the tflite original on a fixed input, crop pixels
 
 
@@ -92,13 +103,18 @@ def user_cache_dir() -> Path:
     return Path(base) / "mocap-retrieval" / "models"
 
 
-def default_model_dir(explicit: str | os.PathLike | None = None) -> Path:
-    """The model directory to use (see the module docstring for the order)."""
-    if explicit:
-        return Path(explicit)
-    env = os.environ.get(ENV_VAR)
-    if env:
-        return Path(env)
+def is_remote(path) -> bool:
+    """True for a URI of a Beam filesystem other than the local one (``gs://``, ``s3://``, ...)."""
+    text = str(path)
+    return "://" in text and not text.startswith("file://")
+
+
+def default_model_dir(explicit: str | os.PathLike | None = None) -> Path | str:
+    """The model directory to use (see the module docstring for the order): a local `Path`, or
+    the URI string of a directory on a Beam filesystem."""
+    for given in (explicit, os.environ.get(ENV_VAR)):
+        if given:
+            return str(given).rstrip("/") if is_remote(given) else Path(given)
     # ../shared/models beside the source tree (editable installs), or beside the working
     # directory (a checkout run from its root, as the tests and CI do, with a regular install).
     for shared in (_repo_shared_models(), Path.cwd().parent / "shared" / "models"):
@@ -107,9 +123,65 @@ def default_model_dir(explicit: str | os.PathLike | None = None) -> Path:
     return user_cache_dir()
 
 
+def remote_file_size(uri: str) -> int | None:
+    """Size of a remote file, None when it does not exist; errors of the filesystem itself (no
+    credentials, a scheme without its Beam extra installed) are raised as ModelNotFound."""
+    from apache_beam.io.filesystems import FileSystems
+
+    try:
+        found = FileSystems.match([uri])[0].metadata_list
+    except Exception as exc:  # noqa: BLE001 - Beam raises BeamIOError / ValueError per filesystem
+        if "no files found" in str(exc).lower() or "not found" in str(exc).lower():
+            return None
+        raise ModelNotFound(f"cannot read the model directory {uri.rsplit('/', 2)[0]}: {exc} "
+                            "(for gs:// or s3:// install mocap-retrieval[gcp] / [aws] and check credentials)") from None
+    return int(found[0].size_in_bytes) if found else None
+
+
+def _copy_to_cache(uri: str, dest: Path, size: int) -> None:
+    from apache_beam.io.filesystems import FileSystems
+
+    if size > MAX_MODEL_BYTES:
+        raise ModelNotFound(f"{uri}: {size} bytes exceeds the model size limit {MAX_MODEL_BYTES}")
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    tmp = dest.with_name(f".{dest.name}.{os.getpid()}.tmp")
+    try:
+        with FileSystems.open(uri, compression_type="uncompressed") as src, open(tmp, "wb") as out:
+            shutil.copyfileobj(src, out, 1 << 20)
+        if tmp.stat().st_size != size:
+            raise ModelNotFound(f"{uri}: copied {tmp.stat().st_size} of {size} bytes")
+        os.replace(tmp, dest)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def local_model_dir(model_dir=None) -> Path:
+    """A local directory holding the models of `model_dir` (see `default_model_dir`).
+
+    A remote directory's model files are copied into the model cache once per machine (kept
+    while their size matches); a local one is returned as it is.
+
+    Args:
+      model_dir: a local path, a Beam filesystem URI, or None for the default order.
+    """
+    d = default_model_dir(model_dir)
+    if not is_remote(d):
+        return d
+    local = user_cache_dir() / "remote" / hashlib.sha256(d.encode()).hexdigest()[:16]
+    for rel in MODEL_FILES:
+        uri, dest = f"{d}/{rel}", local / rel
+        size = remote_file_size(uri)
+        if size is None:
+            dest.unlink(missing_ok=True)  # gone remotely: never serve a stale copy
+        elif not (dest.is_file() and dest.stat().st_size == size):
+            _copy_to_cache(uri, dest, size)
+    return local
+
+
 def landmark_model_path(model_dir=None, variant: str = "full") -> Path:
     """Path of the landmark model: the ONNX file, else a fetched .tflite (full only)."""
-    d = default_model_dir(model_dir)
+    d = local_model_dir(model_dir)
+    where = default_model_dir(model_dir)
     rel = {"full": LANDMARK_FULL, "lite": LANDMARK_LITE}.get(variant)
     if rel is None:
         raise ValueError(f"unknown BlazePose variant {variant!r} (full | lite)")
@@ -118,16 +190,16 @@ def landmark_model_path(model_dir=None, variant: str = "full") -> Path:
     if variant == "full" and (d / LANDMARK_FULL_TFLITE).is_file():
         return d / LANDMARK_FULL_TFLITE
     raise ModelNotFound(
-        f"BlazePose {variant} model not found in {d} (set --model-dir or ${ENV_VAR}, "
+        f"BlazePose {variant} model not found in {where} (set --model-dir or ${ENV_VAR}, "
         "or run `mocap-retrieval models fetch`)"
     )
 
 
 def lifter_model_path(model_dir=None) -> Path:
-    d = default_model_dir(model_dir)
+    d = local_model_dir(model_dir)
     if (d / LIFTER).is_file():
         return d / LIFTER
-    raise ModelNotFound(f"2D-to-3D lifter not found at {d / LIFTER} (it has no registry source)")
+    raise ModelNotFound(f"2D-to-3D lifter not found at {default_model_dir(model_dir)}/{LIFTER} (it has no registry source)")
 
 
 def _sha256(path: Path) -> str:
