@@ -14,10 +14,15 @@ native crash (SIGSEGV, abort) costs one input an error row instead of killing th
   and the call is MotionError("limit_exceeded", ...).
 - Children start with the "spawn" method (a Beam worker has threads; forking one is unsafe).
   `factory` and the arguments must be picklable (top-level functions, functools.partial).
+- Inside a daemonic process (a Dask worker, a multiprocessing pool worker) children start too:
+  multiprocessing refuses them there only because a daemon cannot wait for its children at
+  exit, and ours need no waiting: each child leaves its loop when the parent's end of the pipe
+  closes, which the kernel does when the parent dies.
 """
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing
 import signal
 import threading
@@ -74,11 +79,31 @@ def _signal_name(exitcode: int | None) -> str:
     return f"exit status {exitcode}"
 
 
+_DAEMON_FLAG = threading.Lock()
+
+
+@contextlib.contextmanager
+def _children_allowed():
+    """Lifts multiprocessing's "daemonic processes are not allowed to have children" for one
+    start (see the module doc for why that is safe here)."""
+    config = multiprocessing.current_process()._config  # noqa: SLF001 - the flag Process.start checks
+    if not config.get("daemon"):
+        yield
+        return
+    with _DAEMON_FLAG:
+        config["daemon"] = False
+        try:
+            yield
+        finally:
+            config["daemon"] = True
+
+
 class _Child:
     def __init__(self, ctx, factory):
         self.conn, child_conn = ctx.Pipe(duplex=True)
         self.proc = ctx.Process(target=_serve, args=(child_conn, factory), daemon=True)
-        self.proc.start()
+        with _children_allowed():
+            self.proc.start()
         child_conn.close()
         self.ready = False
 
