@@ -15,7 +15,7 @@ from typing import Callable, Iterator
 
 from ..motion import Limits, Motion, MotionError
 from .base import ReadContext, local_sibling_opener
-from .formats import CLIP_FORMATS, VIDEO_EXTENSIONS, format_for_name, is_archive_name, is_clip_name, is_video_name
+from .formats import CLIP_FORMATS, VIDEO_EXTENSIONS, format_for_name, format_spec, is_archive_name, is_clip_name, is_video_name
 
 __all__ = [
     "read_motion",
@@ -30,32 +30,13 @@ __all__ = [
 ]
 
 def _reader(fmt: str):
-    # Imported lazily so that one broken optional reader never blocks the others.
-    if fmt == "bvh":
-        from .bvh import read_bvh
+    import importlib
 
-        return read_bvh
-    if fmt == "amc":
-        from .asf_amc import read_amc
-
-        return read_amc
-    if fmt == "c3d":
-        from .c3d import read_c3d
-
-        return read_c3d
-    if fmt == "trc":
-        from .trc import read_trc
-
-        return read_trc
-    if fmt in ("npy", "npz"):
-        from .arrays import read_array
-
-        return read_array
-    if fmt == "deepmimic":
-        from .deepmimic import read_deepmimic
-
-        return read_deepmimic
-    raise MotionError("unsupported_format", f"no reader for format {fmt!r}")
+    spec = format_spec(fmt)
+    if spec is None:
+        raise MotionError("unsupported_format", f"no reader for format {fmt!r}")
+    module, function = spec.reader.split(":")
+    return getattr(importlib.import_module(f".{module}", __name__), function)
 
 
 def read_motion_bytes(

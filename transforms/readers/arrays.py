@@ -30,11 +30,11 @@ import numpy as np
 
 from ..motion import Limits, Motion, MotionError
 from .base import ReadContext
+from .formats import UNIT_SCALES, unit_scale as length_unit_scale
 from .gaps import fill_gaps
 
-__all__ = ["read_array", "read_npy_header", "UNIT_SCALES", "DEFAULT_FPS"]
+__all__ = ["read_array", "read_npy_header", "DEFAULT_FPS"]
 
-UNIT_SCALES = {"m": 1.0, "mm": 0.001, "cm": 0.01, "dm": 0.1, "in": 0.0254, "ft": 0.3048}
 DEFAULT_FPS = 30.0
 _SMALL_MEMBER = 1 << 20  # fps / units / joint_names members must be smaller than this
 _RATIO_FLOOR = 1 << 20
@@ -91,10 +91,10 @@ def _load_positions(stream_factory, name: str, limits: Limits, available: int | 
 
 
 def _units_scale(units, name: str) -> float:
-    key = str(units).strip().lower()
-    if key not in UNIT_SCALES:
+    scale = length_unit_scale(units)
+    if scale is None:
         raise MotionError("parse_error", f"{name}: unknown units {units!r} (use one of {sorted(UNIT_SCALES)})")
-    return UNIT_SCALES[key]
+    return scale
 
 
 def _scalar_str(arr: np.ndarray) -> str | None:

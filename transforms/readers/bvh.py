@@ -26,13 +26,15 @@ import numpy as np
 
 from ..motion import Motion, MotionError
 from .base import ReadContext
+from .formats import UNIT_SCALES as LENGTH_UNITS
 from .kinematics import euler_matrices, forward_kinematics
 
 __all__ = ["read_bvh", "parse_bvh", "infer_unit", "UNIT_SCALES", "TARGET_HEIGHT_M"]
 
 # Metres per file unit. "cmu" is the Acclaim unit of the CMU ASF files (length 0.45 means
 # 1 file unit = 1/0.45 inch), which the cgspeed BVH conversion of CMU keeps.
-UNIT_SCALES = {"m": 1.0, "cm": 0.01, "mm": 0.001, "inch": 0.0254, "cmu": 0.0254 / 0.45}
+# The candidates of "auto" and the names the option takes (lengths from formats.UNIT_SCALES).
+UNIT_SCALES = {**{u: LENGTH_UNITS[u] for u in ("m", "cm", "mm", "inch")}, "cmu": 0.0254 / 0.45}
 TARGET_HEIGHT_M = 1.7  # a typical adult; the unit whose implied height is closest (log-ratio) wins
 
 _MOTION_RE = re.compile(rb"\bMOTION\b")

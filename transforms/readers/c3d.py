@@ -44,13 +44,13 @@ import numpy as np
 
 from ..motion import Limits, Motion, MotionError
 from .base import ReadContext
+from .formats import unit_scale as length_unit_scale
 from .gaps import fill_gaps
 
-__all__ = ["read_c3d", "decode_c3d", "C3DPoints", "UNIT_SCALES"]
+__all__ = ["read_c3d", "decode_c3d", "C3DPoints"]
 
 BLOCK = 512
 PROC_INTEL, PROC_DEC, PROC_MIPS = 84, 85, 86
-UNIT_SCALES = {"mm": 0.001, "cm": 0.01, "dm": 0.1, "m": 1.0, "in": 0.0254, "inch": 0.0254, "ft": 0.3048}
 
 
 @dataclass
@@ -295,9 +295,8 @@ def decode_c3d(data: bytes, name: str = "<c3d>", limits: Limits | None = None) -
     units_v = params.get("POINT", {}).get("UNITS")
     units = (units_v[0] if isinstance(units_v, list) and units_v else units_v) or ""
     units_key = str(units).strip().lower()
-    if units_key in UNIT_SCALES:
-        unit_scale = UNIT_SCALES[units_key]
-    else:
+    unit_scale = length_unit_scale(units_key)
+    if unit_scale is None:
         unit_scale = 0.001
         notes.append(f"POINT:UNITS {units!r} {'unknown' if units_key else 'missing'}; read as millimetres")
     xyz *= unit_scale

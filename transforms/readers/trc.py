@@ -37,11 +37,11 @@ import numpy as np
 
 from ..motion import Motion, MotionError
 from .base import ReadContext
+from .formats import unit_scale as length_unit_scale
 from .gaps import fill_gaps
 
-__all__ = ["read_trc", "parse_trc", "UNIT_SCALES"]
+__all__ = ["read_trc", "parse_trc"]
 
-UNIT_SCALES = {"mm": 0.001, "millimeters": 0.001, "cm": 0.01, "dm": 0.1, "m": 1.0, "meters": 1.0, "in": 0.0254, "ft": 0.3048}
 _EMPTY_CELL = re.compile(r"(?<![^\t\n])(?![^\t\n])")  # zero-width: a cell with nothing in it
 
 
@@ -125,9 +125,8 @@ def parse_trc(data: bytes, name: str, limits) -> tuple[np.ndarray, list[str], fl
 
     units = header.get("Units", "")
     key = units.strip().lower()
-    if key in UNIT_SCALES:
-        unit_scale = UNIT_SCALES[key]
-    else:
+    unit_scale = length_unit_scale(key)
+    if unit_scale is None:
         unit_scale = 0.001
         notes.append(f"Units {units!r} {'unknown' if key else 'missing'}; read as millimetres")
 
