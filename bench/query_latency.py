@@ -45,7 +45,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _clips import cached_signatures, read_manifest  # noqa: E402
 from _common import cache_dir, default_shared  # noqa: E402
 
-SIG_CONFIGS = ("paper", "generic", "canonical")
+from mocap_retrieval.schemas.signatures import config_names  # noqa: E402
+
+SIG_CONFIGS = config_names()  # every registered signature configuration (schemas/signatures.py)
 
 
 def perturbed(sig, rng, eps=0.01):
@@ -79,9 +81,9 @@ def main(argv=None):
     ap.add_argument("--no-metric", action="store_true", help="skip the default config with the learned metric")
     args = ap.parse_args(argv)
 
-    from mocap_retrieval.transforms.distance import (
-        RetrievalIndex, fit_normalization, rank, resolve_config, signature_distance,
-    )  # fmt: skip
+    from mocap_retrieval.transforms.distance import signature_distance
+    from mocap_retrieval.transforms.normalization import fit_normalization
+    from mocap_retrieval.transforms.retrieval import RetrievalIndex, rank, resolve_config
     from mocap_retrieval.transforms.signature import SIGNATURE_FORMAT_VERSION, Signature
 
     shared = Path(args.shared) if args.shared else default_shared()

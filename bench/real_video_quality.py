@@ -38,7 +38,9 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import cache_dir, cached_video_poses, default_shared  # noqa: E402
 
-SIG_CONFIGS = ("paper", "generic", "canonical")
+from mocap_retrieval.schemas.signatures import config_names  # noqa: E402
+
+SIG_CONFIGS = config_names()  # every registered signature configuration (schemas/signatures.py)
 CONFIGS = ["paper", "default", "learned"]
 NOISE_WEIGHT = 1.0  # item 2 (bench/_degrade.py); fixed on the rendered videos' development fold (bd), not here
 
@@ -68,7 +70,8 @@ class WholeIndex:
     def __init__(self, shared: Path, cache: Path, noise=False):
         from _clips import cached_signatures, read_manifest
 
-        from mocap_retrieval.transforms.distance import RetrievalIndex, fit_normalization
+        from mocap_retrieval.transforms.normalization import fit_normalization
+        from mocap_retrieval.transforms.retrieval import RetrievalIndex
         from mocap_retrieval.transforms.metric import MetricScorer, calibration_factor, feature_matrix, fit_metric
         from mocap_retrieval.transforms.signature import Signature
 
@@ -95,7 +98,7 @@ class WholeIndex:
             self.scorers[f"learned+noise {NOISE_WEIGHT:g}"] = MetricScorer(m, self.index, "default")
 
     def distances(self, q, config):
-        from mocap_retrieval.transforms.distance import clip_distances
+        from mocap_retrieval.transforms.retrieval import clip_distances
 
         return self.scorers[config].distances(q) if config in self.scorers else clip_distances(q, self.index, config)
 

@@ -48,8 +48,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _clips import cached_signatures, read_manifest  # noqa: E402
 from _common import cache_dir, default_shared  # noqa: E402
 
+from mocap_retrieval.schemas.signatures import config_names  # noqa: E402
+
 HDM = ("hdm05_bd", "hdm05_bk", "hdm05_dg")
-SIG_CONFIGS = ("paper", "generic", "canonical")
+SIG_CONFIGS = config_names()  # every registered signature configuration (schemas/signatures.py)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -165,8 +167,9 @@ def summarise_subset(folds: list[FoldResult], performers) -> float:
 # The product path: RetrievalIndex + fit_normalization + rank, per fold
 
 
-def product_distances(data: Data, config, q, idx, sig_configs=SIG_CONFIGS, max_calibration_clips=100):
-    from mocap_retrieval.transforms.distance import RetrievalIndex, clip_distances, fit_normalization, resolve_config
+def product_distances(data: Data, config, q, idx, sig_configs=SIG_CONFIGS, max_calibration_clips=None):
+    from mocap_retrieval.transforms.normalization import MAX_CALIBRATION_CLIPS, fit_normalization
+    from mocap_retrieval.transforms.retrieval import RetrievalIndex, clip_distances, resolve_config
     from mocap_retrieval.transforms.signature import Signature
 
     cfg = resolve_config(config)
@@ -176,7 +179,7 @@ def product_distances(data: Data, config, q, idx, sig_configs=SIG_CONFIGS, max_c
         return {c: (s[i] if isinstance(s[i], Signature) else None) for c, s in all_sigs.items()}
 
     index = RetrievalIndex.from_signatures([clip(i) for i in idx])
-    norm = fit_normalization(index, configs=(cfg,), max_calibration_clips=max_calibration_clips)
+    norm = fit_normalization(index, configs=(cfg,), max_calibration_clips=max_calibration_clips or MAX_CALIBRATION_CLIPS)
     index = RetrievalIndex(index.n, index.packed, index.members, norm)
     return np.stack([clip_distances(clip(i), index, cfg) for i in q])
 
@@ -187,7 +190,8 @@ def metric_fold_distances(data: Data, q, idx, params=None, sig_configs=SIG_CONFI
     index as the index job does, and the queries ranked by the product's MetricScorer (the
     path `query` / `evaluate` take) against a RetrievalIndex of the fold's index with its own
     normalization."""
-    from mocap_retrieval.transforms.distance import RetrievalIndex, fit_normalization
+    from mocap_retrieval.transforms.normalization import fit_normalization
+    from mocap_retrieval.transforms.retrieval import RetrievalIndex
     from mocap_retrieval.transforms.metric import MetricScorer, calibration_factor, feature_matrix, fit_metric
     from mocap_retrieval.transforms.signature import Signature
 
@@ -281,7 +285,7 @@ def run_final(data: Data, nested: bool, grid, rounds, log=print, full=False, mir
     """mirror: also the default config with `mirror` toggled (RetrievalConfig.mirror), with
     DEFAULT_WEIGHTS and with the SAME nested weights per fold as the shipped setting (the weight
     fit itself scores without mirror); paper=False skips the paper config."""
-    from mocap_retrieval.transforms.distance import DEFAULT_WEIGHTS, RETRIEVAL_CONFIGS
+    from mocap_retrieval.transforms.retrieval import DEFAULT_WEIGHTS, RETRIEVAL_CONFIGS
     from mocap_retrieval.transforms.signature import Signature
 
     default = RETRIEVAL_CONFIGS["default"]
@@ -411,7 +415,7 @@ SPLIT_A = ("bandai1", "utd_1", "utd_5", "hdm05_bd", "hdm05_dg", "cmu01", "cmu05"
 
 
 def experiments(log=print):
-    from mocap_retrieval.transforms.signature import SIGNATURE_CONFIGS
+    from mocap_retrieval.schemas.signatures import SIGNATURE_CONFIGS
 
     base = SIGNATURE_CONFIGS["canonical"]
     no_spine = tuple(n for n in base_points() if n not in ("spine", "neck"))
@@ -439,7 +443,7 @@ def run_experiments(data: Data, variants, grid, rounds, nested=True, log=print, 
     B's performers, and vice versa): the weights never see the queries they score. mirror: every
     weight set also scored with the left/right mirror minimum (RetrievalConfig.mirror; the same
     weights, fitted without it)."""
-    from mocap_retrieval.transforms.distance import DEFAULT_WEIGHTS, RETRIEVAL_CONFIGS
+    from mocap_retrieval.transforms.retrieval import DEFAULT_WEIGHTS, RETRIEVAL_CONFIGS
 
     default = RETRIEVAL_CONFIGS["default"]
     perfs = set(data.performers.tolist())

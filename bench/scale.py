@@ -123,8 +123,10 @@ class BenchShard:
 
 def make_shard(base, start: int, stop: int, configs=("canonical", "generic")):
     """Clips start..stop-1 of the replicated archive: clip i is replica i // n0 of real clip i % n0."""
-    from mocap_retrieval.transforms.coarse import COARSE_BINS, coarse_segment
-    from mocap_retrieval.transforms.distance import PackedSignatures, RetrievalIndex
+    from mocap_retrieval.schemas.signatures import coarse_bins
+    from mocap_retrieval.transforms.coarse import coarse_segment
+    from mocap_retrieval.transforms.distance import PackedSignatures
+    from mocap_retrieval.transforms.retrieval import RetrievalIndex
 
     ix = base.index
     n0 = ix.n
@@ -151,7 +153,7 @@ def make_shard(base, start: int, stop: int, configs=("canonical", "generic")):
         f[rows_rep, 1:] *= noise
         q = PackedSignatures(f, sub.offsets, sub.histograms, sub.layout, c)
         packed[c], members[c] = q, pos
-        coarse[c] = coarse_segment(q.features, q.offsets, q.layout, COARSE_BINS[c])
+        coarse[c] = coarse_segment(q.features, q.offsets, q.layout, coarse_bins(c))
     clip_ids = np.array([f"clip-{i:08d}" for i in ids], dtype=object)
     norm = dict(ix.normalization)
     norm["scale"] = {c: np.asarray(s).tolist() for c, s in ix.scales.items()}
@@ -271,7 +273,8 @@ def _table_chunk(base_table, start, stop, n0):
     import pyarrow.compute as pc
 
     from mocap_retrieval.schemas import SIGNATURE_SCHEMA, schema_with_metadata
-    from mocap_retrieval.transforms.coarse import COARSE_BINS, COARSE_LAYOUT, coarse_segment
+    from mocap_retrieval.schemas.signatures import coarse_bins, layout_of
+    from mocap_retrieval.transforms.coarse import coarse_layout, coarse_segment
 
     ids = np.arange(start, stop)
     src, rep = ids % n0, ids // n0
@@ -279,7 +282,7 @@ def _table_chunk(base_table, start, stop, n0):
     rng = np.random.default_rng(start)
     cols = {name: t.column(name) for name in t.column_names}
     segs = {}
-    for c, _ in COARSE_LAYOUT:
+    for c, _ in coarse_layout():
         rows = t.column(f"{c}_rows")
         valid = pc.is_valid(rows).to_numpy(zero_copy_only=False)
         col = t.column(f"{c}_features").combine_chunks()
@@ -292,13 +295,12 @@ def _table_chunk(base_table, start, stop, n0):
         vals[noisy, 1:] *= (1 + NOISE * rng.standard_normal((int(noisy.sum()), 21))).astype(np.float32)
         arr = pa.ListArray.from_arrays(pa.array(offs * 22, pa.int32()), pa.array(vals.reshape(-1)), mask=pa.array(~valid))
         cols[f"{c}_features"] = arr
-        seg = np.zeros((len(ids), COARSE_BINS[c] * 21), np.float32)
+        seg = np.zeros((len(ids), coarse_bins(c) * 21), np.float32)
         vi = np.flatnonzero(valid)
         if vi.size:
-            layout = "canonical" if c == "canonical" else "registered"
-            seg[vi] = coarse_segment(vals, np.concatenate([[0], np.cumsum(sizes[vi])]), layout, COARSE_BINS[c])
+            seg[vi] = coarse_segment(vals, np.concatenate([[0], np.cumsum(sizes[vi])]), layout_of(c), coarse_bins(c))
         segs[c] = (valid, seg)
-    parts = [np.where(segs[c][0][:, None], segs[c][1], np.nan) for c, _ in COARSE_LAYOUT]
+    parts = [np.where(segs[c][0][:, None], segs[c][1], np.nan) for c, _ in coarse_layout()]
     flat, offs = [], [0]
     full = np.concatenate(parts, axis=1)
     keep = np.isfinite(full)

@@ -40,12 +40,14 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import average_precision, cache_dir, cached_motion, cached_video_poses, default_shared  # noqa: E402
 
+from mocap_retrieval.schemas.signatures import config_names  # noqa: E402
+
 ACTORS = ("bd", "bk", "dg")
 QUERY_ACTORS = list(ACTORS)  # --actors: the folds (query actors) to run
 VIEWS = ("front", "back", "left", "right")
 METRIC = "learned"  # the default config with the index's learned metric (transforms/metric.py), fitted per fold
 CONFIGS = ["paper", "default", METRIC]  # --mirror appends the default config with RetrievalConfig.mirror toggled
-SIG_CONFIGS = ("paper", "generic", "canonical")
+SIG_CONFIGS = config_names()  # every registered signature configuration (schemas/signatures.py)
 _EXTRA_CONFIGS: dict = {}  # name -> RetrievalConfig for bench-only variants (--mirror)
 
 
@@ -61,7 +63,7 @@ def add_mirror_variant() -> str:
     """Register the default config with `mirror` toggled as an extra column; returns its name."""
     from dataclasses import replace
 
-    from mocap_retrieval.transforms.distance import RETRIEVAL_CONFIGS
+    from mocap_retrieval.transforms.retrieval import RETRIEVAL_CONFIGS
 
     d = RETRIEVAL_CONFIGS["default"]
     t = replace(d, name=f"default-mirror-{'on' if not d.mirror else 'off'}", mirror=not d.mirror)
@@ -150,7 +152,8 @@ class Fold:
     product's MetricScorer."""
 
     def __init__(self, actor, mocap, clips=None, noise_weights=(), shared=None, cache=None):
-        from mocap_retrieval.transforms.distance import RetrievalIndex, fit_normalization
+        from mocap_retrieval.transforms.normalization import fit_normalization
+        from mocap_retrieval.transforms.retrieval import RetrievalIndex
         from mocap_retrieval.transforms.metric import MetricScorer, calibration_factor, feature_matrix, fit_metric
         from mocap_retrieval.transforms.signature import Signature
 
@@ -180,7 +183,7 @@ class Fold:
                 self.scorers[noise_column(w)] = MetricScorer(m, self.index, "default")
 
     def distances(self, sigs, config):
-        from mocap_retrieval.transforms.distance import clip_distances
+        from mocap_retrieval.transforms.retrieval import clip_distances
 
         q = {k: v for k, v in sigs.items() if not isinstance(v, Exception)}
         if config in self.scorers:
@@ -190,10 +193,10 @@ class Fold:
     def ranked(self, sigs, config, k=None):
         """Labels of the index clips best first (None for incomparable ones); ValueError if the
         query has no comparable signature."""
-        from mocap_retrieval.transforms.distance import _order
+        from mocap_retrieval.transforms.distance import ranking_order
 
         d = self.distances(sigs, config)
-        order = _order(d, k)
+        order = ranking_order(d, k)
         return [self.labels[i] if np.isfinite(d[i]) else None for i in order]
 
     def ap(self, sigs, label, config) -> float:
@@ -311,7 +314,7 @@ def pose_diagnosis(videos, mocap_by_path):
 def feature_diagnosis(videos, mocap, mocap_by_path, folds):
     """Per canonical feature: mean |video - its source clip| / sigma against the same for two
     MoCap clips of the same class (other actors) and of different classes."""
-    from mocap_retrieval.transforms.distance import DEFAULT_WEIGHTS
+    from mocap_retrieval.transforms.retrieval import DEFAULT_WEIGHTS
     from mocap_retrieval.transforms.signature import FEATURE_NAMES, Signature
 
     gap, same, diff = [], [], []
@@ -403,7 +406,7 @@ def pair_diagnosis(videos, mocap_by_path, folds, top=12):
     """Per canonical pair: mean weighted default-config cost (sum_l W_l |f_q - f_k| / sigma_l) of a video
     against its own source clip, against the same for source clip vs same-class MoCap of other actors."""
     from mocap_retrieval.transforms.canonical import CANONICAL_POINTS
-    from mocap_retrieval.transforms.distance import DEFAULT_WEIGHTS
+    from mocap_retrieval.transforms.retrieval import DEFAULT_WEIGHTS
     from mocap_retrieval.transforms.signature import Signature
 
     w = np.asarray(DEFAULT_WEIGHTS)

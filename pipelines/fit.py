@@ -32,7 +32,7 @@ from collections import Counter
 
 from apache_beam.io.filesystems import FileSystems
 
-from mocap_retrieval.transforms.distance import DEFAULT_WEIGHTS, PAPER_WEIGHTS, resolve_config
+from mocap_retrieval.transforms.retrieval import DEFAULT_WEIGHTS, PAPER_WEIGHTS, resolve_config
 from mocap_retrieval.transforms.rows import lookup_label, signature_from_row
 from mocap_retrieval.transforms.signature import FEATURE_NAMES, SIGNATURE_FORMAT_VERSION
 from mocap_retrieval.transforms.weights import DEFAULT_GRID, fit_weights

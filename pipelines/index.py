@@ -139,7 +139,7 @@ def write_normalization(stage: str, generation: str, metric: str = "none") -> di
     as metric-<generation>.npz, when the labels cover enough classes."""
     import json
 
-    from mocap_retrieval.transforms.distance import normalization_from_tables
+    from mocap_retrieval.transforms.normalization import normalization_from_tables
 
     files = tables.list_paths(FileSystems.join(stage, "signatures-*.parquet"))
     norm = normalization_from_tables(files, open_file=FileSystems.open)

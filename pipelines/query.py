@@ -11,7 +11,7 @@ import apache_beam as beam
 from apache_beam.io.filesystems import FileSystems
 from apache_beam.options.pipeline_options import PipelineOptions
 
-from mocap_retrieval.transforms.distance import resolve_config
+from mocap_retrieval.transforms.retrieval import resolve_config
 from mocap_retrieval.transforms.index import ERROR
 from mocap_retrieval.transforms.motion import Limits
 from mocap_retrieval.transforms.query import RESULT, QueriesFromFiles, RankQueries

@@ -6,24 +6,24 @@ import numpy as np
 import pytest
 
 from mocap_retrieval.transforms.distance import (
-    DEFAULT_WEIGHTS,
     HISTOGRAM_MIN_INTERSECTION,
-    PAPER_WEIGHTS,
-    RETRIEVAL_CONFIGS,
     PackedSignatures,
-    RetrievalIndex,
-    clip_distances,
     distances,
     feature_distances,
     feature_scale,
-    fit_normalization,
     histogram_distance,
-    load_normalization,
-    pack_rows,
-    rank,
-    save_normalization,
     signature_distance,
     top_k,
+)
+from mocap_retrieval.transforms.normalization import fit_normalization, load_normalization, save_normalization
+from mocap_retrieval.transforms.retrieval import (
+    DEFAULT_WEIGHTS,
+    PAPER_WEIGHTS,
+    RETRIEVAL_CONFIGS,
+    RetrievalIndex,
+    clip_distances,
+    pack_rows,
+    rank,
 )
 from mocap_retrieval.transforms.signature import N_FEATURES, SIGNATURE_FORMAT_VERSION, Signature
 

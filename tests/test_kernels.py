@@ -167,7 +167,8 @@ def test_registered_distance_compiled_equals_numpy(monkeypatch, seed, window):
 
 @needs_numba
 def test_canonical_distance_compiled_equals_numpy(monkeypatch):
-    from mocap_retrieval.transforms.distance import DEFAULT_WEIGHTS, PackedSignatures, feature_scale
+    from mocap_retrieval.transforms.distance import PackedSignatures, feature_scale
+    from mocap_retrieval.transforms.retrieval import DEFAULT_WEIGHTS
 
     rng = np.random.default_rng(7)
     clips = [_random_sig(rng, 120, layout="canonical") for _ in range(300)]
@@ -193,7 +194,7 @@ def test_float32_precision_keeps_the_numpy_path(monkeypatch):
 def test_real_rankings_identical(monkeypatch, mocap_dir):
     """Paper (registered) and default (canonical + generic fallback) rankings of real clips."""
     from mocap_retrieval.transforms import read_motion
-    from mocap_retrieval.transforms.distance import RetrievalIndex, rank
+    from mocap_retrieval.transforms.retrieval import RetrievalIndex, rank
     from mocap_retrieval.transforms.signature import compute_signatures
 
     files = sorted(glob.glob(str(mocap_dir / "hdm05" / "bd" / "*.amc")))[:6] + sorted(glob.glob(str(mocap_dir / "cmu" / "*.bvh")))[:4]

@@ -11,7 +11,8 @@ from mocap_retrieval.pipelines.index import IndexJob, run_index
 from mocap_retrieval.pipelines.query import QueryJob, run_query
 from mocap_retrieval.transforms.coarse import COARSE_VERSION, DEFAULT_SHORTLIST
 from mocap_retrieval.transforms.shortlist import CoarseIndex, shortlist
-from mocap_retrieval.transforms.distance import distances, resolve_config
+from mocap_retrieval.transforms.distance import distances
+from mocap_retrieval.transforms.retrieval import resolve_config
 from mocap_retrieval.transforms.query import _candidates, query_from_row
 from mocap_retrieval.transforms.store import StoredIndex, read_tables, stored_coarse
 

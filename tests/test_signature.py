@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 
 from mocap_retrieval.transforms.motion import Motion, MotionError
+from mocap_retrieval.schemas.signatures import SIGNATURE_CONFIGS
 from mocap_retrieval.transforms.signature import (
     FEATURE_NAMES,
     N_FEATURES,
-    SIGNATURE_CONFIGS,
     compute_signature,
     resample,
 )

@@ -2,9 +2,9 @@
 
 Every clip gets one fixed-length vector per stored signature configuration, computed from its
 signature at index time and stored with the signature table (column `coarse_vector`, layout
-`COARSE_LAYOUT`, version `COARSE_VERSION` in the field's metadata). A query is scored against all
+`coarse_layout()`: one segment per registered configuration, schemas/signatures.py, version `COARSE_VERSION` in the field's metadata). A query is scored against all
 coarse vectors first (a weighted L1, vectorised, float32); the exact distance
-(`distance.clip_distances`) is then computed on the K best candidates only (the shortlist).
+(`retrieval.clip_distances`) is then computed on the K best candidates only (the shortlist).
 
 Segments (features 1..21 only: feature 0, `s`, is never compared as a feature):
 - registered layouts ("paper", "generic", rows in ascending s): the s-ordered rows cut into
@@ -24,7 +24,7 @@ W_0 * D_H when the configuration uses the histogram (D_H is cheap and exact).
 
 Shortlist (`transforms/shortlist.py`, which also needs the exact distance): the candidate clips (exclusions applied) fall into two groups, the clips
 scored with the primary signature and those scored with the fallback one (see
-`distance.clip_distances`; their coarse distances are not on one scale); each group gets its
+`retrieval.clip_distances`; their coarse distances are not on one scale); each group gets its
 share of K in proportion to its size (at least the top-k asked for) and contributes its best
 coarse distances (ties by position). Exact distances on the shortlist, then the usual ranking.
 So whenever the true top-k of every group is inside its shortlist -- in particular whenever
@@ -37,13 +37,13 @@ from typing import Mapping
 
 import numpy as np
 
-from ..schemas.tables import COARSE_FORMAT_VERSION, SIGNATURE_CONFIG_NAMES
+from ..schemas.signatures import coarse_bins, config_names
+from ..schemas.tables import COARSE_FORMAT_VERSION
 from .signature import N_FEATURES, Signature
 
 __all__ = [
     "COARSE_VERSION",
-    "COARSE_BINS",
-    "COARSE_LAYOUT",
+    "coarse_layout",
     "DEFAULT_SHORTLIST",
     "coarse_segment",
     "coarse_vector",
@@ -51,10 +51,7 @@ __all__ = [
 ]
 
 COARSE_VERSION = COARSE_FORMAT_VERSION
-COARSE_BINS = {"paper": 16, "generic": 16, "canonical": 16}
 _L = N_FEATURES - 1  # features 1..21
-COARSE_LAYOUT = tuple((c, COARSE_BINS[c] * _L) for c in SIGNATURE_CONFIG_NAMES)  # (config, length), in order
-COARSE_LENGTH = sum(n for _, n in COARSE_LAYOUT)
 # Default K of --shortlist when a job asks for the coarse stage without a number (bench/scale.py
 # measures recall@10 against exact search for it).
 DEFAULT_SHORTLIST = 200
@@ -113,16 +110,22 @@ def coarse_segment(features: np.ndarray, offsets: np.ndarray, layout: str, bins:
     return out
 
 
+def coarse_layout() -> tuple[tuple[str, int], ...]:
+    """((config, segment length), ...) of the `coarse_vector` column, in the registry's order
+    (bins per configuration: schemas/signatures.py `coarse_bins`)."""
+    return tuple((c, coarse_bins(c) * _L) for c in config_names())
+
+
 def coarse_vector(signatures: Mapping[str, object]) -> list[float] | None:
-    """The `coarse_vector` column of one clip: the segments of COARSE_LAYOUT of the
+    """The `coarse_vector` column of one clip: the segments of `coarse_layout()` of the
     configurations the clip has a signature of (its non-null `<config>_rows`), concatenated in
     that order (no NaN placeholders, so rows compare equal); None if it has none at all."""
     parts = []
-    for config, _ in COARSE_LAYOUT:
+    for config, _ in coarse_layout():
         sig = signatures.get(config)
         if isinstance(sig, Signature):
             f = np.asarray(sig.features, dtype=np.float32)
-            parts.append(coarse_segment(f, np.array([0, f.shape[0]]), sig.layout, COARSE_BINS[config])[0])
+            parts.append(coarse_segment(f, np.array([0, f.shape[0]]), sig.layout, coarse_bins(config))[0])
     return np.concatenate(parts).tolist() if parts else None
 
 
@@ -131,13 +134,14 @@ def split_coarse(flat_values: np.ndarray, row_offsets: np.ndarray, present: Mapp
     float32, NaN rows where the clip has no such signature}; present[config]: bool [n] (the
     non-null `<config>_rows`). None when the lengths do not fit the layout."""
     n = row_offsets.size - 1
+    layout = coarse_layout()
     lengths = np.zeros(n, np.int64)
-    for config, length in COARSE_LAYOUT:
+    for config, length in layout:
         lengths += length * present[config].astype(np.int64)
     if not np.array_equal(np.diff(row_offsets), lengths):
         return None
     out, start = {}, row_offsets[:-1].astype(np.int64).copy()
-    for config, length in COARSE_LAYOUT:
+    for config, length in layout:
         seg = np.full((n, length), np.nan, np.float32)
         has = np.flatnonzero(present[config])
         if has.size:

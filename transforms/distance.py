@@ -40,99 +40,52 @@ scores one query against all N clips with array operations over chunks of clips 
 per clip): the window search is one `searchsorted` on (clip, s) keys, the window is scanned as
 2w+1 shifted gathers. Arithmetic is float64 throughout.
 
-Named retrieval configurations (`RETRIEVAL_CONFIGS`, see `RetrievalConfig`): "paper" and
-"default"; `RetrievalIndex` + `rank` apply them, with the per-feature scales and the
-generic->canonical calibration kept in a normalization JSON (`fit_normalization`,
-`save_normalization`, `load_normalization`).
+This module is the kernel only. Weights, named retrieval configurations and the index that
+applies them: transforms/retrieval.py; the per-feature scales of a stored table, the calibration
+and the normalization file: transforms/normalization.py.
 """
 
 from __future__ import annotations
 
-import json
-import os
-from dataclasses import dataclass, field, replace
-from typing import Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Sequence
 
 import numpy as np
 
 from . import _kernels
-from .signature import FEATURE_NAMES, N_FEATURES, SIGNATURE_FORMAT_VERSION, Signature
+from .signature import N_FEATURES, Signature
 
 __all__ = [
     "HISTOGRAM_MIN_INTERSECTION",
-    "NORMALIZATION_FORMAT_VERSION",
-    "DEFAULT_WEIGHTS",
-    "PAPER_WEIGHTS",
+    "SCALE_FLOOR",
     "PackedSignatures",
-    "RetrievalConfig",
-    "RETRIEVAL_CONFIGS",
-    "RetrievalIndex",
     "histogram_distance",
     "signature_distance",
     "distances",
     "feature_distances",
     "top_k",
-    "pack_rows",
+    "ranking_order",
     "feature_scale",
-    "fit_normalization",
-    "save_normalization",
-    "load_normalization",
-    "package_version",
-    "rank",
-    "clip_distances",
-    "resolve_config",
+    "floored_scale",
+    "check_weights",
+    "check_scale",
+    "check_precision",
     "mirror_permutation",
 ]
 
 HISTOGRAM_MIN_INTERSECTION = 1e-3  # D_H <= 1 / 1e-3 - 1 = 999
-NORMALIZATION_FORMAT_VERSION = "mocap-normalization/1"
 S_ORDER_TOLERANCE = 1e-6  # larger inversions of s in a registered signature are an error
 SCALE_FLOOR = 1e-9  # a feature whose std over the index is below this gets scale 1 (see feature_scale)
 _CHUNK_ELEMENTS = 1 << 18  # elements of the largest temporary per chunk (2 MiB in float64)
 
 
-def package_version() -> str:
-    try:
-        from importlib.metadata import version
-
-        return version("mocap-retrieval")
-    except Exception:  # not installed (e.g. run from a source tree)
-        return "0+unknown"
-
-
 # --------------------------------------------------------------------------------------------
-# Weights. Index 0 weights the histogram term D_H, 1..21 the kinematic statistics (FEATURE_NAMES).
+# Inputs: weights W (index 0 weights the histogram term D_H, 1..21 the kinematic statistics,
+# FEATURE_NAMES; None = all 1, D as written) and scales sigma.
 
-PAPER_WEIGHTS = (1.0,) * N_FEATURES
-
-
-def _weights_by_name(values: Mapping[str, float]) -> tuple[float, ...]:
-    w = np.zeros(N_FEATURES)
-    for name, v in values.items():
-        w[FEATURE_NAMES.index(name)] = v
-    return tuple(float(x) for x in w)
-
-
-# Starting point for the default configuration: the coordinate-search result of FINDINGS.md
-# ("best combination", step 6; fitted on HDM05 bd, bk, dg, canonical layout, CV(d) in the d_mean
-# slot, std scale, no histogram). They are the research prototype's numbers, not ours: they must
-# be re-fitted with our own `fit-weights` job (transforms/weights.py) on training data only, and
-# the fitted values replace these through RetrievalConfig.with_weights / the weights JSON.
-DEFAULT_WEIGHTS = _weights_by_name(
-    {
-        "s": 0.0,
-        "v1_mean": 0.0, "v1_std": 0.25, "v1_skew": 0.0,
-        "a1_mean": 1.0, "a1_std": 0.5, "a1_skew": 0.5,
-        "d_mean": 4.0, "d_std": 4.0, "d_skew": 4.0,  # d_mean holds CV(d) = std(d)/mean(d) here
-        "v2_mean": 0.0, "v2_std": 0.5, "v2_skew": 0.0,
-        "a2_mean": 2.0, "a2_std": 2.0, "a2_skew": 0.5,
-        "v3_mean": 0.25, "v3_std": 1.0, "v3_skew": 2.0,
-        "a3_mean": 0.0, "a3_std": 0.0, "a3_skew": 1.0,
-    }
-)
-
-
-def _check_weights(weights) -> np.ndarray:
+def check_weights(weights) -> np.ndarray:
+    if weights is None:
+        return np.ones(N_FEATURES)
     w = np.asarray(weights, dtype=np.float64).reshape(-1)
     if w.shape != (N_FEATURES,):
         raise ValueError(f"weights must have {N_FEATURES} values, not {w.shape[0]}")
@@ -141,13 +94,33 @@ def _check_weights(weights) -> np.ndarray:
     return w
 
 
-def _check_scale(scale) -> np.ndarray:
+def check_scale(scale) -> np.ndarray:
     if scale is None:
         return np.ones(N_FEATURES)
     s = np.asarray(scale, dtype=np.float64).reshape(-1)
     if s.shape != (N_FEATURES,) or not np.all(np.isfinite(s)) or np.any(s <= 0):
         raise ValueError(f"scale must be {N_FEATURES} finite positive values")
     return s
+
+
+def feature_scale(packed_or_signatures) -> np.ndarray:
+    """sigma [22]: the standard deviation (ddof 0) of each feature over all index rows.
+
+    FINDINGS.md: std beat MAD and no scaling. A feature whose std is below 1e-9 (constant over
+    the index, e.g. a degenerate test index) gets scale 1 rather than a division by ~0: it then
+    carries only the query's raw deviation."""
+    if isinstance(packed_or_signatures, PackedSignatures):
+        feats = packed_or_signatures.features
+    else:
+        feats = np.concatenate([np.asarray(s.features) for s in packed_or_signatures], axis=0)
+    return floored_scale(np.asarray(feats, dtype=np.float64).std(axis=0))
+
+
+def floored_scale(std) -> np.ndarray:
+    """The rule sigma_l = std_l, or 1 where std_l is not finite or below SCALE_FLOOR (shared by
+    `feature_scale` and the streamed scales of a stored table, transforms/normalization.py)."""
+    std = np.asarray(std, dtype=np.float64)
+    return np.where(np.isfinite(std) & (std > SCALE_FLOOR), std, 1.0)
 
 
 # --------------------------------------------------------------------------------------------
@@ -366,15 +339,15 @@ def _nearest_first(sorted_s: np.ndarray, pos: np.ndarray, lo_bound: np.ndarray, 
 
 
 def _split_weights(weights, scale, histogram: bool):
-    w = _check_weights(weights)
-    sigma = _check_scale(scale)
+    w = check_weights(weights)
+    sigma = check_scale(scale)
     active = np.flatnonzero(w[1:] > 0) + 1
     mult = w[active] / sigma[active]
     w_hist = float(w[0]) if histogram else 0.0
     return w, sigma, active, mult, w_hist
 
 
-def _precision(precision: str):
+def check_precision(precision: str):
     if precision not in ("float64", "float32"):
         raise ValueError("precision must be 'float64' or 'float32'")
     return np.float64 if precision == "float64" else np.float32
@@ -578,7 +551,7 @@ def distances(
     query: Signature,
     packed: PackedSignatures,
     *,
-    weights=PAPER_WEIGHTS,
+    weights=None,
     scale=None,
     window: int = 7,
     histogram: bool = True,
@@ -593,7 +566,7 @@ def distances(
     mirror: canonical layout (registration=False) only: min over the query and its left/right
     mirror (ignored for registered signatures, and where `mirror_permutation` is None)."""
     w, sigma, active, mult, w_hist = _split_weights(weights, scale, histogram)
-    dtype = _precision(precision)
+    dtype = check_precision(precision)
     qw, qs = _query_arrays(query, active, mult, dtype)
     xw = packed._weighted(active, mult, dtype)
     if registration:
@@ -623,7 +596,7 @@ def feature_distances(
     query: Signature,
     packed: PackedSignatures,
     *,
-    weights=PAPER_WEIGHTS,
+    weights=None,
     scale=None,
     window: int = 7,
     histogram: bool = True,
@@ -677,7 +650,7 @@ def signature_distance(
     q: Signature,
     k: Signature,
     *,
-    weights=PAPER_WEIGHTS,
+    weights=None,
     scale=None,
     window: int = 7,
     histogram: bool = True,
@@ -692,7 +665,7 @@ def signature_distance(
     )
 
 
-def _order(d: np.ndarray, k: int | None = None) -> np.ndarray:
+def ranking_order(d: np.ndarray, k: int | None = None) -> np.ndarray:
     """Ascending distance, ties by index (NaN treated as +inf)."""
     d = np.where(np.isnan(d), np.inf, d)
     n = d.size
@@ -710,395 +683,5 @@ def _order(d: np.ndarray, k: int | None = None) -> np.ndarray:
 def top_k(query: Signature, packed: PackedSignatures, k: int, **kw) -> tuple[np.ndarray, np.ndarray]:
     """The k nearest clips: (positions in `packed`, distances), ascending, ties by position."""
     d = distances(query, packed, **kw)
-    idx = _order(d, k)
+    idx = ranking_order(d, k)
     return idx, d[idx]
-
-
-def pack_rows(rows: Sequence[Mapping], config: str) -> tuple[PackedSignatures | None, np.ndarray]:
-    """Signature-table row dicts -> (PackedSignatures of `config`, indices of the rows kept).
-    Rows without that configuration are skipped; (None, []) if no row has it."""
-    from .rows import signature_from_row
-
-    sigs, kept = [], []
-    for i, row in enumerate(rows):
-        sig = signature_from_row(row, config)
-        if sig is not None:
-            sigs.append(sig)
-            kept.append(i)
-    kept = np.asarray(kept, dtype=np.int64)
-    if not sigs:
-        return None, kept
-    return PackedSignatures.from_signatures(sigs), kept
-
-
-# --------------------------------------------------------------------------------------------
-# Normalisation
-
-
-def feature_scale(packed_or_signatures) -> np.ndarray:
-    """sigma [22]: the standard deviation (ddof 0) of each feature over all index rows.
-
-    FINDINGS.md: std beat MAD and no scaling. A feature whose std is below 1e-9 (constant over
-    the index, e.g. a degenerate test index) gets scale 1 rather than a division by ~0: it then
-    carries only the query's raw deviation."""
-    if isinstance(packed_or_signatures, PackedSignatures):
-        feats = packed_or_signatures.features
-    else:
-        feats = np.concatenate([np.asarray(s.features) for s in packed_or_signatures], axis=0)
-    std = np.asarray(feats, dtype=np.float64).std(axis=0)
-    return np.where(np.isfinite(std) & (std > SCALE_FLOOR), std, 1.0)
-
-
-def save_normalization(path: str, data: Mapping) -> None:
-    """Write the normalization dict as JSON, adding format / package / signature versions."""
-    out = dict(data)
-    out["format"] = NORMALIZATION_FORMAT_VERSION
-    out.setdefault("mocap_retrieval_version", package_version())
-    out.setdefault("signature_version", SIGNATURE_FORMAT_VERSION)
-    out.setdefault("feature_names", list(FEATURE_NAMES))
-    tmp = f"{path}.tmp-{os.getpid()}"
-    with open(tmp, "w", encoding="utf-8") as fh:
-        json.dump(_jsonable(out), fh, indent=1, sort_keys=True, allow_nan=False)
-        fh.write("\n")
-    os.replace(tmp, path)
-
-
-def load_normalization(path: str) -> dict:
-    """Read a normalization JSON; raises ValueError on a different format or signature version."""
-    with open(path, encoding="utf-8") as fh:
-        data = json.load(fh)
-    if data.get("format") != NORMALIZATION_FORMAT_VERSION:
-        raise ValueError(f"{path}: normalization format {data.get('format')!r}, expected {NORMALIZATION_FORMAT_VERSION!r}")
-    if data.get("signature_version") != SIGNATURE_FORMAT_VERSION:
-        raise ValueError(
-            f"{path}: made for signatures {data.get('signature_version')!r}, these are {SIGNATURE_FORMAT_VERSION!r}"
-        )
-    return data
-
-
-def _jsonable(x):
-    if isinstance(x, Mapping):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return _jsonable(x.tolist())
-    if isinstance(x, (np.floating, float)):
-        v = float(x)
-        return v if np.isfinite(v) else None
-    if isinstance(x, (np.integer,)):
-        return int(x)
-    if isinstance(x, np.bool_):
-        return bool(x)
-    return x
-
-
-# --------------------------------------------------------------------------------------------
-# Named retrieval configurations
-
-
-@dataclass(frozen=True)
-class RetrievalConfig:
-    """How a query is scored against the index.
-
-    signature: the signature configuration compared (a column group of the signature table);
-    weights: 22 values (index 0 weights D_H); window: registration half-width w; histogram: use
-    D_H; registration: False only for the canonical layout (c(i) = i); mirror: canonical layout
-    only, D = min(D(q, k), D(mirror(q), k)) (module docstring; no effect on the registered
-    fallback, which has no point names).
-    fallback: where the query or a clip lacks the primary signature, compare this signature
-    configuration instead (with the fallback_* settings) and multiply its distance by the
-    calibration factor stored in the normalization (key calibration[<config name>]), so both
-    kinds of distance share one ranking. None: such clips get distance +inf (ranked last).
-    """
-
-    name: str
-    signature: str
-    weights: tuple[float, ...]
-    window: int = 7
-    histogram: bool = True
-    registration: bool = True
-    fallback: str | None = None
-    fallback_weights: tuple[float, ...] | None = None
-    fallback_window: int = 7
-    fallback_histogram: bool = False
-    fallback_registration: bool = True
-    precision: str = "float64"  # per-row cost arithmetic, see distances()
-    # Off in "default": on the development data it lowered P1 (HDM05 leave-one-actor-out) macro
-    # MAP 0.944 -> 0.931 and P2 0.626 -> 0.625 (bench/retrieval_quality.py --mirror): each
-    # HDM05 class there has one handedness only (kick = kickLFront, grabHighR, ...) and UTD keeps
-    # swipe_left / swipe_right apart. Note: the coarse shortlist (coarse.py) bounds the unmirrored
-    # distance only, so a mirrored configuration needs exact search or a mirrored coarse stage.
-    mirror: bool = False
-    notes: str = ""
-
-    def __post_init__(self):
-        _precision(self.precision)
-        _check_weights(self.weights)
-        if self.fallback_weights is not None:
-            _check_weights(self.fallback_weights)
-
-    def with_weights(self, weights, fallback_weights=None) -> "RetrievalConfig":
-        fw = self.fallback_weights if fallback_weights is None else tuple(float(x) for x in fallback_weights)
-        return replace(self, weights=tuple(float(x) for x in _check_weights(weights)), fallback_weights=fw)
-
-    def primary_kwargs(self) -> dict:
-        return dict(weights=self.weights, window=self.window, histogram=self.histogram,
-                    registration=self.registration, precision=self.precision,
-                    mirror=self.mirror and not self.registration)
-
-    def fallback_kwargs(self) -> dict:
-        return dict(weights=self.fallback_weights if self.fallback_weights is not None else self.weights,
-                    window=self.fallback_window, histogram=self.fallback_histogram,
-                    registration=self.fallback_registration, precision=self.precision)
-
-    def to_dict(self) -> dict:
-        return _jsonable(self.__dict__)
-
-
-RETRIEVAL_CONFIGS: dict[str, RetrievalConfig] = {
-    "paper": RetrievalConfig(
-        "paper", signature="paper", weights=PAPER_WEIGHTS, window=7, histogram=True, registration=True,
-        notes="METHOD.md section 3 as written: D_H + 21 features, registration w = 7, all weights 1, std scale",
-    ),
-    "default": RetrievalConfig(
-        "default", signature="canonical", weights=DEFAULT_WEIGHTS, window=0, histogram=False, registration=False,
-        fallback="generic", fallback_weights=DEFAULT_WEIGHTS, fallback_window=7, fallback_histogram=False,
-        notes="canonical pairs (no registration, no histogram, CV(d)); generic signature with registration "
-              "w = 7, calibrated onto the canonical scale, where a side has no canonical signature",
-    ),
-}
-
-
-def resolve_config(config: str | RetrievalConfig) -> RetrievalConfig:
-    if isinstance(config, RetrievalConfig):
-        return config
-    try:
-        return RETRIEVAL_CONFIGS[config]
-    except KeyError:
-        raise ValueError(f"unknown retrieval config {config!r}; known: {sorted(RETRIEVAL_CONFIGS)}") from None
-
-
-class RetrievalIndex:
-    """The stored clips, packed once per signature configuration.
-
-    packed[c]: PackedSignatures of the clips that have configuration c; members[c]: their
-    positions (0..n-1, the order of the rows given). scales[c]: sigma of c (from the
-    normalization if given, else computed from these clips)."""
-
-    def __init__(self, n: int, packed: dict, members: dict, normalization: dict | None = None,
-                 clip_ids: Sequence[str] | None = None):
-        self.n = int(n)
-        self.packed = packed
-        self.members = members
-        self.normalization = dict(normalization or {})
-        self.clip_ids = list(clip_ids) if clip_ids is not None else None
-        self._has = {c: np.isin(np.arange(self.n), m) for c, m in members.items()}
-        self._subsets: dict = {}
-        scales = dict(self.normalization.get("scale", {}))
-        self.scales = {}
-        for c, p in packed.items():
-            self.scales[c] = _check_scale(scales[c]) if c in scales else feature_scale(p)
-
-    @classmethod
-    def from_rows(cls, rows: Sequence[Mapping], configs=("paper", "generic", "canonical"),
-                  normalization: dict | None = None) -> "RetrievalIndex":
-        packed, members = {}, {}
-        for c in configs:
-            p, kept = pack_rows(rows, c)
-            if p is not None:
-                packed[c], members[c] = p, kept
-        return cls(len(rows), packed, members, normalization, [r.get("clip_id") for r in rows])
-
-    @classmethod
-    def from_signatures(cls, signatures: Sequence[Mapping[str, Signature | None]],
-                        normalization: dict | None = None, clip_ids=None) -> "RetrievalIndex":
-        """signatures: one {config: Signature or None} per clip."""
-        configs = sorted({c for d in signatures for c, s in d.items() if isinstance(s, Signature)})
-        packed, members = {}, {}
-        for c in configs:
-            kept = [i for i, d in enumerate(signatures) if isinstance(d.get(c), Signature)]
-            packed[c] = PackedSignatures.from_signatures([signatures[i][c] for i in kept])
-            members[c] = np.asarray(kept, dtype=np.int64)
-        return cls(len(signatures), packed, members, normalization, clip_ids)
-
-    def has(self, config: str) -> np.ndarray:
-        return self._has.get(config, np.zeros(self.n, dtype=bool))
-
-    def restricted(self, config: str, clips: np.ndarray) -> tuple[PackedSignatures, np.ndarray]:
-        """The packed signatures of `config` for the clips (positions) in `clips` that have it."""
-        key = (config, clips.tobytes())
-        if key not in self._subsets:
-            members = self.members[config]
-            sel = np.flatnonzero(np.isin(members, clips))
-            self._subsets[key] = (self.packed[config].subset(sel), members[sel])
-        return self._subsets[key]
-
-    def calibration(self, config: RetrievalConfig) -> float:
-        cal = self.normalization.get("calibration", {}).get(config.name)
-        if cal is None or cal.get("factor") is None:
-            return 1.0
-        return float(cal["factor"])
-
-
-def query_signature_pair(query_signatures: Mapping[str, Signature | None], cfg: RetrievalConfig):
-    """(primary, fallback) signatures of a query under `cfg` (None where absent); ValueError if
-    it has neither."""
-    q_main = query_signatures.get(cfg.signature)
-    q_fb = query_signatures.get(cfg.fallback) if cfg.fallback else None
-    q_main = q_main if isinstance(q_main, Signature) else None
-    q_fb = q_fb if isinstance(q_fb, Signature) else None
-    if q_main is None and q_fb is None:
-        raise ValueError(f"the query has neither a {cfg.signature!r} nor a fallback signature")
-    return q_main, q_fb
-
-
-def clip_distances(query_signatures: Mapping[str, Signature | None], index: RetrievalIndex,
-                   config: str | RetrievalConfig = "default") -> np.ndarray:
-    """D(query, clip) for every clip of the index, float64 [n]; +inf where no signature pair is
-    comparable. The primary signature is used wherever both sides have it; the fallback (times
-    the calibration factor) for the clips that lack it, or for all clips if the query lacks it.
-    Two packed sets and masks, no loop over clips."""
-    cfg = resolve_config(config)
-    out = np.full(index.n, np.inf)
-    q_main, q_fb = query_signature_pair(query_signatures, cfg)
-    if q_main is not None and cfg.signature in index.packed:
-        members = index.members[cfg.signature]
-        out[members] = distances(q_main, index.packed[cfg.signature], scale=index.scales[cfg.signature],
-                                 **cfg.primary_kwargs())
-        need = np.flatnonzero(~index.has(cfg.signature))
-    else:
-        need = np.arange(index.n)
-    if q_fb is not None and need.size and cfg.fallback in index.packed:
-        factor = index.calibration(cfg)
-        if need.size == index.n:
-            packed, members = index.packed[cfg.fallback], index.members[cfg.fallback]
-        else:
-            packed, members = index.restricted(cfg.fallback, need)
-        if members.size:
-            out[members] = factor * distances(q_fb, packed, scale=index.scales[cfg.fallback],
-                                              **cfg.fallback_kwargs())
-    return out
-
-
-def rank(query_signatures: Mapping[str, Signature | None], index: RetrievalIndex,
-         config: str | RetrievalConfig = "default", k: int | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """(order, distances): clip positions best first and their distances (distances[r] belongs to
-    clip order[r]); all n clips, or the first k. Ties keep index order; +inf (incomparable) last."""
-    d = clip_distances(query_signatures, index, config)
-    order = _order(d, k)
-    return order, d[order]
-
-
-def fit_normalization(index: RetrievalIndex, configs: Iterable[str | RetrievalConfig] = ("paper", "default"),
-                      max_calibration_clips: int = 100) -> dict:
-    """Per-feature scales of every packed signature configuration, and for each retrieval config
-    with a fallback the calibration factor: median(primary D) / median(fallback D) over the pairs
-    (a < b) of up to `max_calibration_clips` index clips that have both signatures (chosen evenly
-    spaced in index order, so deterministic). Returns the dict `save_normalization` writes."""
-    scales = {c: feature_scale(p) for c, p in index.packed.items()}
-    norm = {
-        "scale": {c: s.tolist() for c, s in scales.items()},
-        "n_clips": {c: int(p.n) for c, p in index.packed.items()},
-        "n_index_clips": index.n,
-        "scale_method": "std over all index rows (ddof 0); < 1e-9 -> 1",
-        "calibration": {},
-    }
-    tmp = RetrievalIndex(index.n, index.packed, index.members, {"scale": norm["scale"]}, index.clip_ids)
-    for config in configs:
-        cfg = resolve_config(config)
-        if not cfg.fallback:
-            continue
-        entry = {"primary": cfg.signature, "fallback": cfg.fallback, "factor": None, "n_pairs": 0,
-                 "method": "median(primary distance) / median(fallback distance) over index pairs having both"}
-        if cfg.signature in index.packed and cfg.fallback in index.packed:
-            both = np.flatnonzero(index.has(cfg.signature) & index.has(cfg.fallback))
-            if both.size > max_calibration_clips:
-                both = both[np.linspace(0, both.size - 1, max_calibration_clips).round().astype(np.int64)]
-            if both.size >= 2:
-                p_main, _ = tmp.restricted(cfg.signature, both)
-                p_fb, _ = tmp.restricted(cfg.fallback, both)
-                d_main, d_fb = [], []
-                for a in range(both.size - 1):
-                    rest = np.arange(a + 1, both.size)
-                    dm = distances(p_main.signature(a), p_main, scale=tmp.scales[cfg.signature],
-                                   **cfg.primary_kwargs())
-                    df = distances(p_fb.signature(a), p_fb, scale=tmp.scales[cfg.fallback],
-                                   **cfg.fallback_kwargs())
-                    d_main.append(dm[rest])
-                    d_fb.append(df[rest])
-                d_main, d_fb = np.concatenate(d_main), np.concatenate(d_fb)
-                med_m, med_f = float(np.median(d_main)), float(np.median(d_fb))
-                entry.update(n_pairs=int(d_main.size), median_primary=med_m, median_fallback=med_f,
-                             factor=(med_m / med_f) if med_f > 0 else None)
-        norm["calibration"][cfg.name] = entry
-    return norm
-
-
-def normalization_from_tables(signature_files: Sequence[str], open_file=None, configs=("paper", "default"),
-                              max_calibration_clips: int = 40) -> dict:
-    """`fit_normalization` for a stored signature table of any size: per-feature scales stream
-    over the Parquet files (sums of x and x^2, one file in memory at a time); the calibration uses
-    the first `max_calibration_clips` clips (by clip id) that have both signatures (40 clips =
-    780 pairs: a stable median, and a few seconds of registered distances at index time)."""
-    import pyarrow.compute as pc
-    import pyarrow.parquet as pq
-
-    open_file = open_file or (lambda p: open(p, "rb"))
-    sums: dict = {}
-    sample: list = []
-    for path in signature_files:
-        with open_file(path) as f:
-            table = pq.ParquetFile(f, pre_buffer=False).read(use_threads=False)  # no Arrow pool threads left at exit
-        for c in ("paper", "generic", "canonical"):
-            col = f"{c}_features"
-            if col not in table.column_names:
-                continue
-            flat = pc.list_flatten(table.column(col)).to_numpy(zero_copy_only=False).astype(np.float64)
-            if flat.size == 0:
-                continue
-            x = flat.reshape(-1, N_FEATURES)
-            s = sums.setdefault(c, [np.zeros(N_FEATURES), np.zeros(N_FEATURES), 0, 0])
-            s[0] += x.sum(axis=0)
-            s[1] += (x * x).sum(axis=0)
-            s[2] += x.shape[0]
-            s[3] += int(pc.sum(pc.is_valid(table.column(f"{c}_rows"))).as_py() or 0)
-        both = table.filter(pc.and_(pc.is_valid(table.column("canonical_rows")), pc.is_valid(table.column("generic_rows"))))
-        both = both.sort_by([("clip_id", "ascending"), ("source_path", "ascending")]).slice(0, max_calibration_clips)
-        sample.extend(both.to_pylist())
-        sample.sort(key=lambda r: (r["clip_id"], r["source_path"]))
-        del sample[max_calibration_clips:]
-    scale = {}
-    for c, (s1, s2, n, _) in sums.items():
-        var = np.maximum(s2 / n - (s1 / n) ** 2, 0.0)
-        std = np.sqrt(var)
-        scale[c] = np.where(np.isfinite(std) & (std > SCALE_FLOOR), std, 1.0).tolist()
-    norm = {
-        "format": NORMALIZATION_FORMAT_VERSION,
-        "signature_version": SIGNATURE_FORMAT_VERSION,
-        "scale": scale,
-        "n_clips": {c: int(v[3]) for c, v in sums.items()},
-        "n_rows": {c: int(v[2]) for c, v in sums.items()},
-        "scale_method": "std over all index rows (ddof 0); < 1e-9 -> 1",
-        "calibration": {},
-    }
-    if len(sample) >= 2:
-        idx = RetrievalIndex.from_rows(sample, normalization={"scale": scale})
-        for config in configs:
-            cfg = resolve_config(config)
-            if not cfg.fallback or cfg.signature not in idx.packed or cfg.fallback not in idx.packed:
-                continue
-            p_main, p_fb = idx.packed[cfg.signature], idx.packed[cfg.fallback]
-            d_main, d_fb = [], []
-            for a in range(p_main.n - 1):
-                dm = distances(p_main.signature(a), p_main, scale=idx.scales[cfg.signature], **cfg.primary_kwargs())
-                df = distances(p_fb.signature(a), p_fb, scale=idx.scales[cfg.fallback], **cfg.fallback_kwargs())
-                d_main.append(dm[a + 1:])
-                d_fb.append(df[a + 1:])
-            med_m, med_f = float(np.median(np.concatenate(d_main))), float(np.median(np.concatenate(d_fb)))
-            norm["calibration"][cfg.name] = {
-                "primary": cfg.signature, "fallback": cfg.fallback, "n_pairs": int(sum(len(d) for d in d_main)),
-                "median_primary": med_m, "median_fallback": med_f, "factor": (med_m / med_f) if med_f > 0 else None,
-                "method": "median(primary distance) / median(fallback distance) over index pairs having both",
-            }
-    return norm

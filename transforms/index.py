@@ -25,7 +25,7 @@ import apache_beam as beam
 from apache_beam.io.filesystems import FileSystems
 from apache_beam.metrics import Metrics
 
-from ..schemas import ERROR_SCHEMA, SIGNATURE_SCHEMA, schema_with_metadata
+from ..schemas import ERROR_SCHEMA, schema_with_metadata, signature_schema
 from .motion import Limits, MotionError
 from .readers import format_for_name, is_archive_name, read_motion_bytes
 from .rows import LabelInfo, Provenance, content_hash, error_row, index_options, lookup_label, row_is_finite, signature_row
@@ -721,7 +721,7 @@ class WriteIndexTables(beam.PTransform):
         from ..schemas.tables import COARSE_FORMAT_VERSION
 
         sig_schema = schema_with_metadata(
-            SIGNATURE_SCHEMA, "signatures", signature_version=SIGNATURE_FORMAT_VERSION, coarse_version=COARSE_FORMAT_VERSION
+            signature_schema(), "signatures", signature_version=SIGNATURE_FORMAT_VERSION, coarse_version=COARSE_FORMAT_VERSION
         )
         err_schema = schema_with_metadata(ERROR_SCHEMA, "errors", signature_version=SIGNATURE_FORMAT_VERSION)
         specs = {

@@ -20,7 +20,7 @@ index one dot product per clip. Unlabelled clips are embedded by the same map (i
 of the signature only). Clips without a canonical signature (marker sets, unknown rigs) cannot
 be embedded: they are scored with the configuration's fallback distance times a calibration
 factor (median metric distance / median fallback distance over index pairs that have both,
-the same rule `distance.fit_normalization` uses for the canonical/generic pair).
+the same rule `normalization.calibrate` uses for the canonical/generic pair).
 
 Where it is stored: `metric-<generation>.npz` beside `normalization-<generation>.json` of the
 same generation (written through apache_beam FileSystems, so any Beam filesystem), with a format
@@ -369,9 +369,10 @@ def calibration_factor(metric: Metric, index, config="default", max_clips: int =
     """How fallback distances join the metric's scale: median(metric D) / median(the config's
     primary distance) over the pairs (a < b) of up to `max_clips` index clips that have the
     metric's signature (evenly spaced in index order: deterministic). The config's fallback
-    distance is already calibrated onto its primary scale (`distance.clip_distances`), so this
+    distance is already calibrated onto its primary scale (`retrieval.clip_distances`), so this
     one factor puts it on the metric's scale."""
-    from .distance import distances, resolve_config
+    from .distance import distances
+    from .retrieval import resolve_config
 
     cfg = resolve_config(config)
     sig = metric.signature
@@ -401,14 +402,14 @@ class MetricScorer:
 
     - query with the metric's signature: metric distance (1 - cosine) to the embedded clips;
       the other clips (no canonical signature) get the configuration's own distance
-      (`distance.clip_distances`: fallback, calibrated) times `factor` (metric.info
+      (`retrieval.clip_distances`: fallback, calibrated) times `factor` (metric.info
       ["calibration"], else computed on this index);
     - query without it: the configuration's own distances unchanged (the metric cannot embed
       it). The metric applies to configurations whose primary signature is the metric's
       ("default"); others (e.g. "paper") are scored as without a metric."""
 
     def __init__(self, metric: Metric, index, config="default"):
-        from .distance import resolve_config
+        from .retrieval import resolve_config
 
         self.metric, self.index, self.config = metric, index, resolve_config(config)
         sig = metric.signature
@@ -445,7 +446,7 @@ class MetricScorer:
         clips scored by the fallback distance are first narrowed to their coarse shortlist
         (transforms/coarse.py) among `keep`; embedded clips are always scored exactly (one dot
         product each: cheaper than the coarse stage)."""
-        from .distance import clip_distances
+        from .retrieval import clip_distances
 
         e = self.embed_query(query_signatures) if self.active else None
         if e is None:
@@ -477,7 +478,7 @@ class MetricScorer:
 def _config_distances(query_signatures, index, config, keep, shortlist, coarse, min_per_group) -> np.ndarray:
     """The configuration's own distances (as without a metric), optionally through the coarse
     shortlist among `keep` (+inf outside it)."""
-    from .distance import clip_distances
+    from .retrieval import clip_distances
 
     if not shortlist or coarse is None:
         return clip_distances(query_signatures, index, config)
@@ -508,7 +509,7 @@ def fit_metric_from_tables(signature_files: Sequence[str], open_file=None, norma
     import pyarrow.compute as pc
     import pyarrow.parquet as pq
 
-    from .distance import RetrievalIndex
+    from .retrieval import RetrievalIndex
     from .signature import N_FEATURES as NF
 
     open_file = open_file or (lambda p: open(p, "rb"))

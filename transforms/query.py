@@ -33,7 +33,8 @@ import apache_beam as beam
 import numpy as np
 from apache_beam.metrics import Metrics
 
-from .distance import RetrievalIndex, clip_distances, resolve_config
+from ..schemas.signatures import config_names
+from .retrieval import RetrievalIndex, clip_distances, resolve_config
 from .index import ERROR, SIGNATURE, IndexMotionFiles
 from .motion import MotionError
 from .rows import Provenance, error_row, signature_from_row
@@ -42,7 +43,6 @@ __all__ = ["Query", "QueriesFromFiles", "MotionsToQueries", "RankQueries", "RESU
 
 RESULT = "result"
 NAMESPACE = "mocap_retrieval.query"
-_CONFIGS = ("paper", "generic", "canonical")
 
 
 @dataclass(frozen=True, eq=False)
@@ -63,7 +63,7 @@ def query_from_row(row: dict) -> Query:
         clip_id=row["clip_id"],
         label=row.get("label"),
         performer=row.get("performer"),
-        signatures={c: signature_from_row(row, c) for c in _CONFIGS},
+        signatures={c: signature_from_row(row, c) for c in config_names()},
         provenance={k: row[k] for k in ("container_path", "container_size", "container_mtime", "container_hash") if k in row},
     )
 

@@ -15,7 +15,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..schemas import ERROR_SCHEMA, SIGNATURE_CONFIG_NAMES, SIGNATURE_SCHEMA
+from ..schemas.signatures import ROW_REQUIRES_ONE_OF, config_names, layout_of
+from ..schemas.tables import signature_schema
 from .motion import Motion, MotionError
 from .signature import N_FEATURES, SIGNATURE_FORMAT_VERSION, Signature, compute_signatures
 
@@ -189,17 +190,20 @@ def signature_row(
     provenance: Provenance,
     label: LabelInfo,
     indexed_at: datetime.datetime,
-    configs=SIGNATURE_CONFIG_NAMES,
+    configs=None,
 ) -> dict:
-    """One signature-table row; raises MotionError if no configuration yields a signature
-    that the default retrieval can use (paper and generic both fail)."""
+    """One signature-table row (a column group per registered configuration,
+    schemas/signatures.py; `configs`: the ones computed, None = all); raises MotionError if no
+    configuration yields a signature that the default retrieval can use
+    (`ROW_REQUIRES_ONE_OF`: paper and generic both fail)."""
     from .canonical import canonical_family
 
-    sigs = dict(compute_signatures(motion, configs))
+    names = config_names()
+    sigs = dict(compute_signatures(motion, names if configs is None else configs))
     for c, sig in list(sigs.items()):  # a NaN/inf signature never gets into a table
         if isinstance(sig, Signature) and not (np.all(np.isfinite(sig.features)) and np.all(np.isfinite(sig.histogram))):
             sigs[c] = MotionError("parse_error", f"{provenance.source_path}: non-finite values in the {c} signature (NaN or inf in the motion)")
-    usable = [c for c in ("paper", "generic") if c in sigs and not isinstance(sigs[c], MotionError)]
+    usable = [c for c in ROW_REQUIRES_ONE_OF if c in sigs and not isinstance(sigs[c], MotionError)]
     if not usable:
         first = next(v for v in sigs.values() if isinstance(v, MotionError))
         raise first
@@ -226,7 +230,7 @@ def signature_row(
         time_indexed=indexed_at,
         index_options=None,  # set by the index transforms (index_options())
     )
-    for c in SIGNATURE_CONFIG_NAMES:
+    for c in names:
         sig = sigs.get(c)
         if isinstance(sig, Signature):
             rows, feats, hist = _flat(sig)
@@ -236,13 +240,13 @@ def signature_row(
             row.update({f"{c}_rows": None, f"{c}_features": None, f"{c}_histogram": None, f"{c}_error": err})
     from .coarse import coarse_vector
 
-    row["coarse_vector"] = coarse_vector({c: s for c, s in sigs.items() if c in SIGNATURE_CONFIG_NAMES})
+    row["coarse_vector"] = coarse_vector({c: s for c, s in sigs.items() if c in names})
     return row
 
 
 def row_is_finite(row: dict) -> bool:
     """False when a stored signature row holds NaN or inf features (an older table's row)."""
-    for c in SIGNATURE_CONFIG_NAMES:
+    for c in config_names():
         for col in (f"{c}_features", f"{c}_histogram"):
             v = row.get(col)
             if v is not None and len(v) and not np.all(np.isfinite(np.asarray(v, dtype=np.float64))):
@@ -283,20 +287,18 @@ def signature_from_row(row: dict, config: str) -> Signature | None:
         return None
     feats = np.asarray(row[f"{config}_features"], dtype=np.float32).reshape(int(rows), N_FEATURES)
     hist = np.asarray(row[f"{config}_histogram"], dtype=np.float32)
-    layout = "canonical" if config == "canonical" else "registered"
+    layout = layout_of(config)
     return Signature(
         features=feats, histogram=hist, pairs=np.zeros((int(rows), 2), np.int32), point_names=(),
         config=config, layout=layout, version=row.get("signature_version", SIGNATURE_FORMAT_VERSION),
     )
 
 
-def check_row(row: dict, schema=SIGNATURE_SCHEMA) -> None:
-    """Raises if a row does not have exactly the schema's columns (used by tests)."""
+def check_row(row: dict, schema=None) -> None:
+    """Raises if a row does not have exactly the schema's columns (default: the signature
+    table's; used by tests)."""
+    schema = signature_schema() if schema is None else schema
     missing = set(schema.names) - set(row)
     extra = set(row) - set(schema.names)
     if missing or extra:
         raise ValueError(f"row columns differ from schema: missing {sorted(missing)}, extra {sorted(extra)}")
-
-
-SIGNATURE_COLUMNS = tuple(SIGNATURE_SCHEMA.names)
-ERROR_COLUMNS = tuple(ERROR_SCHEMA.names)

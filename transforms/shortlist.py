@@ -1,10 +1,11 @@
 """Coarse search (Beam-free): `CoarseIndex` scores a query against the stored coarse vectors
 (transforms/coarse.py explains them), `shortlist` picks about K candidates per scoring group, and
-the exact distance (transforms/distance.py) ranks those.
+the exact distance (transforms/retrieval.py) ranks those; both split the clips into scoring
+groups by `retrieval.scoring_groups`.
 
 Kept apart from coarse.py so that the coarse vectors (which the row codec computes at index time)
 do not depend on the distance module: imports run signature -> coarse -> rows and
-distance -> shortlist.
+distance -> retrieval -> shortlist.
 """
 
 from __future__ import annotations
@@ -13,8 +14,10 @@ from typing import Mapping
 
 import numpy as np
 
-from .coarse import COARSE_BINS, coarse_segment
-from .distance import RetrievalIndex, histogram_distance, query_signature_pair, resolve_config
+from ..schemas.signatures import coarse_bins
+from .coarse import coarse_segment
+from .distance import histogram_distance
+from .retrieval import RetrievalIndex, scoring_groups
 from .signature import Signature
 
 __all__ = ["CoarseIndex", "shortlist", "subset_index"]
@@ -22,7 +25,7 @@ __all__ = ["CoarseIndex", "shortlist", "subset_index"]
 
 def _query_segment(sig: Signature, config: str) -> np.ndarray:
     f = np.asarray(sig.features, dtype=np.float32)
-    return coarse_segment(f, np.array([0, f.shape[0]]), sig.layout, COARSE_BINS[config])[0]
+    return coarse_segment(f, np.array([0, f.shape[0]]), sig.layout, coarse_bins(config))[0]
 
 
 class CoarseIndex:
@@ -36,7 +39,7 @@ class CoarseIndex:
 
     @classmethod
     def from_packed(cls, packed: Mapping) -> "CoarseIndex":
-        return cls({c: coarse_segment(p.features, p.offsets, p.layout, COARSE_BINS[c]) for c, p in packed.items()})
+        return cls({c: coarse_segment(p.features, p.offsets, p.layout, coarse_bins(c)) for c, p in packed.items()})
 
     def _weighted(self, config: str, mult: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         key = (config, mult.tobytes())
@@ -44,7 +47,7 @@ class CoarseIndex:
         if hit is None:
             for k in [k for k in self._cache if k[0] == config]:
                 del self._cache[k]
-            full = np.tile(mult, COARSE_BINS[config])  # bin-major
+            full = np.tile(mult, coarse_bins(config))  # bin-major
             cols = np.flatnonzero(full > 0)
             # the same rounding as the query's vector below: identical clips get coarse distance 0
             x = (self.coarse[config][:, cols].astype(np.float64) * full[cols]).astype(np.float32)
@@ -62,7 +65,7 @@ class CoarseIndex:
         if rows is not None:
             x = x[rows]
         q = (_query_segment(query, config)[cols].astype(np.float64) * m).astype(np.float32)
-        bins = COARSE_BINS[config]
+        bins = coarse_bins(config)
         out = np.empty(x.shape[0], dtype=np.float32)
         step = max(1, (1 << 16) // max(1, x.shape[1]))  # float32 blocks that stay in cache
         buf = np.empty((min(step, x.shape[0]), x.shape[1]), dtype=np.float32)
@@ -97,33 +100,20 @@ def shortlist(query_signatures: Mapping[str, object], index, coarse: CoarseIndex
               keep: np.ndarray | None = None, min_per_group: int = 10) -> np.ndarray:
     """Index positions (ascending) of the shortlist of about k candidates: the candidates (keep:
     bool [n] of the clips allowed, default all) split into the clips scored with the primary
-    signature and those scored with the fallback one (as `distance.clip_distances` does); each
-    group gets its share of k in proportion to its size, at least `min_per_group` (the top-k
-    asked for), and contributes its clips with the smallest coarse distances (ties by position).
+    signature and those scored with the fallback one (`retrieval.scoring_groups`, as exact
+    ranking does); each group gets its share of k in proportion to its size, at least
+    `min_per_group` (the top-k asked for), and contributes its clips with the smallest coarse distances (ties by position).
     With k >= the number of candidates every candidate is in. Raises ValueError if the query has
     no usable signature."""
-    cfg = resolve_config(config)
     keep = np.ones(index.n, dtype=bool) if keep is None else keep
-    q_main, q_fb = query_signature_pair(query_signatures, cfg)
-    groups = []  # (query signature, config name, weights, histogram, members, rows of the group)
-    if q_main is not None and cfg.signature in index.packed:
-        members = index.members[cfg.signature]
-        groups.append((q_main, cfg.signature, cfg.weights, cfg.histogram, members, np.flatnonzero(keep[members])))
-        need = ~index.has(cfg.signature)
-    else:
-        need = np.ones(index.n, dtype=bool)
-    if q_fb is not None and cfg.fallback in index.packed:
-        members = index.members[cfg.fallback]
-        fw = cfg.fallback_weights if cfg.fallback_weights is not None else cfg.weights
-        groups.append((q_fb, cfg.fallback, fw, cfg.fallback_histogram, members, np.flatnonzero(keep[members] & need[members])))
-    total = sum(g[5].size for g in groups)
+    groups = scoring_groups(query_signatures, index, config, keep)  # the exact ranking's groups
+    total = sum(g.rows.size for g in groups)
     picked = []
-    for q, name, weights, histogram, members, rows in groups:
-        if not rows.size:
-            continue
-        share = max(-(-int(k) * rows.size // max(total, 1)), min(int(k), int(min_per_group)))
-        d = coarse.distances(q, index, name, weights, histogram, rows if rows.size < members.size else None)
-        picked.append(members[rows[_smallest(d, share)]])
+    for g in groups:
+        share = max(-(-int(k) * g.rows.size // max(total, 1)), min(int(k), int(min_per_group)))
+        d = coarse.distances(g.query, index, g.config, g.kwargs["weights"], g.kwargs["histogram"],
+                             None if g.whole else g.rows)
+        picked.append(g.members[g.rows[_smallest(d, share)]])
     return np.unique(np.concatenate(picked)) if picked else np.zeros(0, np.int64)
 
 

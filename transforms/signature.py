@@ -8,7 +8,7 @@ statistics (mean, sqrt of variance, cube root of the third central moment) of se
 (v1, a1, d, v2, a2, v3, a3). Everything is vectorised over frames and pairs: the only Python
 loop is over chunks of pairs, which bounds memory for large marker sets.
 
-Named configurations (`SIGNATURE_CONFIGS`); each is stored in the signature table so that any
+Named configurations (registered in `schemas/signatures.py`, the one registry); each is stored in the signature table so that any
 of them can be selected at query time:
 
 - "paper": as faithful to the paper as its open points allow: all joints, native frame rate,
@@ -40,6 +40,7 @@ import numpy as np
 from scipy.ndimage import gaussian_filter1d
 from scipy.sparse.csgraph import minimum_spanning_tree, shortest_path
 
+from ..schemas.signatures import SIGNATURE_CONFIGS, SignatureConfig, config_names
 from . import _kernels
 from .motion import Motion, MotionError
 
@@ -47,8 +48,6 @@ __all__ = [
     "SIGNATURE_FORMAT_VERSION",
     "FEATURE_NAMES",
     "CURVES",
-    "SignatureConfig",
-    "SIGNATURE_CONFIGS",
     "Signature",
     "compute_signature",
     "compute_signatures",
@@ -67,47 +66,6 @@ _D_MEAN = FEATURE_NAMES.index("d_mean")
 _D_STD = FEATURE_NAMES.index("d_std")
 
 MIN_FRAMES = 8  # fewer frames than this carry no usable second derivative statistics
-
-
-@dataclass(frozen=True)
-class SignatureConfig:
-    name: str
-    layout: str = "registered"  # "registered" (rows by ascending s) or "canonical" (fixed pairs)
-    resample_fps: float | None = None  # None keeps the clip's own rate
-    smooth_sigma_frames: float = 0.0  # Gaussian sigma, in frames at the (resampled) rate
-    d_location: str = "mean"  # "mean": mean(d); "cv": std(d)/mean(d), scale-free
-    weight_floor_m: float = 1e-4
-    histogram_bins: int = 20
-    pair_chunk_elements: int = 1_000_000  # frames x pairs per chunk; bounds peak memory
-    # Body-size normalisation of the root-centred positions (speeds, accelerations, distances
-    # then come in body sizes, not metres): "none"; "limbs": median over frames of the summed
-    # lengths of the canonical segments (canonical layout only, else as "gyration");
-    # "gyration": median over frames of the RMS distance of the points to their centroid
-    # (needs no joint names).
-    body_scale: str = "none"
-    # Canonical layout only: the canonical point names kept (None: all 16).
-    points: tuple[str, ...] | None = None
-    # Canonical layout only: drop the pairs that are (nearly) rigid on every skeleton (bones,
-    # shoulder and hip girdles): their distance statistics measure the skeleton's definition and
-    # the sensor's noise (Kinect bone lengths jitter), not the motion.
-    drop_rigid_pairs: bool = False
-
-    def __post_init__(self):
-        if self.layout not in ("registered", "canonical"):
-            raise ValueError(f"layout must be 'registered' or 'canonical', not {self.layout!r}")
-        if self.d_location not in ("mean", "cv"):
-            raise ValueError(f"d_location must be 'mean' or 'cv', not {self.d_location!r}")
-        if self.body_scale not in ("none", "limbs", "gyration"):
-            raise ValueError(f"body_scale must be 'none', 'limbs' or 'gyration', not {self.body_scale!r}")
-
-
-SIGNATURE_CONFIGS: dict[str, SignatureConfig] = {
-    "paper": SignatureConfig("paper"),
-    "generic": SignatureConfig("generic", resample_fps=30.0, smooth_sigma_frames=6.0, d_location="cv"),
-    "canonical": SignatureConfig(
-        "canonical", layout="canonical", resample_fps=30.0, smooth_sigma_frames=6.0, d_location="cv"
-    ),
-}
 
 
 @dataclass(frozen=True, eq=False)
@@ -344,10 +302,11 @@ def compute_signature(motion: Motion, config: str | SignatureConfig = "paper") -
     return _signature_from_points(x, fps, motion.joint_names, cfg, None)
 
 
-def compute_signatures(motion: Motion, configs=("paper", "generic", "canonical")) -> dict:
-    """Every requested configuration; a failure of one is returned as its MotionError."""
+def compute_signatures(motion: Motion, configs=None) -> dict:
+    """Every requested configuration (None: every registered one, schemas/signatures.py); a
+    failure of one is returned as its MotionError."""
     out = {}
-    for name in configs:
+    for name in config_names() if configs is None else configs:
         try:
             out[name] = compute_signature(motion, name)
         except MotionError as exc:

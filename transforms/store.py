@@ -16,7 +16,9 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-from .distance import PackedSignatures, RetrievalIndex
+from ..schemas.signatures import coarse_bins, config_names, layout_of
+from .distance import PackedSignatures
+from .retrieval import RetrievalIndex
 from .signature import N_FEATURES
 
 __all__ = ["ShardSpec", "shard_specs", "read_shard", "read_tables", "StoredIndex", "META_COLUMNS", "stored_coarse"]
@@ -25,7 +27,6 @@ log = logging.getLogger(__name__)
 
 META_COLUMNS = ("clip_id", "source_path", "label", "performer", "dataset")
 COARSE_COLUMN = "coarse_vector"
-_CONFIGS = ("paper", "generic", "canonical")
 
 
 def _open(path: str):
@@ -75,8 +76,10 @@ def _columns(configs) -> list[str]:
     return cols + [COARSE_COLUMN]
 
 
-def read_shard(spec: ShardSpec, open_file: Callable = _open, configs=_CONFIGS) -> pa.Table:
-    """Only the row groups that overlap the shard's rows, then the exact slice."""
+def read_shard(spec: ShardSpec, open_file: Callable = _open, configs=None) -> pa.Table:
+    """Only the row groups that overlap the shard's rows, then the exact slice (the columns of
+    `configs`, None = every registered configuration)."""
+    configs = config_names() if configs is None else configs
     try:
         return _read_shard(spec, open_file, configs)
     except Exception as exc:
@@ -98,7 +101,8 @@ def _read_shard(spec: ShardSpec, open_file: Callable, configs) -> pa.Table:
     return table.slice(spec.start - first_row, spec.rows)
 
 
-def read_tables(files: Sequence[str], open_file: Callable = _open, configs=_CONFIGS) -> pa.Table:
+def read_tables(files: Sequence[str], open_file: Callable = _open, configs=None) -> pa.Table:
+    configs = config_names() if configs is None else configs
     parts = []
     for path in sorted(files):
         try:
@@ -138,7 +142,7 @@ def _packed(table: pa.Table, config: str) -> tuple[PackedSignatures | None, np.n
     hists = None
     if lengths.size and np.all(lengths == lengths[0]) and lengths[0] > 0:
         hists = pc.list_flatten(hist_col).to_numpy(zero_copy_only=False).astype(np.float32).reshape(sizes.size, int(lengths[0]))
-    layout = "canonical" if config == "canonical" else "registered"
+    layout = layout_of(config)
     packed = PackedSignatures(np.ascontiguousarray(feats), offsets, hists, layout, config)
     return packed, members
 
@@ -152,7 +156,7 @@ class StoredIndex:
         if table.num_rows:
             table = table.sort_by([("clip_id", "ascending"), ("source_path", "ascending")])
         packed, members = {}, {}
-        for c in _CONFIGS:
+        for c in config_names():
             p, m = _packed(table, c)
             if p is not None:
                 packed[c], members[c] = p, m
@@ -181,7 +185,7 @@ class StoredIndex:
 def stored_coarse(table: pa.Table) -> dict | None:
     """{config: [n, length] float32 (NaN rows where absent)} of the stored coarse vectors, or None
     when the table has no such column, one of another layout version, or lengths that do not fit."""
-    from .coarse import COARSE_LAYOUT, COARSE_VERSION, split_coarse
+    from .coarse import COARSE_VERSION, coarse_layout, split_coarse
 
     if COARSE_COLUMN not in table.column_names or table.num_rows == 0:
         return None
@@ -190,7 +194,7 @@ def stored_coarse(table: pa.Table) -> dict | None:
         return None
     col = table.column(COARSE_COLUMN).combine_chunks()
     present = {}
-    for c, _ in COARSE_LAYOUT:
+    for c, _ in coarse_layout():
         name = f"{c}_rows"
         present[c] = (pc.is_valid(table.column(name)).to_numpy(zero_copy_only=False) if name in table.column_names
                       else np.zeros(table.num_rows, bool))
@@ -205,7 +209,7 @@ def stored_coarse(table: pa.Table) -> dict | None:
 
 
 def _coarse_index(index: RetrievalIndex, stored: np.ndarray | None):
-    from .coarse import COARSE_BINS, coarse_segment
+    from .coarse import coarse_segment
     from .shortlist import CoarseIndex
 
     segments = stored or {}
@@ -218,9 +222,9 @@ def _coarse_index(index: RetrievalIndex, stored: np.ndarray | None):
         else:
             seg, missing = None, np.arange(members.size)
         if missing.size == members.size:
-            seg = coarse_segment(p.features, p.offsets, p.layout, COARSE_BINS[c])
+            seg = coarse_segment(p.features, p.offsets, p.layout, coarse_bins(c))
         elif missing.size:
             sub = p.subset(missing)
-            seg[missing] = coarse_segment(sub.features, sub.offsets, sub.layout, COARSE_BINS[c])
+            seg[missing] = coarse_segment(sub.features, sub.offsets, sub.layout, coarse_bins(c))
         out[c] = seg
     return CoarseIndex(out)

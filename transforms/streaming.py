@@ -511,7 +511,7 @@ class _RankLatestIndexFn(beam.DoFn):
         raise IOError(f"{self.index_dir}: could not read a consistent generation")
 
     def process(self, item):
-        from .distance import resolve_config
+        from .retrieval import resolve_config
         from .query import Query, _candidates, _query_error, _result_rows
 
         if not isinstance(item, Query):
@@ -604,7 +604,7 @@ class WatchQueries(beam.PTransform):
         self.exclude_self, self.exclude_same_performer, self.indexed_at = exclude_self, exclude_same_performer, indexed_at
 
     def expand(self, events):
-        from .distance import resolve_config
+        from .retrieval import resolve_config
         from .query import query_from_row
 
         def to_query(kr):

@@ -32,7 +32,8 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-from .distance import PackedSignatures, RetrievalConfig, feature_distances, feature_scale, resolve_config
+from .distance import PackedSignatures, feature_distances, feature_scale
+from .retrieval import RetrievalConfig, resolve_config
 from .metrics import mean_ap_matrix
 from .signature import FEATURE_NAMES, N_FEATURES, Signature
 
