@@ -123,3 +123,25 @@ def test_cli_shortlist_option():
     assert p.parse_args(base).shortlist is None
     assert p.parse_args([*base, "--shortlist", "50"]).shortlist == 50
     assert p.parse_args([*base, "--shortlist"]).shortlist == DEFAULT_SHORTLIST
+
+
+def test_shortlist_and_exact_ranking_score_the_same_groups(loaded):
+    """One `scoring_groups`: with K >= the candidates the shortlist is exactly the clips exact
+    ranking gives a finite distance, for queries with and without the primary signature."""
+    from mocap_retrieval.transforms.retrieval import clip_distances, scoring_groups
+
+    _, _, stored, queries = loaded
+    index = stored.index
+    keep = np.ones(index.n, dtype=bool)
+    keep[::4] = False
+    for q in queries[:3] + [q for q in queries if q.signatures.get("canonical") is None][:2]:
+        for sigs in (q.signatures, dict(q.signatures, canonical=None)):
+            groups = scoring_groups(sigs, index, "default", keep)
+            positions = np.concatenate([g.positions for g in groups])
+            assert np.unique(positions).size == positions.size  # a clip is in one group at most
+            d = clip_distances(sigs, index, "default")
+            np.testing.assert_array_equal(np.sort(positions), np.flatnonzero(np.isfinite(d) & keep))
+            picked = shortlist(sigs, index, stored.coarse, "default", k=index.n, keep=keep)
+            np.testing.assert_array_equal(picked, np.sort(positions))
+            fb = [g for g in groups if g.config == "generic"]
+            assert all(g.factor == index.calibration(resolve_config("default")) for g in fb)
