@@ -544,7 +544,7 @@ def fit_metric_from_tables(signature_files: Sequence[str], open_file=None, norma
         return None, why
     metric = fit_metric(np.concatenate(xs), ys, **params)
     if len(sample) >= 2:
-        idx = RetrievalIndex.from_rows(sample, configs=("canonical",),
+        idx = RetrievalIndex.from_rows(sample, configs=(metric.signature,),
                                        normalization={"scale": (normalization or {}).get("scale", {})})
         metric.info["calibration"] = calibration_factor(metric, idx, "default")
     return metric, why

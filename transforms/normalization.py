@@ -26,7 +26,7 @@ import numpy as np
 
 from ..schemas.signatures import config_names
 from .distance import distances, feature_scale, floored_scale
-from .retrieval import RetrievalConfig, RetrievalIndex, jsonable, resolve_config
+from .retrieval import RETRIEVAL_CONFIGS, RetrievalConfig, RetrievalIndex, jsonable, resolve_config
 from .signature import FEATURE_NAMES, N_FEATURES, SIGNATURE_FORMAT_VERSION
 
 __all__ = [
@@ -47,7 +47,6 @@ NORMALIZATION_FORMAT_VERSION = "mocap-normalization/1"
 MAX_CALIBRATION_CLIPS = 40
 _SCALE_METHOD = "std over all index rows (ddof 0); < 1e-9 -> 1"
 _CALIBRATION_METHOD = "median(primary distance) / median(fallback distance) over index pairs having both"
-_DEFAULT_CONFIGS = ("paper", "default")
 
 
 class NormalizationVersionError(ValueError):
@@ -67,13 +66,14 @@ def package_version() -> str:
 # The calibration
 
 
-def calibrate(index: RetrievalIndex, configs: Iterable[str | RetrievalConfig] = _DEFAULT_CONFIGS,
+def calibrate(index: RetrievalIndex, configs: Iterable[str | RetrievalConfig] | None = None,
               max_calibration_clips: int = MAX_CALIBRATION_CLIPS) -> dict:
-    """{retrieval config name: calibration entry} for the configs with a fallback, by the rule
-    of the module docstring, with the index's scales. A config whose clips do not give at least
-    two clips with both signatures gets no entry (its factor is then 1)."""
+    """{retrieval config name: calibration entry} for the configs (None: every named one,
+    `RETRIEVAL_CONFIGS`) with a fallback, by the rule of the module docstring, with the index's
+    scales. A config whose clips do not give at least two clips with both signatures gets no
+    entry (its factor is then 1)."""
     out = {}
-    for config in configs:
+    for config in RETRIEVAL_CONFIGS if configs is None else configs:
         cfg = resolve_config(config)
         if not cfg.fallback or cfg.signature not in index.packed or cfg.fallback not in index.packed:
             continue
@@ -97,7 +97,7 @@ def calibrate(index: RetrievalIndex, configs: Iterable[str | RetrievalConfig] = 
     return out
 
 
-def fit_normalization(index: RetrievalIndex, configs: Iterable[str | RetrievalConfig] = _DEFAULT_CONFIGS,
+def fit_normalization(index: RetrievalIndex, configs: Iterable[str | RetrievalConfig] | None = None,
                       max_calibration_clips: int = MAX_CALIBRATION_CLIPS) -> dict:
     """Per-feature scales of every packed signature configuration of an in-memory index, and
     the calibration (`calibrate`) with those scales. Returns the dict `save_normalization` writes."""
@@ -113,7 +113,7 @@ def fit_normalization(index: RetrievalIndex, configs: Iterable[str | RetrievalCo
     return norm
 
 
-def normalization_from_tables(signature_files: Sequence[str], open_file=None, configs=_DEFAULT_CONFIGS,
+def normalization_from_tables(signature_files: Sequence[str], open_file=None, configs=None,
                               max_calibration_clips: int = MAX_CALIBRATION_CLIPS) -> dict:
     """`fit_normalization` for a stored signature table of any size: per-feature scales stream
     over the Parquet files (sums of x and x^2, one file in memory at a time); the calibration
@@ -124,7 +124,7 @@ def normalization_from_tables(signature_files: Sequence[str], open_file=None, co
     import pyarrow.parquet as pq
 
     open_file = open_file or (lambda p: open(p, "rb"))
-    cfgs = [resolve_config(c) for c in configs]
+    cfgs = [resolve_config(c) for c in (RETRIEVAL_CONFIGS if configs is None else configs)]
     pairs = sorted({(c.signature, c.fallback) for c in cfgs if c.fallback})
     sums: dict = {}
     samples: dict = {pair: [] for pair in pairs}

@@ -92,7 +92,7 @@ class RetrievalConfig:
     signature: the signature configuration compared (a column group of the signature table);
     weights: 22 values (index 0 weights D_H); window: registration half-width w; histogram: use
     D_H; registration: False only for the canonical layout (c(i) = i); mirror: canonical layout
-    only, D = min(D(q, k), D(mirror(q), k)) (module docstring; no effect on the registered
+    only, D = min(D(q, k), D(mirror(q), k)) (transforms/distance.py; no effect on the registered
     fallback, which has no point names).
     fallback: where the query or a clip lacks the primary signature, compare this signature
     configuration instead (with the fallback_* settings) and multiply its distance by the
