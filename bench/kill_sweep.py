@@ -43,7 +43,7 @@ def run_cli(args, env=None, timeout=300):
 
 
 def rows(out: Path):
-    from mocap_retrieval.pipelines import tables
+    from mocap_retrieval.transforms import tables
 
     t = tables.read_table(str(out))
     e = tables.read_table(str(out), "errors")

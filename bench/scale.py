@@ -68,7 +68,7 @@ def load_real(index_dir: str):
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    from mocap_retrieval.pipelines import tables
+    from mocap_retrieval.transforms import tables
     from mocap_retrieval.transforms.store import StoredIndex
 
     files = tables.current_files(index_dir, "signatures")

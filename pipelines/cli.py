@@ -476,7 +476,7 @@ def check_labels(option: str, path: str | None) -> None:
 
 
 def check_index(option: str, path: str) -> None:
-    from . import tables
+    from ..transforms import tables
 
     if _is_local(path):
         import os
@@ -630,7 +630,7 @@ def _run(args, options: PipelineOptions) -> int:
         _progress(f"index: {len(found['inputs'])} files matched by --input; reading and indexing them ...")
         from mocap_retrieval.transforms.index import InputMatchError
 
-        from .tables import TableError
+        from ..transforms.tables import TableError
 
         try:
             summary = run_index(job, options)
@@ -726,7 +726,7 @@ def _expectation(results: list[dict], expected: str, n_in_index: int, out) -> No
 def _sample(args, options) -> int:
     from pathlib import Path
 
-    from . import tables
+    from ..transforms import tables
     from .index import IndexJob, run_index
     from .query import QueryJob, run_query
     from .sample import WALK_CROP, fetch_sample_data, merge_labels, shared_inputs

@@ -37,7 +37,7 @@ from mocap_retrieval.transforms.rows import lookup_label, signature_from_row
 from mocap_retrieval.transforms.signature import FEATURE_NAMES, SIGNATURE_FORMAT_VERSION
 from mocap_retrieval.transforms.weights import DEFAULT_GRID, fit_weights
 
-from . import tables
+from ..transforms import tables
 from .index import load_labels
 
 __all__ = ["run_fit_weights", "WEIGHTS_FORMAT_VERSION"]

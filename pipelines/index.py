@@ -23,7 +23,7 @@ from mocap_retrieval.transforms.index import (
 from mocap_retrieval.transforms.motion import Limits
 from mocap_retrieval.transforms.rows import parse_labels
 
-from . import tables
+from ..transforms import tables
 
 __all__ = ["IndexJob", "run_index", "load_labels", "read_existing_rows", "commit_index_generation", "check_inputs",
            "deletion_check", "DEFAULT_MAX_DELETE_FRACTION"]

@@ -71,7 +71,7 @@ def print_errors(rows: list[dict], out, *, what: str = "error", first: int = FIR
 
 
 def _read(directory: str, table: str) -> list[dict]:
-    from . import tables
+    from ..transforms import tables
 
     return tables.read_table(directory, table).to_pylist()
 

@@ -17,7 +17,7 @@ from mocap_retrieval.transforms.motion import Limits
 from mocap_retrieval.transforms.query import RESULT, QueriesFromFiles, RankQueries
 from mocap_retrieval.transforms.weights import check_weights_file
 
-from . import tables
+from ..transforms import tables
 from .index import _counters, load_labels
 
 __all__ = ["QueryJob", "run_query", "run_evaluate", "load_weights"]

@@ -14,7 +14,7 @@ Two forms (README "Streaming"):
   seconds have passed since the last commit, runs one bounded pass of the SAME transforms
   (`Create(events) | WatchIndex`) on the runner given, which commits one generation.
 
-Both commit through `pipelines.tables.commit_tables` (atomic `_table.json` switch) and resume
+Both commit through `transforms.tables.commit_tables` (atomic `_table.json` switch) and resume
 from the committed table after a crash or restart. Stopping (SIGINT/SIGTERM, or
 `--max-duration`): the driver finishes the pass it is in, commits what the last listing shows,
 and exits; a second signal discards the open pass (the committed table is untouched: a commit in
@@ -42,7 +42,7 @@ from mocap_retrieval.transforms.streaming import (
     committed_stats, list_files, snapshot_events,
 )
 
-from . import tables
+from ..transforms import tables
 from .index import load_labels
 
 __all__ = ["WatchOptions", "run_watch_index", "run_watch_query", "Stopper", "add_watch_options", "watch_options"]
@@ -352,7 +352,7 @@ def _query_pipeline_form(job, watch: WatchOptions, options: PipelineOptions) -> 
 def run_watch_query(job, watch: WatchOptions, options: PipelineOptions | None = None) -> dict:
     """`job`: a pipelines.query.QueryJob. Appends results-<gen>-*.parquet / errors-<gen>-*.parquet
     per pass to job.output (no _table.json there: the table is every such file; read it with
-    pipelines.tables.read_table). `_watch_state.json` records what was ranked (restart resumes)."""
+    transforms.tables.read_table). `_watch_state.json` records what was ranked (restart resumes)."""
     options = options or PipelineOptions([])
     if not FileSystems.exists(job.output):
         FileSystems.mkdirs(job.output)

@@ -15,7 +15,7 @@ from apache_beam.testing.util import assert_that, equal_to
 
 from conftest import KINECT, random_walk_clip, write_trc
 from mocap_retrieval import transforms as mt
-from mocap_retrieval.pipelines import tables
+from mocap_retrieval.transforms import tables
 from mocap_retrieval.pipelines.index import IndexJob, run_index
 from mocap_retrieval.schemas import ErrorRow, SignatureRow
 

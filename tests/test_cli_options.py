@@ -10,7 +10,7 @@ import pytest
 from apache_beam.options.pipeline_options import PipelineOptions
 
 from conftest import random_walk_clip
-from mocap_retrieval.pipelines import tables
+from mocap_retrieval.transforms import tables
 from mocap_retrieval.pipelines.cli import JOBS, IndexOptions, QueryOptions, build_parser, main, split_beam_args, UsageError
 
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from conftest import random_walk_clip
-from mocap_retrieval.pipelines import tables
+from mocap_retrieval.transforms import tables
 from mocap_retrieval.pipelines.cli import main as cli_main
 
 

@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from mocap_retrieval.pipelines import tables
+from mocap_retrieval.transforms import tables
 from mocap_retrieval.pipelines.fit import run_fit_weights
 from mocap_retrieval.pipelines.index import IndexJob, run_index
 from mocap_retrieval.pipelines.query import QueryJob, load_weights, run_query

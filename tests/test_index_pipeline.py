@@ -15,7 +15,7 @@ from apache_beam.testing.test_pipeline import TestPipeline
 from apache_beam.testing.util import BeamAssertException, assert_that
 
 from conftest import RUNNERS, random_walk_clip
-from mocap_retrieval.pipelines import tables
+from mocap_retrieval.transforms import tables
 from mocap_retrieval.pipelines.cli import main as cli_main
 from mocap_retrieval.pipelines.index import IndexJob, run_index
 from mocap_retrieval.schemas import ERROR_SCHEMA, SIGNATURE_SCHEMA

@@ -9,7 +9,7 @@ import pytest
 from apache_beam.options.pipeline_options import PipelineOptions
 
 from conftest import KINECT, RUNNERS, random_walk_clip, write_keypoint_query, write_trc
-from mocap_retrieval.pipelines import tables
+from mocap_retrieval.transforms import tables
 from mocap_retrieval.pipelines.index import IndexJob, run_index
 from mocap_retrieval.pipelines.query import QueryJob, run_query
 from mocap_retrieval.schemas import RESULT_SCHEMA

@@ -24,7 +24,7 @@ import pytest
 from apache_beam.options.pipeline_options import PipelineOptions
 
 from conftest import RUNNERS, SHARED, random_walk_clip, write_keypoint_query, write_trc
-from mocap_retrieval.pipelines import tables
+from mocap_retrieval.transforms import tables
 from mocap_retrieval.pipelines.cli import main as cli_main
 from mocap_retrieval.transforms.index import IndexMotionFiles, WriteIndexTables
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from conftest import KINECT, random_walk_clip, write_trc
-from mocap_retrieval.pipelines import tables
+from mocap_retrieval.transforms import tables
 from mocap_retrieval.pipelines.index import IndexJob, run_index
 from mocap_retrieval.pipelines.query import QueryJob, run_query
 from mocap_retrieval.transforms.coarse import COARSE_VERSION, DEFAULT_SHORTLIST

@@ -14,7 +14,7 @@ from apache_beam.testing.test_stream import TestStream as _TestStream
 from apache_beam.transforms.window import TimestampedValue
 
 from conftest import KINECT, random_walk_clip, write_trc
-from mocap_retrieval.pipelines import tables
+from mocap_retrieval.transforms import tables
 from mocap_retrieval.pipelines.index import IndexJob, run_index
 from mocap_retrieval.transforms.index import FileInfo
 from mocap_retrieval.transforms.streaming import (

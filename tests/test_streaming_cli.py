@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from conftest import random_walk_clip
-from mocap_retrieval.pipelines import tables
+from mocap_retrieval.transforms import tables
 from mocap_retrieval.pipelines.index import IndexJob, run_index
 
 INDEXED_AT = "2026-01-02T03:04:05+00:00"

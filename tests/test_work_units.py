@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from conftest import random_walk_clip
-from mocap_retrieval.pipelines import tables
+from mocap_retrieval.transforms import tables
 from mocap_retrieval.pipelines.index import IndexJob, run_index
 from mocap_retrieval.transforms.query import (
     RESULT, Query, RankQueries, auto_query_batches, query_batch, work_units,

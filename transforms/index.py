@@ -702,7 +702,7 @@ class IncrementalIndex(beam.PTransform):
 class WriteIndexTables(beam.PTransform):
     """("signature" | "error", row) -> signatures-<generation>-*.parquet and errors-<generation>-*.parquet.
 
-    Writes into `directory` (a staging directory; `pipelines.tables.commit_tables` swaps it in).
+    Writes into `directory` (a staging directory; `transforms.tables.commit_tables` swaps it in).
     Both tables go through ONE terminal stage (`sinks.WriteTables`) whose last step depends on
     every row: the DaskRunner computes only the last applied transform, and two separate
     WriteToParquet sinks would leave one table unwritten there. Returns the PCollection of the

@@ -14,7 +14,7 @@ Windowing: every element keeps the event time of the file event it came from (th
 the file, or the notification's publish time), so a file's rows land in the same fixed window
 (of `commit_interval` seconds) as its event; the window fires when the watermark passes its end,
 i.e. after every row of that window has been computed. The commit of a window merges the
-window's rows into the current committed table and calls `pipelines.tables.commit_tables` (the
+window's rows into the current committed table and calls `transforms.tables.commit_tables` (the
 same atomic `_table.json` switch as `index` and `--incremental`), so readers see whole
 generations only and a crash loses at most the uncommitted windows; on restart
 `SnapshotsToEvents` diffs the first listing against the committed table (like `--incremental`).
@@ -43,6 +43,7 @@ from apache_beam.io.filesystems import FileSystems
 from apache_beam.metrics import Metrics
 from apache_beam.transforms import userstate, window
 
+from . import tables
 from .index import ERROR, SIBLING_SUFFIXES, SIGNATURE, ExpandClips, FileInfo, IndexClips, _match_pattern
 from .motion import Limits, MotionError
 from .readers import format_for_name
@@ -112,8 +113,6 @@ def committed_stats(directory: str) -> dict[str, tuple[int, float]]:
     """{container_path: (size, mtime)} of the committed table's rows of the current signature
     version (rows of another version are not counted: their files are indexed again)."""
     import pyarrow.parquet as pq
-
-    from mocap_retrieval.pipelines import tables
 
     out: dict[str, tuple[int, float]] = {}
     for table in ("signatures", "errors"):
@@ -360,8 +359,6 @@ def _schemas():
 def _read_committed(directory: str) -> dict[str, object]:
     """The committed tables as pyarrow Tables in the current schemas (row dicts for a table of an
     older layout, which is then rewritten in the current one)."""
-    from mocap_retrieval.pipelines import tables
-
     out: dict[str, object] = {}
     for table, (schema, _) in _schemas().items():
         t = tables.read_table(directory, table)
@@ -394,10 +391,9 @@ def _write_staged(stage: str, generation: str, rows: dict[str, object]) -> None:
 
 def commit_window(directory: str, items: Sequence[tuple[str, object]], window_end: float | None = None, metric: str = "auto") -> dict:
     """Merge one window's events and rows into the committed table of `directory` and commit a
-    new generation through `pipelines.tables.commit_tables` (nothing is written when the window
+    new generation through `transforms.tables.commit_tables` (nothing is written when the window
     changes nothing and a table exists). metric="auto": also fit the learned metric on the
     table's labelled rows, as the batch `index --labels` does. Returns a summary."""
-    from mocap_retrieval.pipelines import tables
     from mocap_retrieval.pipelines.index import write_normalization
 
     merged, stats = merge_window(_read_committed(directory), items)
@@ -489,8 +485,6 @@ class _RankLatestIndexFn(beam.DoFn):
         self._stored = None
 
     def _load(self):
-        from mocap_retrieval.pipelines import tables
-
         from .store import StoredIndex, read_tables
 
         for attempt in range(5):  # the generation can switch (and its files go) between the two reads
