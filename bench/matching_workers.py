@@ -29,13 +29,14 @@ def run(path, n_clips, queries, norm, shard_size, K, workers, batches):
     import apache_beam as beam
     from apache_beam.options.pipeline_options import PipelineOptions
 
+    from mocap_retrieval.transforms.index_table import IndexTable
     from mocap_retrieval.transforms.query import RankQueries
 
     opts = PipelineOptions(["--direct_running_mode=multi_processing", f"--direct_num_workers={workers}"])
     t = time.perf_counter()
     with beam.Pipeline(options=opts) as p:
         (p | beam.Create(queries, reshuffle=False)
-         | RankQueries([path], n_clips, normalization=norm, config="default", top_k=10, shard_size=shard_size,
+         | RankQueries(IndexTable.from_files([path], normalization=norm), config="default", top_k=10, shard_size=shard_size,
                        shortlist=K, force_mode="sharded", query_batches=batches)
          | beam.combiners.Count.Globally() | beam.Map(lambda c: None))  # fmt: skip
     return time.perf_counter() - t

@@ -105,7 +105,7 @@ def noisy_queries(table, n: int, seed: int):
 
 
 class BenchShard:
-    """What transforms.query._candidates reads from a StoredIndex, built from arrays."""
+    """What transforms.query.rank_candidates reads from a StoredIndex, built from arrays."""
 
     def __init__(self, index, clip_ids, coarse):
         from mocap_retrieval.transforms.shortlist import CoarseIndex
@@ -159,9 +159,9 @@ def make_shard(base, start: int, stop: int, configs=("canonical", "generic")):
 
 
 def rank_shard(shard, queries, config, k, shortlist):
-    from mocap_retrieval.transforms.query import _candidates
+    from mocap_retrieval.transforms.query import rank_candidates
 
-    return [_candidates(shard, q, config, k, False, False, shortlist) for q in queries]
+    return [rank_candidates(shard, q, config, k, False, False, shortlist) for q in queries]
 
 
 def merge(lists, k=10):
@@ -180,7 +180,7 @@ def recall(exact, approx, k=10):
 
 
 def bench_real_recall(base, table, n_queries: int):
-    from mocap_retrieval.transforms.query import _candidates
+    from mocap_retrieval.transforms.query import rank_candidates
 
     print("\n== 1. recall@10 of the shortlist against exact search, real index "
           f"({len(base)} clips, {n_queries} noisy real queries; K per shard and scoring group)")
@@ -188,12 +188,12 @@ def bench_real_recall(base, table, n_queries: int):
     for config, nq in (("default", n_queries), ("paper", max(10, n_queries // 3))):
         qs = noisy_queries(table, nq, seed=1)
         t = time.perf_counter()
-        exact = [_candidates(base, q, config, 10, False, False, None) for q in qs]
+        exact = [rank_candidates(base, q, config, 10, False, False, None) for q in qs]
         te = (time.perf_counter() - t) / len(qs) * 1000
         line = [f"  {config:8s} exact {te:7.1f} ms/q |"]
         for K in (25, 50, 100, 200, 400):
             t = time.perf_counter()
-            got = [_candidates(base, q, config, 10, False, False, K) for q in qs]
+            got = [rank_candidates(base, q, config, 10, False, False, K) for q in qs]
             ts = (time.perf_counter() - t) / len(qs) * 1000
             m, lo = recall(exact, got)
             out[(config, K)] = m
@@ -343,7 +343,7 @@ _MEM_CHILD = r"""
 import json, resource, sys, time
 import numpy as np
 from mocap_retrieval.transforms.store import StoredIndex, read_shard, shard_specs
-from mocap_retrieval.transforms.query import _candidates
+from mocap_retrieval.transforms.query import rank_candidates
 sys.path.insert(0, sys.argv[4])
 from scale import noisy_queries
 path, shard_size, norm = sys.argv[1], int(sys.argv[2]), json.load(open(sys.argv[3]))
@@ -355,7 +355,7 @@ t = time.perf_counter()
 for i in pick:
     stored = StoredIndex(read_shard(specs[i]), norm)
     for q in qs:
-        _candidates(stored, q, "default", 10, False, False, 200)
+        rank_candidates(stored, q, "default", 10, False, False, 200)
     del stored
 # VmHWM, not ru_maxrss: Linux carries the parent's ru_maxrss over fork + exec
 hwm = [int(l.split()[1]) for l in open("/proc/self/status") if l.startswith("VmHWM:")][0]
@@ -432,6 +432,7 @@ def bench_workers_query(base_table, norm, path, n_clips, n_queries, shard_size, 
     import apache_beam as beam
     from apache_beam.options.pipeline_options import PipelineOptions
 
+    from mocap_retrieval.transforms.index_table import IndexTable
     from mocap_retrieval.transforms.query import RankQueries
 
     qs = noisy_queries(base_table, n_queries, seed=4)
@@ -441,8 +442,8 @@ def bench_workers_query(base_table, norm, path, n_clips, n_queries, shard_size, 
         opts = PipelineOptions(["--direct_running_mode=multi_processing", f"--direct_num_workers={w}"])
         t = time.perf_counter()
         with beam.Pipeline(options=opts) as p:
-            (p | beam.Create(qs, reshuffle=False) | RankQueries([path], n_clips, normalization=norm, config="default", top_k=10,
-                                                                 shard_size=shard_size, shortlist=K)
+            (p | beam.Create(qs, reshuffle=False) | RankQueries(IndexTable.from_files([path], normalization=norm), config="default",
+                                                                 top_k=10, shard_size=shard_size, shortlist=K)
              | beam.combiners.Count.Globally() | beam.Map(lambda c: None))
         times[w] = time.perf_counter() - t
         print(f"  rank {n_queries} queries x {n_clips} clips (shards of {shard_size}, K={K}), {w} worker(s): {times[w]:.1f} s", flush=True)

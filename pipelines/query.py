@@ -13,6 +13,7 @@ from apache_beam.options.pipeline_options import PipelineOptions
 
 from mocap_retrieval.transforms.distance import resolve_config
 from mocap_retrieval.transforms.index import ERROR
+from mocap_retrieval.transforms.index_table import IndexTable
 from mocap_retrieval.transforms.motion import Limits
 from mocap_retrieval.transforms.query import RESULT, QueriesFromFiles, RankQueries
 from mocap_retrieval.transforms.weights import check_weights_file
@@ -62,14 +63,13 @@ def load_weights(path: str | None, config):
 def build_query_pipeline(p: beam.Pipeline, job: QueryJob, generation: str):
     from mocap_retrieval.schemas import ERROR_SCHEMA, RESULT_SCHEMA, schema_with_metadata
 
-    # One read of _table.json: the files, their row count and the normalization all come from
-    # the same generation (a commit in between cannot mix two), and that generation's files
-    # stay until the next commit after it (--keep-generations).
-    manifest, index_files, index_rows, normalization = tables.load_index(job.index)
+    # One read of _table.json: the files, their row count, the normalization and the metric all
+    # come from the same generation (a commit in between cannot mix two); a worker that finds
+    # that generation deleted (two commits during the query) ranks against the current one.
+    table = IndexTable(job.index)
     config = load_weights(job.weights, job.config)
     if job.metric not in ("auto", "none"):
         raise ValueError(f"metric must be 'auto' or 'none', not {job.metric!r}")
-    metric = tables.read_metric(job.index, manifest) if job.metric == "auto" else None
     now = datetime.datetime.now(datetime.timezone.utc).replace(microsecond=0)
     # Resolved on each worker (explicit dir, else $MOCAP_RETRIEVAL_MODEL_DIR, ../shared/models,
     # the user cache): the launcher's own paths need not exist on a distributed worker.
@@ -79,19 +79,16 @@ def build_query_pipeline(p: beam.Pipeline, job: QueryJob, generation: str):
     queries = p | "Queries" >> QueriesFromFiles(job.queries, load_labels(job.labels), job.limits, job.reader_options, now,
                                                 model_dir=model_dir, export_skeletons=job.export_skeletons)
     ranked = queries | "Rank" >> RankQueries(
-        index_files,
-        index_rows,
-        normalization=normalization,
-        config=config,
+        table,
         top_k=job.top_k,
+        config=config,
+        metric=job.metric,
         shard_size=job.shard_size,
+        shortlist=job.shortlist,
         exclude_self=job.exclude_self,
         exclude_same_performer=job.exclude_same_performer,
         indexed_at=now,
         force_mode=job.force_mode,
-        index_token=manifest.get("generation", job.index),
-        shortlist=job.shortlist,
-        metric=metric,
     )
     from mocap_retrieval.transforms.sinks import TableSpec, WriteTables
 

@@ -70,8 +70,7 @@ def kinect_index(tmp_path_factory):
 
 
 def _rank_queries(index_dir, **kw):
-    return mt.RankQueries(tables.current_files(index_dir, "signatures"), tables.table_rows(index_dir, "signatures"),
-                          normalization=tables.read_normalization(index_dir), **{"index_token": index_dir, **kw})
+    return mt.RankQueries(mt.IndexTable(index_dir), **{"index_token": index_dir, **kw})
 
 
 def test_motions_to_queries_rank_against_an_index(kinect_index):

@@ -12,7 +12,7 @@ from mocap_retrieval.transforms import tables
 from mocap_retrieval.pipelines.index import IndexJob, run_index
 from mocap_retrieval.pipelines.query import QueryJob, run_query
 from mocap_retrieval.transforms.metric import MetricError, MetricScorer, load_metric
-from mocap_retrieval.transforms.query import _candidates, query_from_row
+from mocap_retrieval.transforms.query import rank_candidates, query_from_row
 from mocap_retrieval.transforms.store import StoredIndex, read_tables
 
 
@@ -127,12 +127,12 @@ def test_candidates_with_metric_and_exclusions(dirs):
     metric = tables.read_metric(d)
     rows = tables.read_table(d, "signatures").to_pylist()
     q = query_from_row(rows[0])
-    c = _candidates(stored, q, "default", None, True, False, None, metric)
+    c = rank_candidates(stored, q, "default", None, True, False, None, metric)
     assert len(c) == len(rows) - 1 and all(p != q.query_path for _, _, p, _ in c)
     assert [x[0] for x in c] == sorted(x[0] for x in c)
     # the paper configuration is scored as without a metric
-    a = _candidates(stored, q, "paper", 5, False, False, None, metric)
-    b = _candidates(stored, q, "paper", 5, False, False, None, None)
+    a = rank_candidates(stored, q, "paper", 5, False, False, None, metric)
+    b = rank_candidates(stored, q, "paper", 5, False, False, None, None)
     assert a == b
 
 

@@ -12,7 +12,7 @@ from mocap_retrieval.pipelines.query import QueryJob, run_query
 from mocap_retrieval.transforms.coarse import COARSE_VERSION, DEFAULT_SHORTLIST
 from mocap_retrieval.transforms.shortlist import CoarseIndex, shortlist
 from mocap_retrieval.transforms.distance import distances, resolve_config
-from mocap_retrieval.transforms.query import _candidates, query_from_row
+from mocap_retrieval.transforms.query import rank_candidates, query_from_row
 from mocap_retrieval.transforms.store import StoredIndex, read_tables, stored_coarse
 
 
@@ -74,9 +74,9 @@ def test_shortlist_covering_every_clip_equals_exact(loaded, config):
     for q in queries:
         for kw in ({}, {"exclude_self": True}):
             args = (kw.get("exclude_self", False), False)
-            exact = _candidates(stored, q, config, 5, *args, None)
-            assert _candidates(stored, q, config, 5, *args, len(stored)) == exact
-            assert _candidates(stored, q, config, None, *args, len(stored)) == _candidates(stored, q, config, None, *args, None)
+            exact = rank_candidates(stored, q, config, 5, *args, None)
+            assert rank_candidates(stored, q, config, 5, *args, len(stored)) == exact
+            assert rank_candidates(stored, q, config, None, *args, len(stored)) == rank_candidates(stored, q, config, None, *args, None)
 
 
 def test_small_shortlist_keeps_exact_distances(loaded):
@@ -84,8 +84,8 @@ def test_small_shortlist_keeps_exact_distances(loaded):
     scoring group (canonical / generic fallback) contributes its own candidates."""
     _, _, stored, queries = loaded
     for q in queries:
-        exact = {c[1]: c[0] for c in _candidates(stored, q, "default", None, False, False, None)}
-        got = _candidates(stored, q, "default", 3, False, False, 3)
+        exact = {c[1]: c[0] for c in rank_candidates(stored, q, "default", None, False, False, None)}
+        got = rank_candidates(stored, q, "default", 3, False, False, 3)
         assert 0 < len(got) <= 3
         assert all(c[0] == pytest.approx(exact[c[1]], rel=1e-12, abs=1e-12) for c in got)
         assert got[0][1] == q.clip_id  # the query itself (in the index) is found, at distance 0

@@ -8,6 +8,7 @@ import pytest
 
 from conftest import random_walk_clip
 from mocap_retrieval.transforms import tables
+from mocap_retrieval.transforms.index_table import IndexTable
 from mocap_retrieval.pipelines.index import IndexJob, run_index
 from mocap_retrieval.transforms.query import (
     RESULT, Query, RankQueries, auto_query_batches, query_batch, work_units,
@@ -55,8 +56,7 @@ def _rank(index_dir, queries, batches, config, out_dir):
     prefix = str(out_dir / f"res-{batches}")
     with beam.Pipeline() as p:
         (p | beam.Create(queries, reshuffle=False)
-         | RankQueries(tables.current_files(idx, "signatures"), tables.table_rows(idx, "signatures"),
-                       normalization=tables.read_normalization(idx), config=config, top_k=5, shard_size=5,
+         | RankQueries(IndexTable(idx), config=config, top_k=5, shard_size=5,
                        force_mode="sharded", query_batches=batches)
          | beam.Filter(lambda kr: kr[0] == RESULT)
          | beam.Map(lambda kr: json.dumps([kr[1]["query_path"], kr[1]["rank"], kr[1]["clip_id"], kr[1]["distance"]]))

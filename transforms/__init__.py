@@ -3,7 +3,7 @@
 One public entry point. The cores (readers, signatures, distances) import numpy/scipy only;
 the Beam names are loaded on first use, so `from mocap_retrieval.transforms import read_motion`
 works in a notebook without Beam, and `from mocap_retrieval import transforms as mt` gives
-`mt.IndexFiles`, `mt.MotionsToQueries`, `mt.RankQueries`, ... in a pipeline.
+`mt.IndexFiles`, `mt.IndexTable`, `mt.MotionsToQueries`, `mt.RankQueries`, ... in a pipeline.
 """
 
 from __future__ import annotations
@@ -27,6 +27,7 @@ _LAZY = {
     "MotionsToQueries": "query",
     "RankQueries": "query",
     "Query": "query",
+    "IndexTable": "index_table",
     # Beam-free cores
     "compute_signature": "signature",
     "compute_signatures": "signature",

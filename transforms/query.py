@@ -1,8 +1,9 @@
 """Beam transforms that rank index clips for queries.
 
     QueriesFromFiles(patterns, ...)          -> Query | ("error", row)
-    RankQueries(index_files, size, ...)     -> ("result", row) | ("error", row)
-                config, top_k, shard_size)
+    MotionsToQueries()                       Motion -> Query | ("error", row)
+    RankQueries(table, top_k=10, ...)        -> ("result", row) | ("error", row)
+                                                (table: an IndexTable or an index directory)
 
 Two ways to score, with identical results (ties broken by clip id, then clip path):
 - whole index (at most `shard_size` clips): the packed index is loaded once per worker
@@ -35,6 +36,7 @@ from apache_beam.metrics import Metrics
 
 from .distance import RetrievalIndex, clip_distances, resolve_config
 from .index import ERROR, SIGNATURE, IndexMotionFiles
+from .index_table import IndexTable, load_stored
 from .motion import MotionError
 from .rows import Provenance, error_row, signature_from_row
 
@@ -97,12 +99,23 @@ def _metric_scorer(stored, metric, config):
     return cache[key]
 
 
-def _candidates(stored, q: Query, config, k: int | None, exclude_self: bool, exclude_same_performer: bool,
-                shortlist: int | None = None, metric=None) -> list[tuple]:
-    """[(distance, clip_id, clip_path, clip_label)] best first, at most k (all if k is None).
+def rank_candidates(stored, q: Query, config, k: int | None, exclude_self: bool, exclude_same_performer: bool,
+                    shortlist: int | None = None, metric=None) -> list[tuple]:
+    """The best clips of a loaded index for one query (Beam-free; every ranking path uses it).
 
-    shortlist: K of the coarse stage (transforms/coarse.py): exact distances only for the K
-    candidates (per scoring group) nearest by the coarse distance; None = exact on every clip."""
+    Args:
+      stored: a `store.StoredIndex` (the whole table or one shard).
+      q: the Query.
+      config: retrieval configuration (name or RetrievalConfig).
+      k: most candidates (None: all).
+      exclude_self: drop clips with the query's content id or path.
+      exclude_same_performer: drop clips of the query's performer.
+      shortlist: K of the coarse stage (transforms/coarse.py): exact distances only for the K
+        candidates (per scoring group) nearest by the coarse distance; None = exact on every clip.
+      metric: a learned `transforms.metric.Metric` (None: the configuration's distance).
+
+    Returns [(distance, clip_id, clip_path, clip_label)] best first, ties by (clip_id, path);
+    raises ValueError when the query has no signature comparable to `config`."""
     if len(stored) == 0:
         return []
     keep = np.ones(len(stored), dtype=bool)
@@ -147,7 +160,8 @@ def _ascending(d: np.ndarray, k: int | None) -> np.ndarray:
     return np.lexsort((np.arange(d.size), d))
 
 
-def _result_rows(q: Query, candidates: list[tuple], config_name: str):
+def result_rows(q: Query, candidates: list[tuple], config_name: str):
+    """("result", row) per candidate of `rank_candidates`, ranked from 1 (RESULT_SCHEMA rows)."""
     for rank, (dist, clip_id, path, label) in enumerate(candidates, start=1):
         yield (
             RESULT,
@@ -165,7 +179,8 @@ def _result_rows(q: Query, candidates: list[tuple], config_name: str):
         )
 
 
-def _query_error(q: Query, exc: MotionError, indexed_at):
+def query_error_row(q: Query, exc: MotionError, indexed_at):
+    """("error", row) of stage "query" for a query that cannot be ranked (ERROR_SCHEMA row)."""
     p = q.provenance
     prov = Provenance(q.query_path, p.get("container_path", q.query_path), p.get("container_size", 0), p.get("container_mtime", 0.0), container_hash=p.get("container_hash"))
     from .rows import utc_now
@@ -175,14 +190,16 @@ def _query_error(q: Query, exc: MotionError, indexed_at):
 
 class _RankWholeIndexFn(beam.DoFn):
     """Ranks each query against the whole index, loaded once per worker (`Shared`) straight
-    from the Parquet files into numpy (no per-row Python objects)."""
+    from the Parquet files into numpy (no per-row Python objects). When the table's generation
+    was deleted before the worker read it (a query spanning two commits), the worker loads the
+    directory's current generation (index_table.load_stored) and ranks with its normalization
+    and metric."""
 
-    def __init__(self, files, normalization, config, top_k, exclude_self, exclude_same_performer, indexed_at, index_token,
-                 shortlist=None, metric=None):
+    def __init__(self, table, config, top_k, exclude_self, exclude_same_performer, indexed_at, index_token,
+                 shortlist=None, use_metric=True):
+        self.table = table
         self.shortlist = shortlist
-        self.metric = metric
-        self.files = list(files)
-        self.normalization = normalization
+        self.use_metric = use_metric
         self.index_token = index_token
         self.config = resolve_config(config)
         self.top_k = top_k
@@ -199,21 +216,24 @@ class _RankWholeIndexFn(beam.DoFn):
         Metrics.counter(NAMESPACE, "index_loads").inc()
         from apache_beam.io.filesystems import FileSystems
 
-        from .store import StoredIndex, read_tables
+        from . import store
 
-        return _Holder(StoredIndex(read_tables(self.files, FileSystems.open), self.normalization))
+        stored, table = load_stored(self.table, lambda t: store.StoredIndex(store.read_tables(t.signature_files, FileSystems.open),
+                                                                            t.normalization))
+        return _Holder((stored, table.metric if self.use_metric else None))
 
     def process(self, q):
         if self._stored is None:  # one copy per worker process, shared by its threads
             self._stored = self._shared.acquire(self._load, tag=f"mocap-index-{self.index_token}")
+        stored, metric = self._stored.value
         try:
-            cands = _candidates(self._stored.value, q, self.config, self.top_k, self.exclude_self, self.exclude_same_performer,
-                                self.shortlist, self.metric)
+            cands = rank_candidates(stored, q, self.config, self.top_k, self.exclude_self, self.exclude_same_performer,
+                                    self.shortlist, metric)
         except ValueError as exc:
-            yield _query_error(q, MotionError("unsupported_format", str(exc)), self.indexed_at)
+            yield query_error_row(q, MotionError("unsupported_format", str(exc)), self.indexed_at)
             return
         Metrics.counter(NAMESPACE, "queries").inc()
-        yield from _result_rows(q, cands, self.config.name)
+        yield from result_rows(q, cands, self.config.name)
 
 
 class _Holder:
@@ -267,7 +287,13 @@ class _ScoreShardFn(beam.DoFn):
 
         if self._last is None or self._last[0] != spec:
             self._last = None  # drop the previous shard before reading the next: memory flat in N
-            self._last = (spec, StoredIndex(read_shard(spec, FileSystems.open), self.normalization))
+            try:
+                shard = read_shard(spec, FileSystems.open)
+            except FileNotFoundError as exc:
+                # Shards of two generations cannot be merged into one ranking: no retry here.
+                raise IOError(f"{spec.path}: the index generation this sharded query started on was deleted while it ran "
+                              "(more commits than --keep-generations keeps); run the query again") from exc
+            self._last = (spec, StoredIndex(shard, self.normalization))
             Metrics.counter(NAMESPACE, "shards").inc()
         return self._last[1]
 
@@ -280,7 +306,7 @@ class _ScoreShardFn(beam.DoFn):
         Metrics.counter(NAMESPACE, "work_units").inc()
         for q in todo:
             try:
-                cands = _candidates(stored, q, self.config, self.top_k, self.exclude_self, self.exclude_same_performer,
+                cands = rank_candidates(stored, q, self.config, self.top_k, self.exclude_self, self.exclude_same_performer,
                                     self.shortlist, self.metric)
             except ValueError:
                 cands = None  # the query has no comparable signature; reported once, below
@@ -307,57 +333,84 @@ class _MergeTopK(beam.CombineFn):
         return acc
 
 
+@dataclass(eq=False)
 class RankQueries(beam.PTransform):
     """Queries (plus passing error rows) -> ("result", row) per (query, rank) | ("error", row).
 
-    index_files: the signature table's Parquet files; index_size: its number of rows (from
-    the footers), which picks whole-index or sharded scoring; shard_size: most clips per shard
-    (and the whole-index threshold); shortlist: K of the coarse stage (None: exact on every clip).
-    Sharded, each shard takes its own K candidates and exact distances on them, and the merge
-    keeps the top K: with K >= shard_size the results are those of exact search.
+    Scores whole-index (the table loaded once per worker process) when the table has at most
+    `shard_size` rows, else sharded: each shard takes its own candidates and exact distances on
+    them, and a per-query merge keeps the top K (with `shortlist` >= shard_size the results are
+    those of exact search).
+
+    Args:
+      table: the index: an `IndexTable`, or a table directory (resolved to one here). Its files,
+        row count, normalization and learned metric are of one generation.
+      top_k: results per query (None or 0: every clip).
+      config: retrieval configuration: "default", "paper", or a RetrievalConfig (e.g. with the
+        weights of `fit-weights`).
+      metric: "auto": the table's learned metric when it has one; "none": the configuration's
+        own distance.
+      shard_size: most clips a worker scores at once (and the whole-index threshold).
+      shortlist: K of the coarse stage (transforms/coarse.py); None: exact on every clip.
+      exclude_self: drop index clips with the query's content or path.
+      exclude_same_performer: drop index clips of the query's performer.
+      indexed_at: the time written into error rows (fix it for byte-identical re-runs).
+      force_mode: "whole_index" or "sharded" instead of the choice by size.
+      query_batches: sharded scoring's query batches per shard (None: auto_query_batches).
+      index_token: the per-process cache key of the loaded index (default: the table's
+        directory and generation).
     """
 
-    def __init__(self, index_files, index_size: int, normalization=None, config="default", top_k: int | None = 10,
-                 shard_size: int = 20_000, exclude_self=False, exclude_same_performer=False, indexed_at=None,
-                 force_mode: str | None = None, index_token: str = "", shortlist: int | None = None, metric=None,
-                 query_batches: int | None = None):
-        super().__init__()
-        self.metric = metric  # a transforms.metric.Metric (None: the configuration's own distance)
-        # Sharded scoring: work units are (shard, query batch) pairs; None/0 = auto_query_batches.
-        self.query_batches = int(query_batches) if query_batches else None
-        self.shortlist = int(shortlist) if shortlist else None
-        self.index_token = index_token
-        self.index_files = list(index_files)
-        self.index_size = int(index_size)
-        self.normalization = normalization
-        self.config = resolve_config(config)
-        self.top_k = top_k if top_k and top_k > 0 else None
-        self.shard_size = max(1, int(shard_size))
-        self.exclude_self, self.exclude_same_performer = exclude_self, exclude_same_performer
-        self.indexed_at = indexed_at
-        self.mode = force_mode or ("whole_index" if self.index_size <= self.shard_size else "sharded")
+    table: IndexTable | str
+    top_k: int | None = 10
+    config: object = "default"
+    metric: str = "auto"
+    shard_size: int = 20_000
+    shortlist: int | None = None
+    exclude_self: bool = False
+    exclude_same_performer: bool = False
+    indexed_at: object = None
+    force_mode: str | None = None
+    query_batches: int | None = None
+    index_token: str | None = None
 
-    def expand(self, items):
+    def __post_init__(self):
+        super().__init__()
+        if isinstance(self.table, str):
+            self.table = IndexTable(self.table)
+        if not isinstance(self.table, IndexTable):
+            raise TypeError(f"RankQueries takes an IndexTable or an index directory, not {type(self.table).__name__}")
+        if self.metric not in ("auto", "none"):
+            raise ValueError(f"metric must be 'auto' or 'none', not {self.metric!r}")
+        self.query_batches = int(self.query_batches) if self.query_batches else None
+        self.shortlist = int(self.shortlist) if self.shortlist else None
+        self.config = resolve_config(self.config)
+        self.top_k = self.top_k if self.top_k and self.top_k > 0 else None
+        self.shard_size = max(1, int(self.shard_size))
+        self.index_token = self.index_token or self.table.token
+        self.mode = self.force_mode or ("whole_index" if self.table.rows <= self.shard_size else "sharded")
+
+    def expand(self, items: beam.PCollection) -> beam.PCollection:
         errors = items | "PassErrors" >> beam.Filter(lambda x: isinstance(x, tuple) and x[0] == ERROR)
         queries = items | "Queries" >> beam.Filter(lambda x: isinstance(x, Query))
         if self.mode == "whole_index":
             ranked = queries | "RankWholeIndex" >> beam.ParDo(
-                _RankWholeIndexFn(self.index_files, self.normalization, self.config, self.top_k, self.exclude_self,
-                                  self.exclude_same_performer, self.indexed_at, self.index_token, self.shortlist,
-                                  self.metric)
+                _RankWholeIndexFn(self.table, self.config, self.top_k, self.exclude_self, self.exclude_same_performer,
+                                  self.indexed_at, self.index_token, self.shortlist, self.metric == "auto")
             )
         else:
             from apache_beam.io.filesystems import FileSystems
 
             from .store import shard_specs
 
-            specs = shard_specs(self.index_files, self.shard_size, FileSystems.open)
+            # the footers are read here: a generation deleted since the handle was made is replaced by the current one
+            specs, table = load_stored(self.table, lambda t: shard_specs(t.signature_files, self.shard_size, FileSystems.open))
             batches = self.query_batches or auto_query_batches(len(specs))
             units = work_units(specs, batches)
             shards = items.pipeline | "ShardSpecs" >> beam.Create(units) | "SpreadShards" >> beam.Reshuffle()
             per_shard = shards | "ScoreShards" >> beam.ParDo(
-                _ScoreShardFn(self.normalization, self.config, self.top_k, self.exclude_self, self.exclude_same_performer,
-                              self.shortlist, self.metric, batches),
+                _ScoreShardFn(table.normalization, self.config, self.top_k, self.exclude_self, self.exclude_same_performer,
+                              self.shortlist, table.metric if self.metric == "auto" else None, batches),
                 beam.pvalue.AsList(queries),
             )
             merged = per_shard | "MergeTopK" >> beam.CombinePerKey(_MergeTopK(self.top_k))
@@ -372,10 +425,10 @@ class RankQueries(beam.PTransform):
                 q = qs[0]
                 got = cands[0] if cands else []
                 if not got and not _comparable(q, config_name):
-                    yield _query_error(q, MotionError("unsupported_format", "the query has no signature comparable to this configuration"), indexed_at)
+                    yield query_error_row(q, MotionError("unsupported_format", "the query has no signature comparable to this configuration"), indexed_at)
                     return
                 Metrics.counter(NAMESPACE, "queries").inc()
-                yield from _result_rows(q, got, config_name)
+                yield from result_rows(q, got, config_name)
 
             ranked = {"query": by_key, "cands": merged} | "JoinQueries" >> beam.CoGroupByKey() | "Emit" >> beam.FlatMap(emit)
         return (ranked, errors) | "ResultsAndErrors" >> beam.Flatten()

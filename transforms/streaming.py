@@ -485,28 +485,23 @@ class _RankLatestIndexFn(beam.DoFn):
         self._stored = None
 
     def _load(self):
+        from .index_table import IndexTable, load_stored
         from .store import StoredIndex, read_tables
 
-        for attempt in range(5):  # the generation can switch (and its files go) between the two reads
-            manifest = tables.read_manifest(self.index_dir) or {}
-            gen = manifest.get("generation")
-            if gen is not None and gen == self.generation:
-                return
-            try:
-                stored = StoredIndex(read_tables(tables.current_files(self.index_dir, "signatures"), FileSystems.open),
-                                     tables.read_normalization(self.index_dir))
-            except (FileNotFoundError, OSError):
-                time.sleep(0.2 * (attempt + 1))
-                continue
-            self.metric = tables.read_metric(self.index_dir) if self.metric_mode == "auto" else None
-            self._stored, self.generation = stored, gen
-            Metrics.counter(NAMESPACE, "index_loads").inc()
+        gen = (tables.read_manifest(self.index_dir) or {}).get("generation")
+        if gen is not None and gen == self.generation:
             return
-        raise IOError(f"{self.index_dir}: could not read a consistent generation")
+        # IndexTable reads one generation (versions checked); load_stored moves on to the current
+        # one when a commit deletes it before its files are read
+        stored, table = load_stored(IndexTable(self.index_dir),
+                                    lambda t: StoredIndex(read_tables(t.signature_files, FileSystems.open), t.normalization))
+        self.metric = table.metric if self.metric_mode == "auto" else None
+        self._stored, self.generation = stored, table.generation
+        Metrics.counter(NAMESPACE, "index_loads").inc()
 
     def process(self, item):
         from .distance import resolve_config
-        from .query import Query, _candidates, _query_error, _result_rows
+        from .query import Query, query_error_row, rank_candidates, result_rows
 
         if not isinstance(item, Query):
             yield item
@@ -514,13 +509,13 @@ class _RankLatestIndexFn(beam.DoFn):
         self._load()
         cfg = resolve_config(self.config)
         try:
-            cands = _candidates(self._stored, item, cfg, self.top_k, self.exclude_self, self.exclude_same_performer, self.shortlist,
+            cands = rank_candidates(self._stored, item, cfg, self.top_k, self.exclude_self, self.exclude_same_performer, self.shortlist,
                                 self.metric)
         except ValueError as exc:
-            yield _query_error(item, MotionError("unsupported_format", str(exc)), self.indexed_at)
+            yield query_error_row(item, MotionError("unsupported_format", str(exc)), self.indexed_at)
             return
         Metrics.counter(NAMESPACE, "queries").inc()
-        yield from _result_rows(item, cands, cfg.name)
+        yield from result_rows(item, cands, cfg.name)
 
 
 class _WriteWindowFn(beam.DoFn):

@@ -19,8 +19,10 @@ names, temporary manifests) is deleted by the next run under the lock (`clean_st
 taken by the index job; `commit_tables(expected_base=...)` also refuses to commit when the
 table moved on since the run started (an optimistic check for writers that skipped the lock).
 
-A plain glob `signatures-*.parquet` sees every kept generation; `current_files` is the way to
-read a table from outside.
+A plain glob `signatures-*.parquet` sees every kept generation; `current_files` (a table's
+files) and `read_table` (its rows) are the way to read a table from outside, and
+`transforms.index_table.IndexTable` the way a query resolves one generation of a signature
+table (files, rows, normalization, metric, versions).
 """
 
 from __future__ import annotations
@@ -40,7 +42,7 @@ from apache_beam.io.filesystems import FileSystems
 __all__ = [
     "new_generation", "staging_dir", "commit_tables", "current_files", "read_table", "read_manifest",
     "read_normalization", "read_metric", "table_rows", "TableError", "CommitRefused", "LockHeld", "table_lock", "clean_stale",
-    "generations", "rollback", "list_paths",
+    "generations", "rollback", "list_paths", "retry_current", "read_json", "open_parquet",
 ]
 
 MANIFEST = "_table.json"
@@ -116,7 +118,9 @@ def list_paths(pattern: str) -> list[str]:
         raise TableError(f"cannot list {pattern}: {exc}") from exc
 
 
-def _read_json(path: str) -> dict:
+def read_json(path: str) -> dict:
+    """A JSON object file (manifest, normalization); FileNotFoundError when it is gone,
+    ManifestCorrupt when torn, TableError naming it otherwise."""
     try:
         with FileSystems.open(path) as f:
             data = f.read()
@@ -141,7 +145,7 @@ def _read_manifest(directory: str) -> dict | None:
     try:
         if not FileSystems.exists(path):
             return None
-        return _read_json(path)
+        return read_json(path)
     except FileNotFoundError:
         return None
 
@@ -192,7 +196,7 @@ def generations(directory: str) -> list[dict]:
     out = []
     for path in list_paths(FileSystems.join(directory, f"{HISTORY_PREFIX}*.json")):
         try:
-            out.append(_read_json(path))
+            out.append(read_json(path))
         except FileNotFoundError:
             continue
         except ManifestCorrupt as exc:
@@ -202,7 +206,7 @@ def generations(directory: str) -> list[dict]:
 
 def rollback(directory: str, generation: str) -> dict:
     """Makes a kept generation the current table again (one rename, as a commit)."""
-    manifest = _read_json(_history_path(directory, generation))
+    manifest = read_json(_history_path(directory, generation))
     missing = [n for names in manifest["files"].values() for n in names if not FileSystems.exists(FileSystems.join(directory, n))]
     if missing:
         raise TableError(f"generation {generation} in {directory} is incomplete (missing {missing[0]}); choose another")
@@ -517,9 +521,10 @@ def release_lock(directory: str, info: dict) -> None:
 # Readers
 
 
-def _retrying(directory: str, read):
-    """Runs read(); when a file of the table vanished (a commit removed an old generation in
-    between), reads the current `_table.json` again and retries."""
+def retry_current(directory: str, read):
+    """Runs read() (which reads `_table.json` and the files it names); when a file of the
+    table vanished (a commit removed an old generation in between), runs it again on the
+    current `_table.json`, up to 3 times in all."""
     for attempt in range(3):
         try:
             return read()
@@ -527,41 +532,6 @@ def _retrying(directory: str, read):
             if attempt == 2:
                 raise
             log.info("a file of %s vanished under a commit; reading the current generation", directory)
-
-
-def load_index(directory: str) -> tuple[dict, list[str], int, dict | None]:
-    """(manifest, signature files, their row count, normalization) of ONE generation of the
-    signature table in `directory`; retried on the current `_table.json` when a commit removed
-    a file in between. Raises TableError naming what is missing or broken."""
-
-    def read():
-        manifest = _read_manifest(directory)
-        if manifest is None:
-            files = _legacy_files(directory, "signatures")
-            if not files:
-                raise TableError(f"no signature table in {directory} (no {MANIFEST}); run `mocap-retrieval index` first")
-            manifest = {"files": {"signatures": [posixpath.basename(p) for p in files]}}
-        files = [FileSystems.join(directory, n) for n in manifest["files"].get("signatures", [])]
-        if not files:
-            raise TableError(f"{FileSystems.join(directory, MANIFEST)} names no signature files; re-run index")
-        rows = 0
-        for path in files:
-            f, pf = _open_parquet(path)
-            with f:
-                rows += pf.metadata.num_rows
-        norm = None
-        if manifest.get("normalization"):
-            path = FileSystems.join(directory, manifest["normalization"])
-            if not FileSystems.exists(path):
-                raise FileNotFoundError(path)
-            norm = _read_json(path)
-        return manifest, files, rows, norm
-
-    try:
-        return _retrying(directory, read)
-    except FileNotFoundError as exc:
-        raise TableError(f"{exc.args[0] if exc.args else directory}: a file named in {FileSystems.join(directory, MANIFEST)} "
-                         "is missing; re-run `index --incremental` to repair the table") from exc
 
 
 def read_normalization(directory: str) -> dict | None:
@@ -575,10 +545,10 @@ def read_normalization(directory: str) -> dict | None:
         path = FileSystems.join(directory, name)
         if not FileSystems.exists(path):
             raise FileNotFoundError(path)
-        return _read_json(path)
+        return read_json(path)
 
     try:
-        return _retrying(directory, read)
+        return retry_current(directory, read)
     except FileNotFoundError as exc:
         raise TableError(f"{exc.args[0] if exc.args else directory}: the normalization file named in {MANIFEST} is missing; "
                          "re-run index to rebuild the table") from exc
@@ -609,7 +579,9 @@ def read_metric(directory: str, manifest: dict | None = None):
     return load_metric(path, expect_generation=manifest.get("generation"))
 
 
-def _open_parquet(path: str):
+def open_parquet(path: str):
+    """(open file, pyarrow ParquetFile) of a table file; FileNotFoundError when it is gone,
+    TableError naming it when it is not readable Parquet. Close the file when done."""
     import pyarrow.parquet as pq
 
     try:
@@ -632,12 +604,12 @@ def table_rows(directory: str, table: str = "signatures") -> int:
     def read():
         total = 0
         for path in current_files(directory, table):
-            f, pf = _open_parquet(path)
+            f, pf = open_parquet(path)
             with f:
                 total += pf.metadata.num_rows
         return total
 
-    return _retrying(directory, read)
+    return retry_current(directory, read)
 
 
 def read_table(directory: str, table: str = "signatures"):
@@ -651,7 +623,7 @@ def read_table(directory: str, table: str = "signatures"):
     def read():
         parts = []
         for path in current_files(directory, table):
-            f, pf = _open_parquet(path)
+            f, pf = open_parquet(path)
             with f:
                 try:
                     parts.append(pf.read(use_threads=False))
@@ -659,7 +631,7 @@ def read_table(directory: str, table: str = "signatures"):
                     raise TableError(f"{path}: not a readable Parquet file ({type(exc).__name__}: {exc})") from exc
         return parts
 
-    parts = _retrying(directory, read)
+    parts = retry_current(directory, read)
     if not parts:
         return schema.empty_table()
     return pa.concat_tables(parts, promote_options="default")
