@@ -138,7 +138,7 @@ class IndexTable:
                 f"{SIGNATURE_FORMAT_VERSION!r} (their distances do not compare); re-index it: "
                 f"mocap-retrieval index --incremental --input ... --output {where}")
         norm = self.normalization
-        if norm is None:
+        if norm is None or (self.directory is None and "format" not in norm):  # a hand-made dict (from_files)
             return
         if self.normalization_format != NORMALIZATION_FORMAT_VERSION:
             raise TableVersionError(
