@@ -15,7 +15,7 @@ from apache_beam.testing.util import assert_that, equal_to
 
 from conftest import KINECT, random_walk_clip, write_trc
 from mocap_retrieval import transforms as mt
-from mocap_retrieval.pipelines import tables
+from mocap_retrieval.transforms import tables
 from mocap_retrieval.pipelines.index import IndexJob, run_index
 from mocap_retrieval.schemas import ErrorRow, SignatureRow
 
@@ -70,8 +70,7 @@ def kinect_index(tmp_path_factory):
 
 
 def _rank_queries(index_dir, **kw):
-    return mt.RankQueries(tables.current_files(index_dir, "signatures"), tables.table_rows(index_dir, "signatures"),
-                          normalization=tables.read_normalization(index_dir), **{"index_token": index_dir, **kw})
+    return mt.RankQueries(mt.IndexTable(index_dir), **{"index_token": index_dir, **kw})
 
 
 def test_motions_to_queries_rank_against_an_index(kinect_index):
