@@ -52,7 +52,7 @@ class IndexJob:
     num_shards: int = 0
     metric: str = "auto"  # "auto": fit the learned metric when --labels cover enough classes; "none"
     allow_empty: bool = False  # a pattern that matches nothing is an error unless this is set
-    max_delete_fraction: float = DEFAULT_MAX_DELETE_FRACTION  # --incremental refuses to drop more rows than this share
+    max_delete_fraction: float = DEFAULT_MAX_DELETE_FRACTION  # a run refuses to drop more of the table's rows than this share
     prune: bool = False  # confirms a larger drop
     keep_generations: int = tables.DEFAULT_KEEP_GENERATIONS  # previous generations kept for readers and rollback
 
@@ -298,8 +298,9 @@ def run_index(job: IndexJob, pipeline_options: PipelineOptions | None = None) ->
             result = p.result if hasattr(p, "result") else None
             manifest = commit_index_generation(
                 job.output, generation, expected_base=(base_manifest or {}).get("generation"),
-                previous_files=existing if job.incremental else None,
-                max_delete_fraction=job.max_delete_fraction if job.incremental else None, prune=job.prune,
+                # The bound protects full runs too: a non-incremental index onto an existing table
+                # replaces it, so a mistyped --input would drop its clips just the same.
+                previous_files=existing, max_delete_fraction=job.max_delete_fraction, prune=job.prune,
                 keep_generations=job.keep_generations,
                 # auto: fitted from the table's label column (set by --labels, kept by --incremental runs)
                 metric=job.metric,

@@ -113,6 +113,28 @@ def test_incremental_refuses_to_drop_more_than_the_bound_unless_pruned(tmp_path,
     assert _paths(out) == ["walk_4.npy"]
 
 
+def test_a_full_run_onto_a_table_is_bounded_too_unless_pruned(tmp_path, capsys):
+    clips = _clips(tmp_path / "mocap")
+    other = _clips(tmp_path / "other", 1)
+    out = tmp_path / "idx"
+    _index(out, clips / "*.npy")
+    gen = _generation(out)
+    capsys.readouterr()
+    # a non-incremental run with the wrong --input would replace 5 clips by 1
+    _index(out, other / "*.npy", expect=2)
+    err = [line for line in capsys.readouterr().err.strip().splitlines() if "error" in line]
+    assert len(err) == 1 and "would drop 5 of 5 rows" in err[0] and "--prune" in err[0], err
+    assert _generation(out) == gen and len(_paths(out)) == 5
+    assert not [n for n in os.listdir(out) if n.startswith((".staging", "_lock"))]
+    # within the bound (1 of 5): a full run commits without --prune
+    os.remove(clips / "walk_0.npy")
+    _index(out, clips / "*.npy")
+    assert len(_paths(out)) == 4 and _generation(out) != gen
+    # --prune confirms the replacement
+    _index(out, other / "*.npy", extra=["--prune"])
+    assert _paths(out) == ["walk_0.npy"] and "other" in tables.read_table(str(out)).column("source_path")[0].as_py()
+
+
 def test_previous_generation_is_kept_and_can_be_restored(tmp_path):
     clips = _clips(tmp_path / "mocap", 3)
     out = tmp_path / "idx"
