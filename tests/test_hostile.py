@@ -523,6 +523,56 @@ def test_gif_declaring_a_huge_screen_is_refused_from_its_header(tmp_path):
     assert out["peak_mb"] < 50, out
 
 
+class _RecordingCapture:
+    """cv2.VideoCapture that records whether any frame was decoded (read/grab/retrieve)."""
+
+    reads: list = []
+    real = None  # cv2.VideoCapture, set before patching
+
+    def __init__(self, path):
+        self._cap = _RecordingCapture.real(path)
+
+    def __getattr__(self, name):
+        attr = getattr(self._cap, name)
+        if name in ("read", "grab", "retrieve"):
+            _RecordingCapture.reads.append(name)
+        return attr
+
+
+def test_video_declared_size_and_length_are_refused_before_decoding(tmp_path, monkeypatch):
+    """Non-GIF containers: the frame size (a 4 kB YUV4MPEG2 stream in an .avi name declaring
+    8000 x 8000, whose first decode would allocate ~96 MB per frame) and the declared frame count
+    are checked from the opened container, before any frame is read."""
+    import cv2
+
+    from mocap_retrieval.transforms.video import decode
+    from mocap_retrieval.transforms.video.decode import VideoLimits, VideoStream
+
+    p = tmp_path / "huge.avi"
+    p.write_bytes(b"YUV4MPEG2 W8000 H8000 F30:1 Ip A1:1 C420jpeg\n" + b"FRAME\n" + b"\x80" * 4096)
+    probe = cv2.VideoCapture(str(p))
+    if not probe.isOpened() or probe.get(cv2.CAP_PROP_FRAME_WIDTH) != 8000:
+        pytest.skip("this OpenCV build does not read YUV4MPEG2 streams")
+    probe.release()
+    _RecordingCapture.real = cv2.VideoCapture
+    monkeypatch.setattr(decode.cv2, "VideoCapture", _RecordingCapture)
+    _RecordingCapture.reads = []
+    with pytest.raises(MotionError) as ei:
+        VideoStream(p)
+    assert ei.value.kind == "limit_exceeded" and "8000 x 8000" in ei.value.message, ei.value.message
+    assert _RecordingCapture.reads == []
+    # the declared length: 40 frames against a limit of 10 source frames
+    writer = cv2.VideoWriter(str(tmp_path / "long.avi"), cv2.VideoWriter_fourcc(*"MJPG"), 30.0, (64, 48))
+    for i in range(40):
+        writer.write(np.full((48, 64, 3), i, np.uint8))
+    writer.release()
+    with pytest.raises(MotionError) as ei:
+        VideoStream(tmp_path / "long.avi", limits=VideoLimits(max_source_frames=10))
+    assert ei.value.kind == "limit_exceeded" and "declares 40 frames" in ei.value.message, ei.value.message
+    assert _RecordingCapture.reads == []
+    assert len(list(VideoStream(tmp_path / "long.avi", limits=VideoLimits(max_source_frames=40)))) == 40
+
+
 def test_keypoint_npz_shapes_are_checked_before_loading(tmp_path):
     """A few hundred kB of compressed zeros declaring 18M keypoint values (the 4.2 MB file of
     the issue declared 4.3 GB): refused from the .npy header, nothing loaded."""

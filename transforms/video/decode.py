@@ -12,7 +12,8 @@ target_fps).
 Limits (`VideoLimits`): file bytes, sampled frames, pixels per frame, source frames read
 (so a hostile stream cannot make a worker decode forever). The pixel limit is checked from the
 declared size before decoding (a GIF's logical screen from its header; other containers from
-OpenCV's reported frame size before the first frame is read), then on every frame. Only
+OpenCV's reported frame size before the first frame is read), then on every frame; the source
+frame limit from the container's declared frame count before the first read, then while reading. Only
 regular files are opened (a FIFO is an io_error, not a blocking open). Failures are `MotionError`s:
   empty            zero-byte file, or no frame decodes
   parse_error      OpenCV cannot open / decode the content (garbage, unknown container)
@@ -105,10 +106,17 @@ def _capture_frames(path: str, limits: VideoLimits | None = None) -> tuple[Itera
         return iter(()), 0.0, "VideoCapture could not open it"
     fps = float(cap.get(cv2.CAP_PROP_FPS) or 0.0)
     if limits is not None:
+        # The container's declared size and length, checked before the first frame is decoded:
+        # the decoder allocates frame buffers of the declared size on the first read.
         w, h = int(cap.get(cv2.CAP_PROP_FRAME_WIDTH) or 0), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT) or 0)
         if w * h > limits.max_pixels:
             cap.release()
             raise MotionError("limit_exceeded", f"{path}: pixels per frame = {w} x {h} = {w * h} exceeds the limit {limits.max_pixels}")
+        n = float(cap.get(cv2.CAP_PROP_FRAME_COUNT) or 0.0)
+        if math.isfinite(n) and n > limits.max_source_frames:
+            cap.release()
+            raise MotionError("limit_exceeded", f"{path}: the container declares {int(n)} frames, more than the limit of "
+                                                f"{limits.max_source_frames} source frames (max_source_frames)")
 
     def gen():
         try:
