@@ -337,9 +337,8 @@ def commit_tables(directory: str, generation: str, extra: dict | None = None, ta
     stage = staging_dir(directory, generation)
     old_manifest, _ = usable_manifest(directory)  # a torn _table.json: the newest kept generation
     base = (old_manifest or {}).get("generation")
-    if expected_base is not _UNSET and base != expected_base:
-        raise CommitRefused(f"the table in {directory} changed during this run (generation {expected_base} -> {base}): "
-                            "another writer? nothing committed; run again")
+    if expected_base is not _UNSET:
+        _refuse_if_moved_on(directory, expected_base, base)
     moved: list[str] = []
     files: dict[str, list[str]] = {}
     try:
@@ -378,6 +377,10 @@ def commit_tables(directory: str, generation: str, extra: dict | None = None, ta
         tmp = FileSystems.join(directory, f".{MANIFEST}.{generation}")
         write_durable(tmp, body)
         fsync_path(directory, directory=True)
+        if expected_base is not _UNSET:
+            # Again just before the switch: on object stores the lock is best effort (no
+            # exclusive create), so another writer may have committed while this one staged.
+            _refuse_if_moved_on(directory, expected_base, _base_besides(directory, generation))
         FileSystems.rename([tmp], [FileSystems.join(directory, MANIFEST)])  # the switch-over
     except BaseException as exc:
         current = _is_current(directory, generation)  # a rename that failed after copying did switch
@@ -399,6 +402,25 @@ def commit_tables(directory: str, generation: str, extra: dict | None = None, ta
     if errors:
         manifest["cleanup_errors"] = errors
     return manifest
+
+
+def _base_besides(directory: str, generation: str):
+    """The current generation as `usable_manifest` tells it, not counting `generation`'s own
+    history manifest (written before the switch)."""
+    try:
+        manifest = _read_manifest(directory)
+    except ManifestCorrupt:
+        manifest = None
+    if manifest is not None:
+        return manifest.get("generation")
+    history = [m for m in generations(directory) if m.get("generation") != generation]
+    return history[-1].get("generation") if history else None
+
+
+def _refuse_if_moved_on(directory: str, expected_base, base) -> None:
+    if base != expected_base:
+        raise CommitRefused(f"the table in {directory} changed during this run (generation {expected_base} -> {base}): "
+                            "another writer? nothing committed; run again")
 
 
 def _is_current(directory: str, generation: str) -> bool | None:

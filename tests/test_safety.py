@@ -265,6 +265,35 @@ def test_commit_refuses_when_the_table_moved_on(tmp_path):
     assert _generation(out) == gen and len(_paths(out)) == 3
 
 
+def test_a_writer_that_commits_while_another_stages_wins_and_the_other_refuses(tmp_path, monkeypatch):
+    """Two writers without a working lock (an object store has no exclusive create): B started
+    from the same generation as A, and A switches `_table.json` while B moves its files in. B's
+    check immediately before its own switch refuses; A's table stays current and complete."""
+    clips = _clips(tmp_path / "mocap", 3)
+    out = tmp_path / "idx"
+    _index(out, clips / "*.npy")
+    base = _generation(out)
+    a, b = _stage_generation(out, 1), _stage_generation(out, 2)
+    real = tables.write_durable
+    state = {"a_committed": False}
+
+    def write_durable(path, body):
+        if os.path.basename(str(path)) == f".{tables.MANIFEST}.{b}" and not state["a_committed"]:
+            state["a_committed"] = True
+            tables.commit_tables(str(out), a, expected_base=base)  # A wins the race
+        return real(path, body)
+
+    monkeypatch.setattr(tables, "write_durable", write_durable)
+    with pytest.raises(tables.CommitRefused, match="changed during this run"):
+        tables.commit_tables(str(out), b, expected_base=base)
+    assert state["a_committed"] and _generation(out) == a and len(_paths(out)) == 1
+    monkeypatch.setattr(tables, "write_durable", real)
+    tables.clean_stale(str(out))  # what the next run does first: B's moved-in files are gone
+    referenced = {n for m in tables.generations(str(out)) for ns in m["files"].values() for n in ns}
+    assert {n for n in os.listdir(out) if n.endswith(".parquet")} == referenced
+    assert not [n for n in os.listdir(out) if b in n]
+
+
 # --- readers around commits -----------------------------------------------------------------------
 
 
