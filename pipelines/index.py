@@ -207,7 +207,7 @@ def commit_index_generation(directory: str, generation: str, *, expected_base=No
 
 def check_inputs(patterns: list[str], allow_empty: bool) -> None:
     """Fails before any work when an input pattern matches nothing (or cannot be listed)."""
-    from mocap_retrieval.transforms.index import match_pattern
+    from mocap_retrieval.transforms.matching import match_pattern
 
     for pattern in patterns:
         match_pattern(pattern, allow_empty)

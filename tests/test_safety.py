@@ -65,7 +65,7 @@ def test_allow_empty_accepts_a_pattern_that_matches_nothing(tmp_path):
 
 
 def test_a_listing_error_is_an_error_never_an_empty_match(tmp_path, monkeypatch, capsys):
-    from mocap_retrieval.transforms.index import InputMatchError, match_pattern
+    from mocap_retrieval.transforms.matching import InputMatchError, match_pattern
 
     clips = _clips(tmp_path / "mocap", 2)
     out = tmp_path / "idx"
@@ -697,7 +697,7 @@ def test_a_fifo_in_the_query_pattern_is_an_error_row(tmp_path, hang_guard):
 
 
 def test_a_folder_given_as_input_says_how_to_match_its_files(tmp_path):
-    from mocap_retrieval.transforms.index import InputMatchError, match_pattern
+    from mocap_retrieval.transforms.matching import InputMatchError, match_pattern
 
     d = _clips(tmp_path / "mocap", 1)
     with pytest.raises(InputMatchError, match=r"is a folder.*mocap/\*\*"):

@@ -21,7 +21,7 @@ _LAZY = {
     "IncrementalIndex": "index",
     "MatchInputFiles": "index",
     "WriteIndexTables": "index",
-    "FileInfo": "index",
+    "FileInfo": "matching",
     # Beam transforms: queries and ranking
     "QueriesFromFiles": "query",
     "MotionsToQueries": "query",

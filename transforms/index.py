@@ -1,6 +1,6 @@
 """Beam transforms that turn MoCap files into signature-table and error-table rows.
 
-    MatchInputFiles(patterns)            -> FileInfo per matched file (deduplicated)
+    MatchInputFiles(patterns)            -> FileInfo per matched file (deduplicated; transforms/matching.py)
     ExpandClips(limits)                  -> ClipTask per clip (archive members expanded) | error
     IndexClips(labels, limits, ...)      -> ("signature", row) | ("error", row)
     IndexMotionFiles(patterns, ...)      -> the three above, composed
@@ -26,6 +26,10 @@ from apache_beam.io.filesystems import FileSystems
 from apache_beam.metrics import Metrics
 
 from ..schemas import ERROR_SCHEMA, SIGNATURE_SCHEMA, schema_with_metadata
+# InputMatchError and match_pattern are re-exported: callers imported them from here before matching.py.
+from .matching import (  # noqa: F401
+    FileInfo, InputMatchError, MatchInputFiles, file_info_from, glob_escape, match_literal, match_pattern, stat_literal,
+)
 from .motion import Limits, MotionError
 from .readers import format_for_name, is_archive_name, read_motion_bytes
 from .rows import LabelInfo, Provenance, content_hash, error_row, index_options, lookup_label, row_is_finite, signature_row
@@ -56,15 +60,6 @@ log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
-class FileInfo:
-    path: str
-    size: int
-    mtime: float
-    sha256: str | None = None  # set once the file's bytes have been read
-    problem: tuple[str, str] | None = None  # (error kind, message): not a regular file, odd name, ...
-
-
-@dataclass(frozen=True)
 class ClipTask:
     """One clip to read: a plain file (data None: read by the worker) or an archive member."""
 
@@ -80,164 +75,6 @@ def _provenance(task_or_file, source_path: str | None = None) -> Provenance:
     return Provenance(
         source_path=src, container_path=f.path, container_size=f.size, container_mtime=f.mtime, container_hash=f.sha256
     )
-
-
-class InputMatchError(ValueError):
-    """An input pattern matched nothing (without allow_empty), or could not be listed."""
-
-
-def _escaped(path: str) -> str:
-    """A path that can be written to a table: undecodable bytes of a file name become \\xNN."""
-    try:
-        path.encode("utf-8")
-        return path
-    except UnicodeEncodeError:
-        return path.encode("utf-8", "surrogateescape").decode("utf-8", "backslashreplace")
-
-
-def _odd(path: str, message: str) -> FileInfo:
-    return FileInfo(path=_escaped(path), size=0, mtime=0.0, problem=("io_error", f"{_escaped(path)}: {message}"))
-
-
-def _local_match(pattern: str) -> list[FileInfo]:
-    """Local patterns with Beam's glob semantics (`*` within a name, `**` across folders), but
-    following symlinked folders (once: loops are reported), reporting dangling links, FIFOs,
-    devices and sockets as problems (never opened), and undecodable names escaped."""
-    import os
-    import re
-    import stat as st
-
-    from apache_beam.io.filesystem import FileSystem
-
-    if not any(c in pattern for c in "*?["):
-        roots, regex = [pattern], None
-    else:
-        first = min(i for i in (pattern.find(c) for c in "*?[") if i >= 0)
-        root = pattern[: pattern.rfind("/", 0, first) + 1] or "."
-        roots, regex = [root], re.compile(FileSystem.translate_pattern(pattern))
-    out: list[FileInfo] = []
-
-    def visit(path: str, real_seen: frozenset):
-        try:
-            lst = os.lstat(path)
-        except FileNotFoundError:
-            return
-        if st.S_ISLNK(lst.st_mode):
-            try:
-                target = os.stat(path)
-            except FileNotFoundError:
-                if regex is None or regex.match(path):
-                    out.append(_odd(path, "a dangling symbolic link"))
-                return
-            except OSError as exc:  # ELOOP
-                if regex is None or regex.match(path):
-                    out.append(_odd(path, f"a symbolic link that cannot be followed ({exc.strerror})"))
-                return
-        else:
-            target = lst
-        if st.S_ISDIR(target.st_mode):
-            real = os.path.realpath(path)
-            if real in real_seen:
-                if regex is None or regex.match(path + "/x") or regex.match(path):
-                    out.append(_odd(path, "a symbolic link loop (a folder that contains itself)"))
-                return
-            try:
-                names = sorted(os.listdir(path))
-            except OSError as exc:
-                raise InputMatchError(f"cannot list {path} (pattern {pattern}): {exc}") from exc
-            for name in names:
-                child = name if path == "." else path.rstrip("/") + "/" + name
-                if regex is not None and not _could_match(pattern, child):
-                    continue
-                visit(child, real_seen | {real})
-            return
-        if regex is not None and not regex.match(path):
-            return
-        if path != _escaped(path):
-            out.append(_odd(path, "a file name that is not valid UTF-8 (shown escaped); rename it"))
-        elif not st.S_ISREG(target.st_mode):
-            kind = "a FIFO" if st.S_ISFIFO(target.st_mode) else "a socket" if st.S_ISSOCK(target.st_mode) else "a device or special file"
-            out.append(_odd(path, f"{kind}, not a regular file (not opened)"))
-        else:
-            out.append(FileInfo(path=path, size=int(target.st_size), mtime=float(target.st_mtime)))
-
-    for r in roots:
-        if regex is None:
-            if os.path.lexists(r) and not os.path.isdir(r):
-                visit(r, frozenset())
-            elif os.path.isdir(r):  # a folder named as it is: its files (Beam matches nothing here)
-                pass
-        else:
-            if os.path.isdir(r):
-                visit(r if r == "." else (r.rstrip("/") or "/"), frozenset())
-    return out
-
-
-def _could_match(pattern: str, path: str) -> bool:
-    """Whether files under the folder `path` can match `pattern` (prunes the walk)."""
-    import fnmatch
-
-    p_parts, parts = pattern.split("/"), path.split("/")
-    for i, part in enumerate(parts):
-        if i >= len(p_parts):
-            return False
-        if "**" in p_parts[i]:
-            return True
-        if not fnmatch.fnmatchcase(part, p_parts[i]):
-            return False
-    return True
-
-
-def match_pattern(pattern: str, allow_empty: bool = False) -> list[FileInfo]:
-    """One input pattern -> FileInfo per entry (odd entries carry a `problem`). Nothing matched
-    is an InputMatchError unless allow_empty; a listing failure is always one."""
-    if "://" not in pattern:
-        found = _local_match(pattern)
-    else:
-        try:
-            results = FileSystems.match([pattern])
-        except Exception as exc:
-            raise InputMatchError(f"cannot list input pattern {pattern}: {exc}") from exc
-        found = [FileInfo(path=m.path, size=int(m.size_in_bytes), mtime=float(m.last_updated_in_seconds or 0.0))
-                 for m in results[0].metadata_list if not m.path.endswith("/")]
-    if not found and not allow_empty:
-        import os
-
-        if "://" not in pattern and os.path.isdir(pattern):
-            raise InputMatchError(f"input pattern {pattern} is a folder, not a file pattern; use {pattern.rstrip('/')}/** for every file under it")
-        raise InputMatchError(f"input pattern {pattern} matched no file; check --input (or pass --allow-empty)")
-    if not found:
-        log.warning("input pattern %s matched nothing", pattern)
-    return found
-
-
-def _match_pattern(pattern: str, allow_empty: bool = True) -> Iterable[FileInfo]:
-    """match_pattern as a generator; empty allowed by default (streaming listings start empty),
-    a listing failure still raises."""
-    yield from match_pattern(pattern, allow_empty)
-
-
-class MatchInputFiles(beam.PTransform):
-    """File patterns (any Beam filesystem) -> one FileInfo per distinct matched file.
-
-    A pattern that matches nothing fails the pipeline (InputMatchError) unless allow_empty;
-    entries that are not regular files (FIFOs, dangling links, ...) come out with a
-    `problem` and become error rows downstream."""
-
-    def __init__(self, patterns: Iterable[str], allow_empty: bool = False):
-        super().__init__()
-        self.patterns = list(patterns)
-        self.allow_empty = allow_empty
-
-    def expand(self, pbegin):
-        return (
-            pbegin
-            | "Patterns" >> beam.Create(self.patterns)
-            | "Match" >> beam.FlatMap(_match_pattern, self.allow_empty)
-            | "ByPath" >> beam.Map(lambda f: (f.path, f))
-            | "Dedupe" >> beam.CombinePerKey(lambda fs: min(fs, key=lambda f: (f.size, f.mtime)) if fs else None)
-            | "Values" >> beam.Values()
-        )
 
 
 def _read_file(path: str, limit: int) -> bytes:
@@ -346,7 +183,7 @@ class _RecordingOpener:
             return sorted(self._archive)
         folder = posixpath.dirname(self.task.source_path)
         try:
-            found = _match_literal(FileSystems.join(glob_escape(folder), "*"))
+            found = match_literal(FileSystems.join(glob_escape(folder), "*"))
         except Exception as exc:  # a listing failure is not "no siblings"
             raise MotionError("io_error", f"cannot list {folder}: {exc}") from exc
         return sorted(posixpath.basename(m.path) for m in found)
@@ -362,7 +199,7 @@ class _RecordingOpener:
             self.read.append((basename, data, f"{path}|{len(data)}|0"))
             return data
         path = FileSystems.join(posixpath.dirname(self.task.source_path), basename)
-        meta = _stat(path)
+        meta = stat_literal(path)
         if not meta:
             raise MotionError("missing_sibling", f"{basename} not found beside {self.task.source_path}")
         self.limits.check_bytes(meta[0].size_in_bytes)
@@ -372,27 +209,6 @@ class _RecordingOpener:
         data = _read_file(path, self.limits.max_file_bytes)
         self.read.append((basename, data, f"{path}|{meta[0].size_in_bytes}|{float(meta[0].last_updated_in_seconds or 0.0)!r}"))
         return data
-
-
-def glob_escape(path: str) -> str:
-    """A literal path as a Beam match pattern (`*`, `?` and `[` of folder or file names)."""
-    return "".join(f"[{c}]" if c in "*?[" else c for c in path)
-
-
-def _match_literal(pattern: str):
-    import warnings
-
-    with warnings.catch_warnings():  # "[[]" is a valid class; re warns about nested sets
-        warnings.simplefilter("ignore", FutureWarning)
-        return FileSystems.match([pattern])[0].metadata_list
-
-
-def _stat(path: str) -> list:
-    """Metadata of one literal path ([] if absent); a listing failure raises an io_error."""
-    try:
-        return [m for m in _match_literal(glob_escape(path)) if m.path == path]
-    except Exception as exc:
-        raise MotionError("io_error", f"cannot look up {path}: {exc}") from exc
 
 
 def _NOW() -> datetime.datetime:
@@ -594,7 +410,7 @@ def _dependencies_unchanged(rows: list[dict]) -> bool:
             if mtime == "0":  # inside the same archive: covered by the container's own check
                 continue
             try:
-                meta = _stat(path)
+                meta = stat_literal(path)
             except MotionError:
                 return False  # cannot tell: re-index
             if not meta or meta[0].size_in_bytes != int(size) or repr(float(meta[0].last_updated_in_seconds or 0.0)) != mtime:
@@ -733,29 +549,6 @@ class WriteIndexTables(beam.PTransform):
 
 # ---------------------------------------------------------------------------------------------
 # Composable, typed API: a PCollection of files in, typed signature and error rows out
-
-
-def file_info_from(element) -> FileInfo:
-    """A `FileInfo` from what a user's pipeline holds: Beam's `FileMetadata` (what
-    `fileio.MatchFiles` emits), a `fileio.ReadableFile`, a `FileInfo`, or a path string
-    (stat'ed through `FileSystems`). Raises MotionError("io_error") for a path that is not there."""
-    if isinstance(element, FileInfo):
-        return element
-    meta = getattr(element, "metadata", None)  # fileio.ReadableFile
-    if meta is not None and hasattr(meta, "size_in_bytes"):
-        element = meta
-    if hasattr(element, "size_in_bytes") and hasattr(element, "path"):
-        return FileInfo(path=element.path, size=int(element.size_in_bytes), mtime=float(element.last_updated_in_seconds or 0.0))
-    if isinstance(element, str):
-        try:
-            listed = FileSystems.match([element])[0].metadata_list
-        except Exception as exc:
-            raise MotionError("io_error", f"{element}: {exc}") from None
-        found = [m for m in listed if m.path == element] or listed[:1]
-        if not found:
-            raise MotionError("io_error", f"{element}: no such file")
-        return FileInfo(path=found[0].path, size=int(found[0].size_in_bytes), mtime=float(found[0].last_updated_in_seconds or 0.0))
-    raise TypeError(f"IndexFiles takes FileMetadata, ReadableFile, FileInfo or path strings, not {type(element).__name__}")
 
 
 class _ToFileInfoFn(beam.DoFn):

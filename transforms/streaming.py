@@ -43,7 +43,8 @@ from apache_beam.io.filesystems import FileSystems
 from apache_beam.metrics import Metrics
 from apache_beam.transforms import userstate, window
 
-from .index import ERROR, SIBLING_SUFFIXES, SIGNATURE, ExpandClips, FileInfo, IndexClips, _match_pattern
+from .index import ERROR, SIBLING_SUFFIXES, SIGNATURE, ExpandClips, IndexClips
+from .matching import FileInfo, iter_matches
 from .motion import Limits, MotionError
 from .readers import format_for_name
 from .signature import SIGNATURE_FORMAT_VERSION
@@ -79,7 +80,7 @@ def list_files(patterns: Sequence[str]) -> tuple[FileInfo, ...]:
     """Every distinct file the patterns match now (the same matching as the batch index)."""
     found: dict[str, FileInfo] = {}
     for pattern in patterns:
-        for f in _match_pattern(pattern):
+        for f in iter_matches(pattern):
             found.setdefault(f.path, f)
     return tuple(found[p] for p in sorted(found))
 
