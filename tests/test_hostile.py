@@ -746,3 +746,82 @@ def test_openpose_zip_query_is_lifted(shared_dir, tmp_path):
         pytest.skip("no lifter model in ../shared/models")
     m = QueryMotionReader(model_dir=str(shared_dir / "models")).read(openpose_zip(60), "walk.zip")
     assert m.format == "keypoints" and m.frame_count >= 30 and m.joint_count == 16
+
+
+# --------------------------------------------------------------------------- archive members by reference
+
+
+def _dump_row(kind_row, folder):
+    import pickle
+    import uuid
+
+    kind, row = kind_row
+    with open(os.path.join(folder, uuid.uuid4().hex), "wb") as f:
+        pickle.dump((kind, {k: (v.tolist() if hasattr(v, "tolist") else v) for k, v in row.items()}), f)
+
+
+def _index_rows(patterns, folder, limits=None):
+    """(kind, row) of IndexMotionFiles, collected through files (DoFns run on pickled copies)."""
+    import datetime
+    import pickle
+
+    import apache_beam as beam
+    from apache_beam.testing.test_pipeline import TestPipeline
+
+    from mocap_retrieval.transforms.index import IndexMotionFiles
+
+    os.makedirs(folder)
+    at = datetime.datetime(2026, 1, 1, tzinfo=datetime.timezone.utc)
+    with TestPipeline() as p:
+        rows = p | IndexMotionFiles([str(x) for x in patterns], limits=limits, indexed_at=at)
+        rows | beam.Map(_dump_row, str(folder))
+    got = []
+    for name in os.listdir(folder):
+        with open(os.path.join(folder, name), "rb") as f:
+            got.append(pickle.load(f))
+    return sorted(got, key=lambda kr: (kr[0], kr[1]["source_path"], kr[1].get("message") or "", kr[1].get("clip_id") or ""))
+
+
+def test_archive_members_by_reference_give_the_rows_of_members_in_hand(mocap_dir, tmp_path, monkeypatch):
+    """Members travel as references (archive path, member, size) and the indexing worker reads
+    them; the rows (signatures, clip ids, provenance, content hashes, dependencies, errors and
+    their stages and messages) are the ones of the by-value path (members' bytes in the task)."""
+    hdm = mocap_dir / "hdm05" / "bd"
+    amcs = sorted(hdm.glob("*.amc"))[:2]
+    with zipfile.ZipFile(tmp_path / "mixed.zip", "w", zipfile.ZIP_DEFLATED) as z:
+        for p in sorted((mocap_dir / "cmu").glob("*.bvh"))[:2]:
+            z.write(p, f"cmu/{p.name}")
+        z.write(hdm / "HDM_bd.asf", "hdm/HDM_bd.asf")
+        for p in amcs:
+            z.write(p, f"hdm/{p.name}")
+        z.writestr("hdm/lonely/x.amc", b"1\n")  # no ASF beside it
+        z.writestr("README.md", b"readme")
+        z.writestr("inner.zip", b"PK")
+        z.writestr("bad.bvh", b"HIERARCHY\nROOT")
+        z.writestr("../evil.bvh", b"x")
+    (tmp_path / "zeros.zip").write_bytes(_zeros_zip(30, MiB))  # past a 12 MiB inflated budget
+    limits = Limits(max_inflated_bytes=12 * MiB)
+    by_ref = _index_rows([tmp_path / "*.zip"], tmp_path / "by_ref", limits)
+    from mocap_retrieval.transforms.readers import archives as arch_mod
+
+    monkeypatch.setattr(arch_mod, "is_gzip_archive", lambda data: True)  # every archive by value, as before
+    by_value = _index_rows([tmp_path / "*.zip"], tmp_path / "by_value", limits)
+    assert by_ref == by_value
+    sig = [r for k, r in by_ref if k == "signature"]
+    assert len(sig) >= 4 and any(r["dependencies"] for r in sig), [r["source_path"] for r in sig]
+    kinds = {(r["stage"], r["error_kind"]) for k, r in by_ref if k == "error"}
+    assert ("archive", "limit_exceeded") in kinds and ("archive", "unsafe_archive") in kinds, kinds
+
+
+def test_a_member_read_by_reference_checks_the_archive_did_not_change(tmp_path):
+    from mocap_retrieval.transforms.readers.archives import ArchiveReader, MemberRef
+
+    data = _zeros_zip(2, 1000)
+    refs = [r for _, r in archives.iter_member_refs(data, "z.zip")]
+    assert refs == [MemberRef("m0000.bvh", 1000), MemberRef("m0001.bvh", 1000)]
+    with ArchiveReader(io.BytesIO(data), len(data), "z.zip") as reader:
+        got, opener = reader.read(refs[1])
+        assert got == bytes(1000) and opener.list() == []
+        with pytest.raises(MotionError) as ei:
+            reader.read(MemberRef("m0001.bvh", 999))
+        assert ei.value.kind == "io_error" and "changed" in ei.value.message

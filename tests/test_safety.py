@@ -145,9 +145,9 @@ def test_previous_generation_is_kept_and_can_be_restored(tmp_path):
     assert [m["generation"] for m in tables.generations(str(out))][0] == first
     tables.rollback(str(out), first)
     assert _generation(out) == first and len(_paths(out)) == 3
-    # --keep-generations 2: two previous generations stay
+    # --keep-generations 2: two previous generations stay (the first run drops the rolled-back walk_0)
     for _ in range(3):
-        _index(out, clips / "*.npy", extra=["--keep-generations", "2"])
+        _index(out, clips / "*.npy", extra=["--keep-generations", "2", "--prune"])
     gens = tables.generations(str(out))
     assert len(gens) == 3 and gens[-1]["generation"] == _generation(out)
     for m in gens:  # every kept generation is complete

@@ -19,7 +19,7 @@ import hashlib
 import logging
 import posixpath
 from dataclasses import dataclass
-from typing import Iterable
+from typing import TYPE_CHECKING, Iterable
 
 import apache_beam as beam
 from apache_beam.io.filesystems import FileSystems
@@ -34,6 +34,9 @@ from .motion import Limits, MotionError
 from .readers import format_for_name, is_archive_name, read_motion_bytes
 from .rows import LabelInfo, Provenance, content_hash, error_row, index_options, lookup_label, row_is_finite, signature_row
 from .signature import SIGNATURE_FORMAT_VERSION
+
+if TYPE_CHECKING:
+    from .readers.archives import MemberRef
 
 __all__ = [
     "FileInfo",
@@ -55,18 +58,22 @@ ERROR = "error"
 NAMESPACE = "mocap_retrieval.index"
 # Files a clip reader may need beside it; inside archives they travel with the member.
 SIBLING_SUFFIXES = (".asf", ".urdf")
+OPEN_ARCHIVES = 4  # archives a clip worker keeps open for members read by reference
 
 log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
 class ClipTask:
-    """One clip to read: a plain file (data None: read by the worker) or an archive member."""
+    """One clip to read: a plain file (read by the worker), an archive member by reference
+    (`member`: read by the worker from the archive `container`), or bytes in hand (`data`:
+    members of gzip-compressed tars, which have no random access, and whole keypoint zips)."""
 
     source_path: str
     container: FileInfo
     data: bytes | None = None
-    siblings: tuple[tuple[str, bytes], ...] = ()  # archive members beside it (.asf, .urdf)
+    siblings: tuple[tuple[str, bytes], ...] = ()  # with `data`: archive members beside it (.asf, .urdf)
+    member: MemberRef | None = None  # archive member name, size and the siblings it may read
 
 
 def _provenance(task_or_file, source_path: str | None = None) -> Provenance:
@@ -128,12 +135,27 @@ class _ExpandClipsFn(beam.DoFn):
                 if is_keypoint_zip(data):  # OpenPose frames: the whole archive is one query
                     yield ClipTask(source_path=f.path, container=f, data=data)
                     return
-            members = list(archives.iter_members(data, f.path, self.limits))
+            if not archives.is_gzip_archive(data):
+                # Members by reference: checked here one chunk at a time, read again by the worker
+                # that indexes them, so this worker never holds more than the archive's bytes.
+                refs = list(archives.iter_member_refs(data, f.path, self.limits, sibling_suffixes=SIBLING_SUFFIXES,
+                                                      wants_siblings=_wants_siblings))
+                members = None
+            else:
+                members = list(archives.iter_members(data, f.path, self.limits))
+            del data
         except MotionError as exc:
             yield (ERROR, error_row(_provenance(f), "archive", exc, self._now()))
             return
         except Exception as exc:
             yield (ERROR, error_row(_provenance(f), "archive", MotionError("parse_error", f"{f.path}: {exc}"), self._now()))
+            return
+        if members is None:
+            for name, ref in refs:
+                if isinstance(ref, MotionError):
+                    yield (ERROR, error_row(_provenance(f, name), "archive", ref, self._now()))
+                else:
+                    yield ClipTask(source_path=name, container=f, member=ref)
             return
         for name, member in members:
             if isinstance(member, MotionError):
@@ -141,9 +163,13 @@ class _ExpandClipsFn(beam.DoFn):
                 continue
             member_bytes, opener = member
             siblings = ()
-            if format_for_name(name) in ("amc", "deepmimic"):
+            if _wants_siblings(name):
                 siblings = tuple(_archive_siblings(opener))
             yield ClipTask(source_path=name, container=f, data=member_bytes, siblings=siblings)
+
+
+def _wants_siblings(name: str) -> bool:
+    return format_for_name(name) in ("amc", "deepmimic")
 
 
 def _archive_siblings(opener) -> Iterable[tuple[str, bytes]]:
@@ -172,13 +198,16 @@ class ExpandClips(beam.PTransform):
 class _RecordingOpener:
     """Opens files beside a clip and remembers what it read, for the content hash and provenance."""
 
-    def __init__(self, task: ClipTask, limits: Limits):
+    def __init__(self, task: ClipTask, limits: Limits, member_opener=None):
         self.task = task
         self.limits = limits
         self.read: list[tuple[str, bytes, str]] = []  # (name, bytes, "path|size|mtime")
         self._archive = dict(task.siblings)
+        self._member_opener = member_opener  # a member by reference: reads the siblings its MemberRef names
 
     def list(self) -> list[str]:
+        if self.task.member is not None:
+            return sorted(self.task.member.siblings)
         if self.task.data is not None:
             return sorted(self._archive)
         folder = posixpath.dirname(self.task.source_path)
@@ -191,10 +220,11 @@ class _RecordingOpener:
     def __call__(self, basename: str) -> bytes:
         if "/" in basename or basename in ("", ".", ".."):
             raise MotionError("missing_sibling", f"bad sibling name {basename!r}")
-        if self.task.data is not None:  # archive member: siblings came with it
-            if basename not in self._archive:
+        if self.task.member is not None or self.task.data is not None:  # archive member
+            known = self.task.member.siblings if self.task.member is not None else self._archive
+            if basename not in known:
                 raise MotionError("missing_sibling", f"{basename} not found beside {self.task.source_path}")
-            data = self._archive[basename]
+            data = self._member_opener(basename) if self.task.member is not None else self._archive[basename]
             path = posixpath.join(posixpath.dirname(self.task.source_path), basename)
             self.read.append((basename, data, f"{path}|{len(data)}|0"))
             return data
@@ -230,6 +260,7 @@ class _IndexClipFn(beam.DoFn):
         self.clips = Metrics.counter(NAMESPACE, "clips")
         self.errors = Metrics.counter(NAMESPACE, "errors")
         self._reader = None
+        self._archives: dict = {}  # (path, size, mtime) -> ArchiveReader, least recently used first
         # Made here, not in setup(): the key travels with the pickled DoFn, so the copies of it
         # on one process's threads share one pose/lifter session (as RunInference does).
         from apache_beam.utils.shared import Shared
@@ -241,6 +272,36 @@ class _IndexClipFn(beam.DoFn):
             from .query_reader import QueryMotionReader
 
             self._reader = self._shared.acquire(lambda: QueryMotionReader(self.model_dir), tag=f"query-reader-{self.model_dir}")
+
+    def _read_member(self, task: ClipTask):
+        """A member by reference: from this worker's open archives (a few kept open, so that the
+        members of one archive do not re-parse its directory each)."""
+        from .readers.archives import ArchiveReader
+
+        f = task.container
+        key = (f.path, f.size, f.mtime)
+        reader = self._archives.pop(key, None)
+        if reader is None:
+            fileobj = FileSystems.open(f.path, compression_type="uncompressed")
+            try:
+                reader = ArchiveReader(fileobj, f.size, f.path, self.limits)
+            except BaseException:
+                fileobj.close()
+                raise
+        self._archives[key] = reader  # most recently used last
+        while len(self._archives) > OPEN_ARCHIVES:
+            self._archives.pop(next(iter(self._archives))).close()
+        return reader.read(task.member)
+
+    def finish_bundle(self):
+        self._close_archives()
+
+    def teardown(self):
+        self._close_archives()
+
+    def _close_archives(self):
+        while self._archives:
+            self._archives.pop(next(iter(self._archives))).close()
 
     def _read(self, data: bytes, name: str, opener):
         if self._reader is not None:
@@ -273,8 +334,20 @@ class _IndexClipFn(beam.DoFn):
             return
         task = item
         prov = _provenance(task)
+        member_opener = None
+        if task.member is not None:
+            try:
+                data, member_opener = self._read_member(task)
+            except MotionError as exc:  # stage "archive", as when members were read at expansion
+                yield self._error(prov, "archive", exc)
+                return
+            except Exception as exc:
+                yield self._error(prov, "archive", MotionError("io_error", f"{task.source_path}: {exc}"))
+                return
         try:
-            if task.data is not None:
+            if task.member is not None:
+                pass
+            elif task.data is not None:
                 data = task.data
             else:
                 data = _read_file(task.source_path, self.limits.max_file_bytes)
@@ -286,7 +359,7 @@ class _IndexClipFn(beam.DoFn):
         except Exception as exc:
             yield self._error(prov, "read", MotionError("io_error", f"{task.source_path}: {exc}"))
             return
-        opener = _RecordingOpener(task, self.limits)
+        opener = _RecordingOpener(task, self.limits, member_opener)
         try:
             motion = self._read(data, task.source_path, opener)
         except MotionError as exc:

@@ -7,6 +7,8 @@ names keep their folders ("x.tar/sub/dir/a.bvh").
     read_member(archive_path, member, limits) -> (bytes, open_sibling)      (local archive)
     iter_members(data, archive_name, limits)  -> (source, (bytes, open_sibling) | MotionError)...
     list_members(data, archive_name, limits)  -> [MemberInfo]  (no decompression; for indexing)
+    iter_member_refs(data, archive_name, limits) -> (source, MemberRef | MotionError)...  (checked, not held)
+    ArchiveReader(fileobj, size, name, limits).read(ref) -> (bytes, open_sibling)  (on the worker)
     read_member_bytes(data, archive_name, member, limits) -> (bytes, open_sibling)
 
 Rules (the open choices are marked "choice"):
@@ -50,6 +52,7 @@ Rules (the open choices are marked "choice"):
 
 from __future__ import annotations
 
+import contextlib
 import gzip
 import io
 import os
@@ -71,6 +74,10 @@ __all__ = [
     "iter_members",
     "list_members",
     "MemberInfo",
+    "MemberRef",
+    "iter_member_refs",
+    "ArchiveReader",
+    "is_gzip_archive",
     "unsafe_member_reason",
 ]
 
@@ -239,6 +246,7 @@ class _Archive:
                 raise MotionError("empty", f"{name}: archive is empty") from None
             raise _corrupt(name, exc) from None
         self._all: list[_Entry] | None = None
+        self._by_name: dict[str, _Entry] | None = None
 
     # -- entries
     def _zip_entry(self, info: zipfile.ZipInfo) -> _Entry:
@@ -287,9 +295,10 @@ class _Archive:
         return self._all
 
     # -- reading
-    def read(self, entry: _Entry, budget: _Budget | None = None, *, sibling: bool = False) -> bytes:
+    def read(self, entry: _Entry, budget: _Budget | None = None, *, sibling: bool = False, keep: bool = True) -> bytes:
         """A regular member's bytes, under every size and ratio limit. `sibling`: a file read for
-        another member (counts against the inflated-bytes budget only)."""
+        another member (counts against the inflated-bytes budget only). `keep=False`: inflate and
+        check it, holding one chunk at a time, and return b"" (listing by reference)."""
         src = f"{self.name}/{_norm(entry.name)}"
         lim = self.limits
         lim_bytes = lim.max_file_bytes
@@ -339,7 +348,8 @@ class _Archive:
                         kind_msg = ("member size limit" if cap == lim_bytes else "archive inflated-bytes limit"
                                     if cap == budget.inflated_left else "archive decompressed-bytes limit")
                         raise MotionError("limit_exceeded", f"{src}: inflates past the {kind_msg} ({cap} bytes)")
-                    chunks.append(chunk)
+                    if keep:
+                        chunks.append(chunk)
         except MotionError:
             raise
         except RuntimeError as exc:  # zipfile: encrypted member without password
@@ -356,9 +366,13 @@ class _Archive:
     def find(self, member: str) -> _Entry | None:
         want = _norm(member)
         entries = self.entries()
-        for e in entries:
-            if _norm(e.name) == want and e.kind != "dir":
-                return e
+        if self._by_name is None:  # one member looked up per call on a worker: O(1), not O(members)
+            self._by_name = {}
+            for e in entries:
+                if e.kind != "dir":
+                    self._by_name.setdefault(_norm(e.name), e)
+        if want in self._by_name:
+            return self._by_name[want]
         low = want.lower()
         for e in entries:
             if _norm(e.name).lower() == low and e.kind != "dir":
@@ -385,7 +399,7 @@ def _precheck(entry: _Entry, source: str, accept: Callable[[str], bool] | None =
 
 
 def _sibling_opener(get_archive: Callable[[], _Archive], member: str, limits: Limits,
-                    budget: _Budget | None = None) -> Callable[[str], bytes]:
+                    budget: _Budget | None = None, keep: bool = True) -> Callable[[str], bytes]:
     folder = posixpath.dirname(_norm(member))
     if budget is None:
         budget = _Budget(limits.max_decompressed_bytes, limits.max_inflated_bytes)
@@ -402,7 +416,7 @@ def _sibling_opener(get_archive: Callable[[], _Archive], member: str, limits: Li
         reason = unsafe_member_reason(entry.name)
         if reason or entry.kind != "file":
             raise MotionError("unsafe_archive", f"{source}: {reason or 'not a regular file'}")
-        return arch.read(entry, budget, sibling=True)
+        return arch.read(entry, budget, sibling=True, keep=keep)
 
     def listing() -> list[str]:
         arch = get_archive()
@@ -604,3 +618,111 @@ def iter_members(
             "limit_exceeded",
             f"{archive_name}: {which} reached; {exhausted} members skipped",
         )
+
+
+# --------------------------------------------------------------------------- members by reference
+
+
+@dataclass(frozen=True)
+class MemberRef:
+    """A member to be read later, on the worker that indexes it: `member` as stored, its size,
+    and the basenames of the files beside it (`.asf`, ...) that it may read (those that passed
+    the archive's checks and budget when it was listed)."""
+
+    member: str
+    size: int
+    siblings: tuple[str, ...] = ()
+
+
+def is_gzip_archive(data: bytes) -> bool:
+    """A gzip-compressed tar: no random access (reading one member inflates the stream up to
+    it), so its members are read where it is listed, not by reference."""
+    return data[:2] == b"\x1f\x8b"
+
+
+def iter_member_refs(
+    data: bytes, archive_name: str, limits: Limits | None = None, *,
+    sibling_suffixes: tuple[str, ...] = (), wants_siblings: Callable[[str], bool] = lambda name: False,
+) -> Iterator[tuple[str, MemberRef | MotionError]]:
+    """`iter_members` without holding member bytes: every member is inflated and checked as
+    `iter_members` does (same errors, same per-archive budget, siblings counted for each member
+    that `wants_siblings`), one chunk at a time, and comes out as (source, MemberRef) or
+    (source, MotionError), in the same order. Read the refs with `ArchiveReader`."""
+    limits = limits or Limits()
+    try:
+        arch = _open_bytes(data, archive_name, limits)
+    except MotionError as exc:
+        yield archive_name, exc
+        return
+    budget = _new_budget(limits)
+    exhausted = 0
+    for entry, source, err in _walk(arch, limits):
+        if entry is None or err is not None:
+            yield source, err
+            continue
+        if budget.left <= 0 or budget.inflated_left <= 0:
+            exhausted += 1
+            continue
+        try:
+            arch.read(entry, budget, keep=False)
+        except MotionError as exc:
+            if exc.kind == "limit_exceeded" and "inflated-bytes" in exc.message:
+                budget.inflated_left = 0  # the rest are skipped, summarised below
+            elif exc.kind == "limit_exceeded" and "decompressed-bytes" in exc.message:
+                budget.left = 0
+            yield source, exc
+            continue
+        siblings: list[str] = []
+        if wants_siblings(entry.name):
+            opener = _sibling_opener(lambda: arch, entry.name, limits, budget, keep=False)
+            for n in opener.list():
+                if n.lower().endswith(sibling_suffixes):
+                    try:
+                        opener(n)
+                        siblings.append(n)
+                    except MotionError:
+                        continue
+        yield source, MemberRef(entry.name, entry.size, tuple(siblings))
+    if exhausted:
+        which = (f"inflated-bytes limit {limits.max_inflated_bytes} (max_inflated_bytes)" if budget.inflated_left <= 0
+                 else f"decompressed-bytes limit {limits.max_decompressed_bytes}")
+        yield archive_name, MotionError("limit_exceeded", f"{archive_name}: {which} reached; {exhausted} members skipped")
+
+
+class ArchiveReader:
+    """Members of one zip or plain tar read by reference from a seekable binary file object
+    (e.g. `FileSystems.open`): the directory is parsed once, each `read` inflates one member
+    under the member limits. Close it (or use it as a context manager)."""
+
+    def __init__(self, fileobj, size: int, archive_name: str, limits: Limits | None = None):
+        self.limits = limits or Limits()
+        self._arch = _Archive(fileobj, size, archive_name, self.limits)
+        self._fileobj = fileobj
+
+    def read(self, ref: MemberRef) -> tuple[bytes, Callable[[str], bytes]]:
+        """(bytes, open_sibling) of a member; open_sibling reads only the siblings in `ref`."""
+        budget = _new_budget(self.limits)
+        data = _read_one(self._arch, ref.member, budget)
+        source = f"{self._arch.name}/{_norm(ref.member)}"
+        if len(data) != ref.size:
+            raise MotionError("io_error", f"{source}: {len(data)} bytes, {ref.size} when listed (the archive changed?)")
+        opener = _sibling_opener(lambda: self._arch, ref.member, self.limits, budget)
+
+        def open_sibling(basename: str) -> bytes:
+            if basename not in ref.siblings:
+                raise MotionError("missing_sibling", f"{basename} not found beside {source}")
+            return opener(basename)
+
+        open_sibling.list = lambda: sorted(ref.siblings)  # type: ignore[attr-defined]
+        return data, open_sibling
+
+    def close(self) -> None:
+        _close(self._arch)
+        with contextlib.suppress(Exception):
+            self._fileobj.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
