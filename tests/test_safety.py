@@ -704,3 +704,49 @@ def test_a_folder_given_as_input_says_how_to_match_its_files(tmp_path):
         match_pattern(str(d))
     assert [os.path.basename(f.path) for f in match_pattern(str(d / "**"))] == ["walk_0.npy"]
 
+
+
+# --- exit status: no native pool thread outlives main ---------------------------------------------
+
+_THREADS_CHILD = r"""
+import json, os, sys
+import numpy, scipy.linalg, scipy.special, pyarrow, pyarrow.parquet  # native libraries and their own threads
+from mocap_retrieval.pipelines.cli import main
+
+def native_threads():
+    return sorted(os.listdir("/proc/self/task"), key=int)
+
+before = native_threads()
+rc = main(sys.argv[1:])
+after = native_threads()
+new = [t for t in after if t not in before]
+print(json.dumps({"rc": rc, "before": len(before), "new": len(new)}))
+"""
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self/task"), reason="needs Linux /proc to count native threads")
+def test_no_native_pool_thread_outlives_the_index_command(tmp_path):
+    """Arrow's pool threads started by a threaded Parquet read (the learned metric's fit read the
+    staged table that way) were alive when main returned, and a joinable std::thread torn down
+    at exit aborts the process: `terminate called without an active exception`, exit 134 after
+    a committed run (apache/arrow#34314). Every native thread the run starts must be gone
+    (gRPC's and Beam's are; OpenBLAS and jemalloc threads start at import, before the count)."""
+    import subprocess
+    import sys
+
+    clips = _clips(tmp_path / "mocap", 6)
+    labels = tmp_path / "labels.csv"
+    labels.write_text("path,label\n" + "".join(f"walk_{i}.npy,{'abc'[i // 2]}\n" for i in range(6)))
+    out = tmp_path / "idx"
+    runs = {
+        "index": ["index", "--input", str(clips / "*.npy"), "--labels", str(labels), "--output", str(out)],
+        # a watcher started on a committed table reads it first (its listing state)
+        "index --watch": ["index", "--watch", "--input", str(clips / "*.npy"), "--output", str(out), "--poll-interval", "0.5",
+                          "--max-duration", "2"],
+    }
+    for what, argv in runs.items():
+        r = subprocess.run([sys.executable, "-c", _THREADS_CHILD, *argv], capture_output=True, text=True, timeout=300)
+        assert r.returncode == 0, (what, r.stderr[-2000:])
+        got = json.loads(r.stdout.strip().splitlines()[-1])
+        assert got["rc"] == 0 and len(_paths(out)) == 6, (what, got)  # committed; --metric auto read the staged table to fit
+        assert got["new"] == 0, f"{what}: {got['new']} native threads started by the run are alive when main returns: {got}"

@@ -515,13 +515,13 @@ def fit_metric_from_tables(signature_files: Sequence[str], open_file=None, norma
     xs, ys, sample = [], [], []
     for path in sorted(signature_files):
         with open_file(path) as f:
-            pf = pq.ParquetFile(f)
+            pf = pq.ParquetFile(f, pre_buffer=False)  # and use_threads=False: no Arrow pool threads alive at exit
             names = set(pf.schema_arrow.names)
             if not {"label", "canonical_rows", "canonical_features"} <= names:
                 continue
             cols = [c for c in ("clip_id", "source_path", "label", "canonical_rows", "canonical_features",
                                 "canonical_histogram") if c in names]
-            t = pf.read(columns=cols)
+            t = pf.read(columns=cols, use_threads=False)
         t = t.filter(pc.equal(t.column("canonical_rows"), CANONICAL_PAIRS))
         if t.num_rows == 0:
             continue

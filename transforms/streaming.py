@@ -120,7 +120,8 @@ def committed_stats(directory: str) -> dict[str, tuple[int, float]]:
     for table in ("signatures", "errors"):
         for path in tables.current_files(directory, table):
             with FileSystems.open(path) as f:
-                t = pq.read_table(f, columns=["container_path", "container_size", "container_mtime", "signature_version"])
+                t = pq.ParquetFile(f, pre_buffer=False).read(columns=["container_path", "container_size", "container_mtime", "signature_version"],
+                                                            use_threads=False)  # no Arrow pool threads alive at exit
             for p, s, m, v in zip(*(t.column(c).to_pylist() for c in t.column_names)):
                 if v == SIGNATURE_FORMAT_VERSION:
                     out[p] = (int(s), float(m))
@@ -138,7 +139,7 @@ def ranked_paths(directory: str) -> dict[str, str]:
     for table, col in (("results", "query_path"), ("errors", "container_path")):
         for m in (FileSystems.match([FileSystems.join(directory, f"{table}-*.parquet")])[0].metadata_list if FileSystems.exists(directory) else []):
             with FileSystems.open(m.path) as f:
-                out.update((p, SEEN) for p in pq.read_table(f, columns=[col]).column(0).to_pylist())
+                out.update((p, SEEN) for p in pq.ParquetFile(f, pre_buffer=False).read(columns=[col], use_threads=False).column(0).to_pylist())
     return out
 
 
