@@ -5,7 +5,7 @@ address-space cap (RLIMIT_AS, --cap-gb) and reports the child's peak RSS (VmHWM,
 imports) above its baseline, the error kind and the seconds taken. The target: no input under
 the file-size limit makes a worker exceed ~1 GB above its baseline.
 
-    python bench/hostile_input.py [--cases zip,zip_index,npz,bvh,bvh_wrapped,gif,labels,sibling,pairs,shared] [--cap-gb 4]
+    python bench/hostile_input.py [--cases zip,zip_index,zip_index_by_value,npz,bvh,bvh_wrapped,gif,labels,sibling,pairs,shared] [--cap-gb 4]
 """
 
 from __future__ import annotations
@@ -84,20 +84,29 @@ def case_zip(tmp: Path, cap):
     return f"zip of 2,047 x 1 MiB zeros ({size / MiB:.1f} MiB)", res
 
 
-def case_zip_index(tmp: Path, cap):
+def case_zip_index(tmp: Path, cap, by_value: bool = False):
     p = tmp / "zeros.zip"
     if not p.exists():
         case_zip(tmp, cap)
+    out_dir = tmp / ("idx_by_value" if by_value else "idx")
+    # by_value: every archive takes the path gzip tars take (members' bytes in the tasks, as
+    # ExpandClips did before members travelled by reference): the old behaviour, side by side.
+    old = "\nfrom mocap_retrieval.transforms.readers import archives\narchives.is_gzip_archive = lambda data: True" if by_value else ""
     res = run_child(
-        "from mocap_retrieval.pipelines.index import IndexJob, run_index",
+        "from mocap_retrieval.pipelines.index import IndexJob, run_index" + old,
         f"""
-        s = run_index(IndexJob(inputs=[{str(p)!r}], output={str(tmp / "idx")!r}))
+        s = run_index(IndexJob(inputs=[{str(p)!r}], output={str(out_dir)!r}))
         out["kind"] = "job finished"
-        out["message"] = json.dumps({{k: s[k] for k in ("signatures", "errors") if k in s}})
+        out["message"] = json.dumps({{k: s[k] for k in ("signatures", "errors", "errors_by_kind") if k in s}})
         """,
         cap,
     )
-    return "the same zip through the index job (DirectRunner, in process)", res
+    how = "members' bytes in the tasks (before)" if by_value else "members by reference (now)"
+    return f"the same zip through the index job (DirectRunner, in process), {how}", res
+
+
+def case_zip_index_by_value(tmp: Path, cap):
+    return case_zip_index(tmp, cap, by_value=True)
 
 
 def case_npz(tmp: Path, cap):
@@ -252,7 +261,7 @@ def case_shared(tmp: Path, cap):
     return "shared clips", res
 
 
-CASES = {"zip": case_zip, "zip_index": case_zip_index, "npz": case_npz, "bvh": case_bvh, "bvh_wrapped": case_bvh_wrapped, "gif": case_gif,
+CASES = {"zip": case_zip, "zip_index": case_zip_index, "zip_index_by_value": case_zip_index_by_value, "npz": case_npz, "bvh": case_bvh, "bvh_wrapped": case_bvh_wrapped, "gif": case_gif,
          "labels": case_labels, "sibling": case_sibling, "pairs": case_pairs, "shared": case_shared}
 
 
