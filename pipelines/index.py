@@ -13,10 +13,10 @@ import apache_beam as beam
 from apache_beam.io.filesystems import FileSystems
 from apache_beam.options.pipeline_options import PipelineOptions
 
+from mocap_retrieval.transforms.incremental import IncrementalIndex
 from mocap_retrieval.transforms.index import (
     ERROR,
     SIGNATURE,
-    IncrementalIndex,
     IndexMotionFiles,
     WriteIndexTables,
 )

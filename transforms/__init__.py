@@ -18,7 +18,7 @@ _LAZY = {
     # Beam transforms: indexing
     "IndexFiles": "index",
     "IndexMotionFiles": "index",
-    "IncrementalIndex": "index",
+    "IncrementalIndex": "incremental",
     "MatchInputFiles": "index",
     "WriteIndexTables": "index",
     "FileInfo": "matching",
