@@ -576,6 +576,40 @@ def list_members(data: bytes, archive_name: str, limits: Limits | None = None) -
     return out
 
 
+def _read_members(data: bytes, archive_name: str, limits: Limits, accept: Callable[[str], bool] | None, keep: bool
+                  ) -> Iterator[tuple[str, _Entry | None, bytes | MotionError, Callable[[str], bytes] | None]]:
+    """(source, entry, bytes, open_sibling) per member read under the archive's budget, or
+    (source, None, MotionError, None); members are read one at a time, as the iteration goes."""
+    try:
+        arch = _open_bytes(data, archive_name, limits)
+    except MotionError as exc:
+        yield archive_name, None, exc, None
+        return
+    budget = _new_budget(limits)
+    exhausted = 0
+    for entry, source, err in _walk(arch, limits, accept):
+        if entry is None or err is not None:
+            yield source, None, err, None
+            continue
+        if budget.left <= 0 or budget.inflated_left <= 0:
+            exhausted += 1
+            continue
+        try:
+            member_bytes = arch.read(entry, budget, keep=keep)
+        except MotionError as exc:
+            if exc.kind == "limit_exceeded" and "inflated-bytes" in exc.message:
+                budget.inflated_left = 0  # the rest are skipped, summarised below
+            elif exc.kind == "limit_exceeded" and "decompressed-bytes" in exc.message:
+                budget.left = 0
+            yield source, None, exc, None
+            continue
+        yield source, entry, member_bytes, _sibling_opener(lambda: arch, entry.name, limits, budget, keep=keep)
+    if exhausted:
+        which = (f"inflated-bytes limit {limits.max_inflated_bytes} (max_inflated_bytes)" if budget.inflated_left <= 0
+                 else f"decompressed-bytes limit {limits.max_decompressed_bytes}")
+        yield archive_name, None, MotionError("limit_exceeded", f"{archive_name}: {which} reached; {exhausted} members skipped"), None
+
+
 def iter_members(
     data: bytes, archive_name: str, limits: Limits | None = None, *, accept: Callable[[str], bool] | None = None
 ) -> Iterator[tuple[str, tuple[bytes, Callable[[str], bytes]] | MotionError]]:
@@ -583,41 +617,8 @@ def iter_members(
     (source, MotionError). A corrupt archive gives one error entry named after the archive.
     Members are read one at a time, as the iteration reaches them. `accept(member name)`
     says which names are read (default: motion clip names; others are "not_a_clip")."""
-    limits = limits or Limits()
-    try:
-        arch = _open_bytes(data, archive_name, limits)
-    except MotionError as exc:
-        yield archive_name, exc
-        return
-    budget = _new_budget(limits)
-    exhausted = 0
-    for entry, source, err in _walk(arch, limits, accept):
-        if entry is None:
-            yield source, err
-            continue
-        if err is not None:
-            yield source, err
-            continue
-        if budget.left <= 0 or budget.inflated_left <= 0:
-            exhausted += 1
-            continue
-        try:
-            member_bytes = arch.read(entry, budget)
-        except MotionError as exc:
-            if exc.kind == "limit_exceeded" and "inflated-bytes" in exc.message:
-                budget.inflated_left = 0  # the rest are skipped, summarised below
-            elif exc.kind == "limit_exceeded" and "decompressed-bytes" in exc.message:
-                budget.left = 0
-            yield source, exc
-            continue
-        yield source, (member_bytes, _sibling_opener(lambda: arch, entry.name, limits, budget))
-    if exhausted:
-        which = (f"inflated-bytes limit {limits.max_inflated_bytes} (max_inflated_bytes)" if budget.inflated_left <= 0
-                 else f"decompressed-bytes limit {limits.max_decompressed_bytes}")
-        yield archive_name, MotionError(
-            "limit_exceeded",
-            f"{archive_name}: {which} reached; {exhausted} members skipped",
-        )
+    for source, entry, got, opener in _read_members(data, archive_name, limits or Limits(), accept, keep=True):
+        yield source, (got if entry is None else (got, opener))
 
 
 # --------------------------------------------------------------------------- members by reference
@@ -648,45 +649,20 @@ def iter_member_refs(
     `iter_members` does (same errors, same per-archive budget, siblings counted for each member
     that `wants_siblings`), one chunk at a time, and comes out as (source, MemberRef) or
     (source, MotionError), in the same order. Read the refs with `ArchiveReader`."""
-    limits = limits or Limits()
-    try:
-        arch = _open_bytes(data, archive_name, limits)
-    except MotionError as exc:
-        yield archive_name, exc
-        return
-    budget = _new_budget(limits)
-    exhausted = 0
-    for entry, source, err in _walk(arch, limits):
-        if entry is None or err is not None:
-            yield source, err
-            continue
-        if budget.left <= 0 or budget.inflated_left <= 0:
-            exhausted += 1
-            continue
-        try:
-            arch.read(entry, budget, keep=False)
-        except MotionError as exc:
-            if exc.kind == "limit_exceeded" and "inflated-bytes" in exc.message:
-                budget.inflated_left = 0  # the rest are skipped, summarised below
-            elif exc.kind == "limit_exceeded" and "decompressed-bytes" in exc.message:
-                budget.left = 0
-            yield source, exc
+    for source, entry, got, opener in _read_members(data, archive_name, limits or Limits(), None, keep=False):
+        if entry is None:
+            yield source, got
             continue
         siblings: list[str] = []
         if wants_siblings(entry.name):
-            opener = _sibling_opener(lambda: arch, entry.name, limits, budget, keep=False)
             for n in opener.list():
                 if n.lower().endswith(sibling_suffixes):
                     try:
-                        opener(n)
+                        opener(n)  # inflated and counted, not held
                         siblings.append(n)
                     except MotionError:
                         continue
         yield source, MemberRef(entry.name, entry.size, tuple(siblings))
-    if exhausted:
-        which = (f"inflated-bytes limit {limits.max_inflated_bytes} (max_inflated_bytes)" if budget.inflated_left <= 0
-                 else f"decompressed-bytes limit {limits.max_decompressed_bytes}")
-        yield archive_name, MotionError("limit_exceeded", f"{archive_name}: {which} reached; {exhausted} members skipped")
 
 
 class ArchiveReader:
