@@ -825,3 +825,31 @@ def test_a_member_read_by_reference_checks_the_archive_did_not_change(tmp_path):
         with pytest.raises(MotionError) as ei:
             reader.read(MemberRef("m0001.bvh", 999))
         assert ei.value.kind == "io_error" and "changed" in ei.value.message
+
+
+@pytest.mark.parametrize("by_value", [False, True], ids=["by_reference", "members_in_hand"])
+def test_zip_bomb_through_the_index_job_holds_the_archive_not_its_members(tmp_path, by_value):
+    """200 members of 1 MiB zeros under a 64 MiB inflated budget, through the whole index job
+    (DirectRunner, in process): with members by reference the job holds the 0.2 MiB archive, not
+    64 MiB of members and Beam's copies of them; members in hand (the path before, and still
+    the path of .tar.gz members) is measured beside it."""
+    p = tmp_path / "zeros.zip"
+    p.write_bytes(_zeros_zip(200, MiB))
+    patch = "archives.is_gzip_archive = lambda data: True" if by_value else ""
+    out = run_measured(
+        f"""
+        from mocap_retrieval.pipelines.index import IndexJob, run_index
+        from mocap_retrieval.transforms.motion import Limits
+        from mocap_retrieval.transforms.readers import archives
+        {patch}
+        #--measure--
+        s = run_index(IndexJob(inputs=[{str(p)!r}], output={str(tmp_path / "idx")!r}, limits=Limits(max_inflated_bytes=64 * 2**20)))
+        _out.update(errors=s["errors"], kinds=s.get("errors_by_kind"))
+        """,
+        timeout=240,
+    )
+    assert out["errors"] == 65 and out["kinds"] == {"limit_exceeded": 1, "parse_error": 64}, out
+    if by_value:
+        assert out["peak_mb"] > 64, out  # what members in hand cost: the reference path's bound means something
+    else:
+        assert out["peak_mb"] < 48, out
