@@ -334,18 +334,10 @@ class _IndexClipFn(beam.DoFn):
         task = item
         prov = _provenance(task)
         member_opener = None
-        if task.member is not None:
-            try:
-                data, member_opener = self._read_member(task)
-            except MotionError as exc:  # stage "archive", as when members were read at expansion
-                yield self._error(prov, "archive", exc)
-                return
-            except Exception as exc:
-                yield self._error(prov, "archive", MotionError("io_error", f"{task.source_path}: {exc}"))
-                return
+        stage = "archive" if task.member is not None else "read"  # as when members were read at expansion
         try:
             if task.member is not None:
-                pass
+                data, member_opener = self._read_member(task)
             elif task.data is not None:
                 data = task.data
             else:
@@ -353,10 +345,10 @@ class _IndexClipFn(beam.DoFn):
                 task = dataclasses.replace(task, container=dataclasses.replace(task.container, sha256=hashlib.sha256(data).hexdigest()))
                 prov = _provenance(task)
         except MotionError as exc:
-            yield self._error(prov, "read", exc)
+            yield self._error(prov, stage, exc)
             return
         except Exception as exc:
-            yield self._error(prov, "read", MotionError("io_error", f"{task.source_path}: {exc}"))
+            yield self._error(prov, stage, MotionError("io_error", f"{task.source_path}: {exc}"))
             return
         opener = _RecordingOpener(task, self.limits, member_opener)
         try:
