@@ -523,6 +523,56 @@ def test_gif_declaring_a_huge_screen_is_refused_from_its_header(tmp_path):
     assert out["peak_mb"] < 50, out
 
 
+class _RecordingCapture:
+    """cv2.VideoCapture that records whether any frame was decoded (read/grab/retrieve)."""
+
+    reads: list = []
+    real = None  # cv2.VideoCapture, set before patching
+
+    def __init__(self, path):
+        self._cap = _RecordingCapture.real(path)
+
+    def __getattr__(self, name):
+        attr = getattr(self._cap, name)
+        if name in ("read", "grab", "retrieve"):
+            _RecordingCapture.reads.append(name)
+        return attr
+
+
+def test_video_declared_size_and_length_are_refused_before_decoding(tmp_path, monkeypatch):
+    """Non-GIF containers: the frame size (a 4 kB YUV4MPEG2 stream in an .avi name declaring
+    8000 x 8000, whose first decode would allocate ~96 MB per frame) and the declared frame count
+    are checked from the opened container, before any frame is read."""
+    import cv2
+
+    from mocap_retrieval.transforms.video import decode
+    from mocap_retrieval.transforms.video.decode import VideoLimits, VideoStream
+
+    p = tmp_path / "huge.avi"
+    p.write_bytes(b"YUV4MPEG2 W8000 H8000 F30:1 Ip A1:1 C420jpeg\n" + b"FRAME\n" + b"\x80" * 4096)
+    probe = cv2.VideoCapture(str(p))
+    if not probe.isOpened() or probe.get(cv2.CAP_PROP_FRAME_WIDTH) != 8000:
+        pytest.skip("this OpenCV build does not read YUV4MPEG2 streams")
+    probe.release()
+    _RecordingCapture.real = cv2.VideoCapture
+    monkeypatch.setattr(decode.cv2, "VideoCapture", _RecordingCapture)
+    _RecordingCapture.reads = []
+    with pytest.raises(MotionError) as ei:
+        VideoStream(p)
+    assert ei.value.kind == "limit_exceeded" and "8000 x 8000" in ei.value.message, ei.value.message
+    assert _RecordingCapture.reads == []
+    # the declared length: 40 frames against a limit of 10 source frames
+    writer = cv2.VideoWriter(str(tmp_path / "long.avi"), cv2.VideoWriter_fourcc(*"MJPG"), 30.0, (64, 48))
+    for i in range(40):
+        writer.write(np.full((48, 64, 3), i, np.uint8))
+    writer.release()
+    with pytest.raises(MotionError) as ei:
+        VideoStream(tmp_path / "long.avi", limits=VideoLimits(max_source_frames=10))
+    assert ei.value.kind == "limit_exceeded" and "declares 40 frames" in ei.value.message, ei.value.message
+    assert _RecordingCapture.reads == []
+    assert len(list(VideoStream(tmp_path / "long.avi", limits=VideoLimits(max_source_frames=40)))) == 40
+
+
 def test_keypoint_npz_shapes_are_checked_before_loading(tmp_path):
     """A few hundred kB of compressed zeros declaring 18M keypoint values (the 4.2 MB file of
     the issue declared 4.3 GB): refused from the .npy header, nothing loaded."""
@@ -696,3 +746,110 @@ def test_openpose_zip_query_is_lifted(shared_dir, tmp_path):
         pytest.skip("no lifter model in ../shared/models")
     m = QueryMotionReader(model_dir=str(shared_dir / "models")).read(openpose_zip(60), "walk.zip")
     assert m.format == "keypoints" and m.frame_count >= 30 and m.joint_count == 16
+
+
+# --------------------------------------------------------------------------- archive members by reference
+
+
+def _dump_row(kind_row, folder):
+    import pickle
+    import uuid
+
+    kind, row = kind_row
+    with open(os.path.join(folder, uuid.uuid4().hex), "wb") as f:
+        pickle.dump((kind, {k: (v.tolist() if hasattr(v, "tolist") else v) for k, v in row.items()}), f)
+
+
+def _index_rows(patterns, folder, limits=None):
+    """(kind, row) of IndexMotionFiles, collected through files (DoFns run on pickled copies)."""
+    import datetime
+    import pickle
+
+    import apache_beam as beam
+    from apache_beam.testing.test_pipeline import TestPipeline
+
+    from mocap_retrieval.transforms.index import IndexMotionFiles
+
+    os.makedirs(folder)
+    at = datetime.datetime(2026, 1, 1, tzinfo=datetime.timezone.utc)
+    with TestPipeline() as p:
+        rows = p | IndexMotionFiles([str(x) for x in patterns], limits=limits, indexed_at=at)
+        rows | beam.Map(_dump_row, str(folder))
+    got = []
+    for name in os.listdir(folder):
+        with open(os.path.join(folder, name), "rb") as f:
+            got.append(pickle.load(f))
+    return sorted(got, key=lambda kr: (kr[0], kr[1]["source_path"], kr[1].get("message") or "", kr[1].get("clip_id") or ""))
+
+
+def test_archive_members_by_reference_give_the_rows_of_members_in_hand(mocap_dir, tmp_path, monkeypatch):
+    """Members travel as references (archive path, member, size) and the indexing worker reads
+    them; the rows (signatures, clip ids, provenance, content hashes, dependencies, errors and
+    their stages and messages) are the ones of the by-value path (members' bytes in the task)."""
+    hdm = mocap_dir / "hdm05" / "bd"
+    amcs = sorted(hdm.glob("*.amc"))[:2]
+    with zipfile.ZipFile(tmp_path / "mixed.zip", "w", zipfile.ZIP_DEFLATED) as z:
+        for p in sorted((mocap_dir / "cmu").glob("*.bvh"))[:2]:
+            z.write(p, f"cmu/{p.name}")
+        z.write(hdm / "HDM_bd.asf", "hdm/HDM_bd.asf")
+        for p in amcs:
+            z.write(p, f"hdm/{p.name}")
+        z.writestr("hdm/lonely/x.amc", b"1\n")  # no ASF beside it
+        z.writestr("README.md", b"readme")
+        z.writestr("inner.zip", b"PK")
+        z.writestr("bad.bvh", b"HIERARCHY\nROOT")
+        z.writestr("../evil.bvh", b"x")
+    (tmp_path / "zeros.zip").write_bytes(_zeros_zip(30, MiB))  # past a 12 MiB inflated budget
+    limits = Limits(max_inflated_bytes=12 * MiB)
+    by_ref = _index_rows([tmp_path / "*.zip"], tmp_path / "by_ref", limits)
+    from mocap_retrieval.transforms.readers import archives as arch_mod
+
+    monkeypatch.setattr(arch_mod, "is_gzip_archive", lambda data: True)  # every archive by value, as before
+    by_value = _index_rows([tmp_path / "*.zip"], tmp_path / "by_value", limits)
+    assert by_ref == by_value
+    sig = [r for k, r in by_ref if k == "signature"]
+    assert len(sig) >= 4 and any(r["dependencies"] for r in sig), [r["source_path"] for r in sig]
+    kinds = {(r["stage"], r["error_kind"]) for k, r in by_ref if k == "error"}
+    assert ("archive", "limit_exceeded") in kinds and ("archive", "unsafe_archive") in kinds, kinds
+
+
+def test_a_member_read_by_reference_checks_the_archive_did_not_change(tmp_path):
+    from mocap_retrieval.transforms.readers.archives import ArchiveReader, MemberRef
+
+    data = _zeros_zip(2, 1000)
+    refs = [r for _, r in archives.iter_member_refs(data, "z.zip")]
+    assert refs == [MemberRef("m0000.bvh", 1000), MemberRef("m0001.bvh", 1000)]
+    with ArchiveReader(io.BytesIO(data), len(data), "z.zip") as reader:
+        got, opener = reader.read(refs[1])
+        assert got == bytes(1000) and opener.list() == []
+        with pytest.raises(MotionError) as ei:
+            reader.read(MemberRef("m0001.bvh", 999))
+        assert ei.value.kind == "io_error" and "changed" in ei.value.message
+
+
+@pytest.mark.parametrize("by_value", [False, True], ids=["by_reference", "members_in_hand"])
+def test_zip_bomb_through_the_index_job_holds_the_archive_not_its_members(tmp_path, by_value):
+    """200 members of 1 MiB zeros under a 64 MiB inflated budget, through the whole index job
+    (DirectRunner, in process): with members by reference the job holds the 0.2 MiB archive, not
+    64 MiB of members and Beam's copies of them; members in hand (the path before, and still
+    the path of .tar.gz members) is measured beside it."""
+    p = tmp_path / "zeros.zip"
+    p.write_bytes(_zeros_zip(200, MiB))
+    patch = "archives.is_gzip_archive = lambda data: True" if by_value else ""
+    out = run_measured(
+        f"""
+        from mocap_retrieval.pipelines.index import IndexJob, run_index
+        from mocap_retrieval.transforms.motion import Limits
+        from mocap_retrieval.transforms.readers import archives
+        {patch}
+        #--measure--
+        s = run_index(IndexJob(inputs=[{str(p)!r}], output={str(tmp_path / "idx")!r}, limits=Limits(max_inflated_bytes=64 * 2**20)))
+        _out.update(errors=s["errors"], kinds=s.get("errors_by_kind"))
+        """,
+        timeout=240,
+    )
+    assert out["errors"] == 65 and out["kinds"] == {"limit_exceeded": 1, "parse_error": 64}, out
+    if by_value:
+        assert out["peak_mb"] > 64, out  # what members in hand cost: the reference path's bound means something
+    else:
+        assert out["peak_mb"] < 48, out

@@ -65,7 +65,7 @@ def test_allow_empty_accepts_a_pattern_that_matches_nothing(tmp_path):
 
 
 def test_a_listing_error_is_an_error_never_an_empty_match(tmp_path, monkeypatch, capsys):
-    from mocap_retrieval.transforms.index import InputMatchError, match_pattern
+    from mocap_retrieval.transforms.matching import InputMatchError, match_pattern
 
     clips = _clips(tmp_path / "mocap", 2)
     out = tmp_path / "idx"
@@ -113,6 +113,28 @@ def test_incremental_refuses_to_drop_more_than_the_bound_unless_pruned(tmp_path,
     assert _paths(out) == ["walk_4.npy"]
 
 
+def test_a_full_run_onto_a_table_is_bounded_too_unless_pruned(tmp_path, capsys):
+    clips = _clips(tmp_path / "mocap")
+    other = _clips(tmp_path / "other", 1)
+    out = tmp_path / "idx"
+    _index(out, clips / "*.npy")
+    gen = _generation(out)
+    capsys.readouterr()
+    # a non-incremental run with the wrong --input would replace 5 clips by 1
+    _index(out, other / "*.npy", expect=2)
+    err = [line for line in capsys.readouterr().err.strip().splitlines() if "error" in line]
+    assert len(err) == 1 and "would drop 5 of 5 rows" in err[0] and "--prune" in err[0], err
+    assert _generation(out) == gen and len(_paths(out)) == 5
+    assert not [n for n in os.listdir(out) if n.startswith((".staging", "_lock"))]
+    # within the bound (1 of 5): a full run commits without --prune
+    os.remove(clips / "walk_0.npy")
+    _index(out, clips / "*.npy")
+    assert len(_paths(out)) == 4 and _generation(out) != gen
+    # --prune confirms the replacement
+    _index(out, other / "*.npy", extra=["--prune"])
+    assert _paths(out) == ["walk_0.npy"] and "other" in tables.read_table(str(out)).column("source_path")[0].as_py()
+
+
 def test_previous_generation_is_kept_and_can_be_restored(tmp_path):
     clips = _clips(tmp_path / "mocap", 3)
     out = tmp_path / "idx"
@@ -123,9 +145,9 @@ def test_previous_generation_is_kept_and_can_be_restored(tmp_path):
     assert [m["generation"] for m in tables.generations(str(out))][0] == first
     tables.rollback(str(out), first)
     assert _generation(out) == first and len(_paths(out)) == 3
-    # --keep-generations 2: two previous generations stay
+    # --keep-generations 2: two previous generations stay (the first run drops the rolled-back walk_0)
     for _ in range(3):
-        _index(out, clips / "*.npy", extra=["--keep-generations", "2"])
+        _index(out, clips / "*.npy", extra=["--keep-generations", "2", "--prune"])
     gens = tables.generations(str(out))
     assert len(gens) == 3 and gens[-1]["generation"] == _generation(out)
     for m in gens:  # every kept generation is complete
@@ -241,6 +263,35 @@ def test_commit_refuses_when_the_table_moved_on(tmp_path):
     with pytest.raises(tables.CommitRefused, match="changed during this run"):
         tables.commit_tables(str(out), staged, expected_base="g20000101T000000-aaaaaa")
     assert _generation(out) == gen and len(_paths(out)) == 3
+
+
+def test_a_writer_that_commits_while_another_stages_wins_and_the_other_refuses(tmp_path, monkeypatch):
+    """Two writers without a working lock (an object store has no exclusive create): B started
+    from the same generation as A, and A switches `_table.json` while B moves its files in. B's
+    check immediately before its own switch refuses; A's table stays current and complete."""
+    clips = _clips(tmp_path / "mocap", 3)
+    out = tmp_path / "idx"
+    _index(out, clips / "*.npy")
+    base = _generation(out)
+    a, b = _stage_generation(out, 1), _stage_generation(out, 2)
+    real = tables.write_durable
+    state = {"a_committed": False}
+
+    def write_durable(path, body):
+        if os.path.basename(str(path)) == f".{tables.MANIFEST}.{b}" and not state["a_committed"]:
+            state["a_committed"] = True
+            tables.commit_tables(str(out), a, expected_base=base)  # A wins the race
+        return real(path, body)
+
+    monkeypatch.setattr(tables, "write_durable", write_durable)
+    with pytest.raises(tables.CommitRefused, match="changed during this run"):
+        tables.commit_tables(str(out), b, expected_base=base)
+    assert state["a_committed"] and _generation(out) == a and len(_paths(out)) == 1
+    monkeypatch.setattr(tables, "write_durable", real)
+    tables.clean_stale(str(out))  # what the next run does first: B's moved-in files are gone
+    referenced = {n for m in tables.generations(str(out)) for ns in m["files"].values() for n in ns}
+    assert {n for n in os.listdir(out) if n.endswith(".parquet")} == referenced
+    assert not [n for n in os.listdir(out) if b in n]
 
 
 # --- readers around commits -----------------------------------------------------------------------
@@ -646,10 +697,56 @@ def test_a_fifo_in_the_query_pattern_is_an_error_row(tmp_path, hang_guard):
 
 
 def test_a_folder_given_as_input_says_how_to_match_its_files(tmp_path):
-    from mocap_retrieval.transforms.index import InputMatchError, match_pattern
+    from mocap_retrieval.transforms.matching import InputMatchError, match_pattern
 
     d = _clips(tmp_path / "mocap", 1)
     with pytest.raises(InputMatchError, match=r"is a folder.*mocap/\*\*"):
         match_pattern(str(d))
     assert [os.path.basename(f.path) for f in match_pattern(str(d / "**"))] == ["walk_0.npy"]
 
+
+
+# --- exit status: no native pool thread outlives main ---------------------------------------------
+
+_THREADS_CHILD = r"""
+import json, os, sys
+import numpy, scipy.linalg, scipy.special, pyarrow, pyarrow.parquet  # native libraries and their own threads
+from mocap_retrieval.pipelines.cli import main
+
+def native_threads():
+    return sorted(os.listdir("/proc/self/task"), key=int)
+
+before = native_threads()
+rc = main(sys.argv[1:])
+after = native_threads()
+new = [t for t in after if t not in before]
+print(json.dumps({"rc": rc, "before": len(before), "new": len(new)}))
+"""
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self/task"), reason="needs Linux /proc to count native threads")
+def test_no_native_pool_thread_outlives_the_index_command(tmp_path):
+    """Arrow's pool threads started by a threaded Parquet read (the learned metric's fit read the
+    staged table that way) were alive when main returned, and a joinable std::thread torn down
+    at exit aborts the process: `terminate called without an active exception`, exit 134 after
+    a committed run (apache/arrow#34314). Every native thread the run starts must be gone
+    (gRPC's and Beam's are; OpenBLAS and jemalloc threads start at import, before the count)."""
+    import subprocess
+    import sys
+
+    clips = _clips(tmp_path / "mocap", 6)
+    labels = tmp_path / "labels.csv"
+    labels.write_text("path,label\n" + "".join(f"walk_{i}.npy,{'abc'[i // 2]}\n" for i in range(6)))
+    out = tmp_path / "idx"
+    runs = {
+        "index": ["index", "--input", str(clips / "*.npy"), "--labels", str(labels), "--output", str(out)],
+        # a watcher started on a committed table reads it first (its listing state)
+        "index --watch": ["index", "--watch", "--input", str(clips / "*.npy"), "--output", str(out), "--poll-interval", "0.5",
+                          "--max-duration", "2"],
+    }
+    for what, argv in runs.items():
+        r = subprocess.run([sys.executable, "-c", _THREADS_CHILD, *argv], capture_output=True, text=True, timeout=300)
+        assert r.returncode == 0, (what, r.stderr[-2000:])
+        got = json.loads(r.stdout.strip().splitlines()[-1])
+        assert got["rc"] == 0 and len(_paths(out)) == 6, (what, got)  # committed; --metric auto read the staged table to fit
+        assert got["new"] == 0, f"{what}: {got['new']} native threads started by the run are alive when main returns: {got}"

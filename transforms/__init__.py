@@ -18,10 +18,10 @@ _LAZY = {
     # Beam transforms: indexing
     "IndexFiles": "index",
     "IndexMotionFiles": "index",
-    "IncrementalIndex": "index",
+    "IncrementalIndex": "incremental",
     "MatchInputFiles": "index",
     "WriteIndexTables": "index",
-    "FileInfo": "index",
+    "FileInfo": "matching",
     # Beam transforms: queries and ranking
     "QueriesFromFiles": "query",
     "MotionsToQueries": "query",

@@ -1,10 +1,10 @@
 """Beam transforms that turn MoCap files into signature-table and error-table rows.
 
-    MatchInputFiles(patterns)            -> FileInfo per matched file (deduplicated)
+    MatchInputFiles(patterns)            -> FileInfo per matched file (deduplicated; transforms/matching.py)
     ExpandClips(limits)                  -> ClipTask per clip (archive members expanded) | error
     IndexClips(labels, limits, ...)      -> ("signature", row) | ("error", row)
     IndexMotionFiles(patterns, ...)      -> the three above, composed
-    IncrementalIndex(patterns, existing) -> only new/changed files recomputed, others reused
+    IncrementalIndex(patterns, existing) -> only new/changed files recomputed (transforms/incremental.py)
     WriteIndexTables(staging_dir)        -> signatures-*.parquet and errors-*.parquet
 
 Results and errors travel as ONE stream of (kind, row) pairs and are split only at the sink,
@@ -19,17 +19,24 @@ import hashlib
 import logging
 import posixpath
 from dataclasses import dataclass
-from typing import Iterable
+from typing import TYPE_CHECKING, Iterable
 
 import apache_beam as beam
 from apache_beam.io.filesystems import FileSystems
 from apache_beam.metrics import Metrics
 
 from ..schemas import ERROR_SCHEMA, schema_with_metadata, signature_schema
+# InputMatchError and match_pattern are re-exported: callers imported them from here before matching.py.
+from .matching import (  # noqa: F401
+    FileInfo, InputMatchError, MatchInputFiles, file_info_from, glob_escape, match_literal, match_pattern, stat_literal,
+)
 from .motion import Limits, MotionError
 from .readers import format_for_name, is_archive_name, read_motion_bytes
-from .rows import LabelInfo, Provenance, content_hash, error_row, index_options, lookup_label, row_is_finite, signature_row
+from .rows import LabelInfo, Provenance, content_hash, error_row, index_options, lookup_label, signature_row
 from .signature import SIGNATURE_FORMAT_VERSION
+
+if TYPE_CHECKING:
+    from .readers.archives import MemberRef
 
 __all__ = [
     "FileInfo",
@@ -38,7 +45,6 @@ __all__ = [
     "ExpandClips",
     "IndexClips",
     "IndexMotionFiles",
-    "IncrementalIndex",
     "WriteIndexTables",
     "IndexFiles",
     "file_info_from",
@@ -51,27 +57,22 @@ ERROR = "error"
 NAMESPACE = "mocap_retrieval.index"
 # Files a clip reader may need beside it; inside archives they travel with the member.
 SIBLING_SUFFIXES = (".asf", ".urdf")
+OPEN_ARCHIVES = 4  # archives a clip worker keeps open for members read by reference
 
 log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
-class FileInfo:
-    path: str
-    size: int
-    mtime: float
-    sha256: str | None = None  # set once the file's bytes have been read
-    problem: tuple[str, str] | None = None  # (error kind, message): not a regular file, odd name, ...
-
-
-@dataclass(frozen=True)
 class ClipTask:
-    """One clip to read: a plain file (data None: read by the worker) or an archive member."""
+    """One clip to read: a plain file (read by the worker), an archive member by reference
+    (`member`: read by the worker from the archive `container`), or bytes in hand (`data`:
+    members of gzip-compressed tars, which have no random access, and whole keypoint zips)."""
 
     source_path: str
     container: FileInfo
     data: bytes | None = None
-    siblings: tuple[tuple[str, bytes], ...] = ()  # archive members beside it (.asf, .urdf)
+    siblings: tuple[tuple[str, bytes], ...] = ()  # with `data`: archive members beside it (.asf, .urdf)
+    member: MemberRef | None = None  # archive member name, size and the siblings it may read
 
 
 def _provenance(task_or_file, source_path: str | None = None) -> Provenance:
@@ -80,164 +81,6 @@ def _provenance(task_or_file, source_path: str | None = None) -> Provenance:
     return Provenance(
         source_path=src, container_path=f.path, container_size=f.size, container_mtime=f.mtime, container_hash=f.sha256
     )
-
-
-class InputMatchError(ValueError):
-    """An input pattern matched nothing (without allow_empty), or could not be listed."""
-
-
-def _escaped(path: str) -> str:
-    """A path that can be written to a table: undecodable bytes of a file name become \\xNN."""
-    try:
-        path.encode("utf-8")
-        return path
-    except UnicodeEncodeError:
-        return path.encode("utf-8", "surrogateescape").decode("utf-8", "backslashreplace")
-
-
-def _odd(path: str, message: str) -> FileInfo:
-    return FileInfo(path=_escaped(path), size=0, mtime=0.0, problem=("io_error", f"{_escaped(path)}: {message}"))
-
-
-def _local_match(pattern: str) -> list[FileInfo]:
-    """Local patterns with Beam's glob semantics (`*` within a name, `**` across folders), but
-    following symlinked folders (once: loops are reported), reporting dangling links, FIFOs,
-    devices and sockets as problems (never opened), and undecodable names escaped."""
-    import os
-    import re
-    import stat as st
-
-    from apache_beam.io.filesystem import FileSystem
-
-    if not any(c in pattern for c in "*?["):
-        roots, regex = [pattern], None
-    else:
-        first = min(i for i in (pattern.find(c) for c in "*?[") if i >= 0)
-        root = pattern[: pattern.rfind("/", 0, first) + 1] or "."
-        roots, regex = [root], re.compile(FileSystem.translate_pattern(pattern))
-    out: list[FileInfo] = []
-
-    def visit(path: str, real_seen: frozenset):
-        try:
-            lst = os.lstat(path)
-        except FileNotFoundError:
-            return
-        if st.S_ISLNK(lst.st_mode):
-            try:
-                target = os.stat(path)
-            except FileNotFoundError:
-                if regex is None or regex.match(path):
-                    out.append(_odd(path, "a dangling symbolic link"))
-                return
-            except OSError as exc:  # ELOOP
-                if regex is None or regex.match(path):
-                    out.append(_odd(path, f"a symbolic link that cannot be followed ({exc.strerror})"))
-                return
-        else:
-            target = lst
-        if st.S_ISDIR(target.st_mode):
-            real = os.path.realpath(path)
-            if real in real_seen:
-                if regex is None or regex.match(path + "/x") or regex.match(path):
-                    out.append(_odd(path, "a symbolic link loop (a folder that contains itself)"))
-                return
-            try:
-                names = sorted(os.listdir(path))
-            except OSError as exc:
-                raise InputMatchError(f"cannot list {path} (pattern {pattern}): {exc}") from exc
-            for name in names:
-                child = name if path == "." else path.rstrip("/") + "/" + name
-                if regex is not None and not _could_match(pattern, child):
-                    continue
-                visit(child, real_seen | {real})
-            return
-        if regex is not None and not regex.match(path):
-            return
-        if path != _escaped(path):
-            out.append(_odd(path, "a file name that is not valid UTF-8 (shown escaped); rename it"))
-        elif not st.S_ISREG(target.st_mode):
-            kind = "a FIFO" if st.S_ISFIFO(target.st_mode) else "a socket" if st.S_ISSOCK(target.st_mode) else "a device or special file"
-            out.append(_odd(path, f"{kind}, not a regular file (not opened)"))
-        else:
-            out.append(FileInfo(path=path, size=int(target.st_size), mtime=float(target.st_mtime)))
-
-    for r in roots:
-        if regex is None:
-            if os.path.lexists(r) and not os.path.isdir(r):
-                visit(r, frozenset())
-            elif os.path.isdir(r):  # a folder named as it is: its files (Beam matches nothing here)
-                pass
-        else:
-            if os.path.isdir(r):
-                visit(r if r == "." else (r.rstrip("/") or "/"), frozenset())
-    return out
-
-
-def _could_match(pattern: str, path: str) -> bool:
-    """Whether files under the folder `path` can match `pattern` (prunes the walk)."""
-    import fnmatch
-
-    p_parts, parts = pattern.split("/"), path.split("/")
-    for i, part in enumerate(parts):
-        if i >= len(p_parts):
-            return False
-        if "**" in p_parts[i]:
-            return True
-        if not fnmatch.fnmatchcase(part, p_parts[i]):
-            return False
-    return True
-
-
-def match_pattern(pattern: str, allow_empty: bool = False) -> list[FileInfo]:
-    """One input pattern -> FileInfo per entry (odd entries carry a `problem`). Nothing matched
-    is an InputMatchError unless allow_empty; a listing failure is always one."""
-    if "://" not in pattern:
-        found = _local_match(pattern)
-    else:
-        try:
-            results = FileSystems.match([pattern])
-        except Exception as exc:
-            raise InputMatchError(f"cannot list input pattern {pattern}: {exc}") from exc
-        found = [FileInfo(path=m.path, size=int(m.size_in_bytes), mtime=float(m.last_updated_in_seconds or 0.0))
-                 for m in results[0].metadata_list if not m.path.endswith("/")]
-    if not found and not allow_empty:
-        import os
-
-        if "://" not in pattern and os.path.isdir(pattern):
-            raise InputMatchError(f"input pattern {pattern} is a folder, not a file pattern; use {pattern.rstrip('/')}/** for every file under it")
-        raise InputMatchError(f"input pattern {pattern} matched no file; check --input (or pass --allow-empty)")
-    if not found:
-        log.warning("input pattern %s matched nothing", pattern)
-    return found
-
-
-def _match_pattern(pattern: str, allow_empty: bool = True) -> Iterable[FileInfo]:
-    """match_pattern as a generator; empty allowed by default (streaming listings start empty),
-    a listing failure still raises."""
-    yield from match_pattern(pattern, allow_empty)
-
-
-class MatchInputFiles(beam.PTransform):
-    """File patterns (any Beam filesystem) -> one FileInfo per distinct matched file.
-
-    A pattern that matches nothing fails the pipeline (InputMatchError) unless allow_empty;
-    entries that are not regular files (FIFOs, dangling links, ...) come out with a
-    `problem` and become error rows downstream."""
-
-    def __init__(self, patterns: Iterable[str], allow_empty: bool = False):
-        super().__init__()
-        self.patterns = list(patterns)
-        self.allow_empty = allow_empty
-
-    def expand(self, pbegin):
-        return (
-            pbegin
-            | "Patterns" >> beam.Create(self.patterns)
-            | "Match" >> beam.FlatMap(_match_pattern, self.allow_empty)
-            | "ByPath" >> beam.Map(lambda f: (f.path, f))
-            | "Dedupe" >> beam.CombinePerKey(lambda fs: min(fs, key=lambda f: (f.size, f.mtime)) if fs else None)
-            | "Values" >> beam.Values()
-        )
 
 
 def _read_file(path: str, limit: int) -> bytes:
@@ -291,12 +134,27 @@ class _ExpandClipsFn(beam.DoFn):
                 if is_keypoint_zip(data):  # OpenPose frames: the whole archive is one query
                     yield ClipTask(source_path=f.path, container=f, data=data)
                     return
-            members = list(archives.iter_members(data, f.path, self.limits))
+            if not archives.is_gzip_archive(data):
+                # Members by reference: checked here one chunk at a time, read again by the worker
+                # that indexes them, so this worker never holds more than the archive's bytes.
+                refs = list(archives.iter_member_refs(data, f.path, self.limits, sibling_suffixes=SIBLING_SUFFIXES,
+                                                      wants_siblings=_wants_siblings))
+                members = None
+            else:
+                members = list(archives.iter_members(data, f.path, self.limits))
+            del data
         except MotionError as exc:
             yield (ERROR, error_row(_provenance(f), "archive", exc, self._now()))
             return
         except Exception as exc:
             yield (ERROR, error_row(_provenance(f), "archive", MotionError("parse_error", f"{f.path}: {exc}"), self._now()))
+            return
+        if members is None:
+            for name, ref in refs:
+                if isinstance(ref, MotionError):
+                    yield (ERROR, error_row(_provenance(f, name), "archive", ref, self._now()))
+                else:
+                    yield ClipTask(source_path=name, container=f, member=ref)
             return
         for name, member in members:
             if isinstance(member, MotionError):
@@ -304,9 +162,13 @@ class _ExpandClipsFn(beam.DoFn):
                 continue
             member_bytes, opener = member
             siblings = ()
-            if format_for_name(name) in ("amc", "deepmimic"):
+            if _wants_siblings(name):
                 siblings = tuple(_archive_siblings(opener))
             yield ClipTask(source_path=name, container=f, data=member_bytes, siblings=siblings)
+
+
+def _wants_siblings(name: str) -> bool:
+    return format_for_name(name) in ("amc", "deepmimic")
 
 
 def _archive_siblings(opener) -> Iterable[tuple[str, bytes]]:
@@ -335,18 +197,21 @@ class ExpandClips(beam.PTransform):
 class _RecordingOpener:
     """Opens files beside a clip and remembers what it read, for the content hash and provenance."""
 
-    def __init__(self, task: ClipTask, limits: Limits):
+    def __init__(self, task: ClipTask, limits: Limits, member_opener=None):
         self.task = task
         self.limits = limits
         self.read: list[tuple[str, bytes, str]] = []  # (name, bytes, "path|size|mtime")
         self._archive = dict(task.siblings)
+        self._member_opener = member_opener  # a member by reference: reads the siblings its MemberRef names
 
     def list(self) -> list[str]:
+        if self.task.member is not None:
+            return sorted(self.task.member.siblings)
         if self.task.data is not None:
             return sorted(self._archive)
         folder = posixpath.dirname(self.task.source_path)
         try:
-            found = _match_literal(FileSystems.join(glob_escape(folder), "*"))
+            found = match_literal(FileSystems.join(glob_escape(folder), "*"))
         except Exception as exc:  # a listing failure is not "no siblings"
             raise MotionError("io_error", f"cannot list {folder}: {exc}") from exc
         return sorted(posixpath.basename(m.path) for m in found)
@@ -354,15 +219,16 @@ class _RecordingOpener:
     def __call__(self, basename: str) -> bytes:
         if "/" in basename or basename in ("", ".", ".."):
             raise MotionError("missing_sibling", f"bad sibling name {basename!r}")
-        if self.task.data is not None:  # archive member: siblings came with it
-            if basename not in self._archive:
+        if self.task.member is not None or self.task.data is not None:  # archive member
+            known = self.task.member.siblings if self.task.member is not None else self._archive
+            if basename not in known:
                 raise MotionError("missing_sibling", f"{basename} not found beside {self.task.source_path}")
-            data = self._archive[basename]
+            data = self._member_opener(basename) if self.task.member is not None else self._archive[basename]
             path = posixpath.join(posixpath.dirname(self.task.source_path), basename)
             self.read.append((basename, data, f"{path}|{len(data)}|0"))
             return data
         path = FileSystems.join(posixpath.dirname(self.task.source_path), basename)
-        meta = _stat(path)
+        meta = stat_literal(path)
         if not meta:
             raise MotionError("missing_sibling", f"{basename} not found beside {self.task.source_path}")
         self.limits.check_bytes(meta[0].size_in_bytes)
@@ -372,27 +238,6 @@ class _RecordingOpener:
         data = _read_file(path, self.limits.max_file_bytes)
         self.read.append((basename, data, f"{path}|{meta[0].size_in_bytes}|{float(meta[0].last_updated_in_seconds or 0.0)!r}"))
         return data
-
-
-def glob_escape(path: str) -> str:
-    """A literal path as a Beam match pattern (`*`, `?` and `[` of folder or file names)."""
-    return "".join(f"[{c}]" if c in "*?[" else c for c in path)
-
-
-def _match_literal(pattern: str):
-    import warnings
-
-    with warnings.catch_warnings():  # "[[]" is a valid class; re warns about nested sets
-        warnings.simplefilter("ignore", FutureWarning)
-        return FileSystems.match([pattern])[0].metadata_list
-
-
-def _stat(path: str) -> list:
-    """Metadata of one literal path ([] if absent); a listing failure raises an io_error."""
-    try:
-        return [m for m in _match_literal(glob_escape(path)) if m.path == path]
-    except Exception as exc:
-        raise MotionError("io_error", f"cannot look up {path}: {exc}") from exc
 
 
 def _NOW() -> datetime.datetime:
@@ -414,6 +259,7 @@ class _IndexClipFn(beam.DoFn):
         self.clips = Metrics.counter(NAMESPACE, "clips")
         self.errors = Metrics.counter(NAMESPACE, "errors")
         self._reader = None
+        self._archives: dict = {}  # (path, size, mtime) -> ArchiveReader, least recently used first
         # Made here, not in setup(): the key travels with the pickled DoFn, so the copies of it
         # on one process's threads share one pose/lifter session (as RunInference does).
         from apache_beam.utils.shared import Shared
@@ -425,6 +271,36 @@ class _IndexClipFn(beam.DoFn):
             from .query_reader import QueryMotionReader
 
             self._reader = self._shared.acquire(lambda: QueryMotionReader(self.model_dir), tag=f"query-reader-{self.model_dir}")
+
+    def _read_member(self, task: ClipTask):
+        """A member by reference: from this worker's open archives (a few kept open, so that the
+        members of one archive do not re-parse its directory each)."""
+        from .readers.archives import ArchiveReader
+
+        f = task.container
+        key = (f.path, f.size, f.mtime)
+        reader = self._archives.pop(key, None)
+        if reader is None:
+            fileobj = FileSystems.open(f.path, compression_type="uncompressed")
+            try:
+                reader = ArchiveReader(fileobj, f.size, f.path, self.limits)
+            except BaseException:
+                fileobj.close()
+                raise
+        self._archives[key] = reader  # most recently used last
+        while len(self._archives) > OPEN_ARCHIVES:
+            self._archives.pop(next(iter(self._archives))).close()
+        return reader.read(task.member)
+
+    def finish_bundle(self):
+        self._close_archives()
+
+    def teardown(self):
+        self._close_archives()
+
+    def _close_archives(self):
+        while self._archives:
+            self._archives.pop(next(iter(self._archives))).close()
 
     def _read(self, data: bytes, name: str, opener):
         if self._reader is not None:
@@ -457,20 +333,24 @@ class _IndexClipFn(beam.DoFn):
             return
         task = item
         prov = _provenance(task)
+        member_opener = None
+        stage = "archive" if task.member is not None else "read"  # as when members were read at expansion
         try:
-            if task.data is not None:
+            if task.member is not None:
+                data, member_opener = self._read_member(task)
+            elif task.data is not None:
                 data = task.data
             else:
                 data = _read_file(task.source_path, self.limits.max_file_bytes)
                 task = dataclasses.replace(task, container=dataclasses.replace(task.container, sha256=hashlib.sha256(data).hexdigest()))
                 prov = _provenance(task)
         except MotionError as exc:
-            yield self._error(prov, "read", exc)
+            yield self._error(prov, stage, exc)
             return
         except Exception as exc:
-            yield self._error(prov, "read", MotionError("io_error", f"{task.source_path}: {exc}"))
+            yield self._error(prov, stage, MotionError("io_error", f"{task.source_path}: {exc}"))
             return
-        opener = _RecordingOpener(task, self.limits)
+        opener = _RecordingOpener(task, self.limits, member_opener)
         try:
             motion = self._read(data, task.source_path, opener)
         except MotionError as exc:
@@ -572,130 +452,6 @@ def _stamp_options(kind_row, options: str):
 
 
 # ---------------------------------------------------------------------------------------------
-# Incremental re-indexing
-
-
-def _sha256_file(path: str, limit: int) -> str:
-    h = hashlib.sha256()
-    total = 0
-    with FileSystems.open(path, compression_type="uncompressed") as f:
-        while chunk := f.read(1 << 20):
-            total += len(chunk)
-            if total > limit:
-                raise MotionError("limit_exceeded", f"{path}: larger than {limit} bytes")
-            h.update(chunk)
-    return h.hexdigest()
-
-
-def _dependencies_unchanged(rows: list[dict]) -> bool:
-    for row in rows:
-        for dep in row.get("dependencies") or []:
-            path, size, mtime = dep.rsplit("|", 2)
-            if mtime == "0":  # inside the same archive: covered by the container's own check
-                continue
-            try:
-                meta = _stat(path)
-            except MotionError:
-                return False  # cannot tell: re-index
-            if not meta or meta[0].size_in_bytes != int(size) or repr(float(meta[0].last_updated_in_seconds or 0.0)) != mtime:
-                return False
-    return True
-
-
-class _DecideFn(beam.DoFn):
-    """Per container path: reuse stored rows, or send the file to be (re)indexed."""
-
-    def __init__(self, limits: Limits, options: str | None = None, labels=None):
-        self.limits = limits
-        self.options = options
-        self.labels = labels
-        self.counters = {k: Metrics.counter(NAMESPACE, f"incremental_{k}")
-                         for k in ("new", "changed", "unchanged", "touched", "deleted", "options_changed", "non_finite")}
-
-    def _relabel(self, kind_row):
-        """A reused signature row gets the current run's labels (--labels may have changed); a run
-        without --labels keeps the labels the table has (a nightly run need not repeat them)."""
-        kind, row = kind_row
-        if kind != SIGNATURE or self.labels is None:
-            return kind_row
-        info = lookup_label(self.labels, row["source_path"])
-        return kind, dict(row, label=info.label, performer=info.performer, dataset=info.dataset)
-
-    def process(self, element):
-        path, grouped = element
-        files, old = list(grouped["files"]), list(grouped["old"])
-        if not files:
-            self.counters["deleted"].inc()
-            return
-        f = files[0]
-        if not old or f.problem is not None:
-            self.counters["new"].inc()
-            yield ("process", f)
-            return
-        rows = [r for _, r in old]
-        if self.options is not None and any(r.get("index_options") != self.options for r in rows):
-            self.counters["options_changed"].inc()  # other --bvh-units, limits, ...: re-index
-            yield ("process", f)
-            return
-        if not all(row_is_finite(r) for k, r in old if k == SIGNATURE):
-            self.counters["non_finite"].inc()
-            yield ("process", f)
-            return
-        current_version = all(r.get("signature_version") == SIGNATURE_FORMAT_VERSION for r in rows)
-        same_stat = all(r["container_size"] == f.size and r["container_mtime"] == f.mtime for r in rows)
-        if current_version and same_stat and _dependencies_unchanged(rows):
-            self.counters["unchanged"].inc()
-            for kind_row in old:
-                yield ("reuse", self._relabel(kind_row))
-            return
-        if current_version and _dependencies_unchanged(rows) and all(r["container_size"] == f.size for r in rows):
-            # Same size, new mtime: compare content before recomputing anything.
-            stored = {r.get("container_hash") for r in rows}
-            try:
-                now = _sha256_file(f.path, max(self.limits.max_file_bytes, self.limits.max_decompressed_bytes))
-            except Exception:
-                now = None
-            if now is not None and stored == {now}:
-                self.counters["touched"].inc()
-                for kind, r in old:
-                    yield ("reuse", self._relabel((kind, dict(r, container_mtime=f.mtime))))
-                return
-        self.counters["changed"].inc()
-        yield ("process", f)
-
-
-class IncrementalIndex(beam.PTransform):
-    """Like IndexMotionFiles, but rows of files whose size and mtime (then content hash) are
-    unchanged since `existing` are reused; rows of files that are gone are dropped.
-
-    existing: PCollection of ("signature" | "error", row) from the current tables.
-    """
-
-    def __init__(self, patterns, existing, labels=None, limits=None, reader_options=None, indexed_at=None,
-                 allow_empty: bool = False):
-        super().__init__()
-        self.patterns = list(patterns)
-        self.existing = existing
-        self.labels, self.limits, self.reader_options, self.indexed_at = labels, limits or Limits(), reader_options, indexed_at
-        self.allow_empty = allow_empty
-
-    def expand(self, pbegin):
-        files = pbegin | "MatchFiles" >> MatchInputFiles(self.patterns, self.allow_empty)
-        keyed_files = files | "KeyFiles" >> beam.Map(lambda f: (f.path, f))
-        keyed_old = self.existing | "KeyOld" >> beam.Map(lambda kr: (kr[1]["container_path"], kr))
-        decisions = (
-            {"files": keyed_files, "old": keyed_old}
-            | "Join" >> beam.CoGroupByKey()
-            | "Decide" >> beam.ParDo(_DecideFn(self.limits, index_options(self.reader_options, self.limits), self.labels)).with_input_types(tuple)
-        )
-        # Two Filters rather than tagged outputs: some runners do not separate tags.
-        reused = decisions | "Reused" >> beam.Filter(lambda d: d[0] == "reuse") | "ReusedRows" >> beam.Map(lambda d: d[1])
-        to_index = decisions | "ToIndex" >> beam.Filter(lambda d: d[0] == "process") | "Files" >> beam.Map(lambda d: d[1])
-        fresh = to_index | "IndexChanged" >> _IndexFiles(self.labels, self.limits, self.reader_options, self.indexed_at)
-        return (reused, fresh) | "All" >> beam.Flatten()
-
-
-# ---------------------------------------------------------------------------------------------
 # Sinks
 
 
@@ -733,29 +489,6 @@ class WriteIndexTables(beam.PTransform):
 
 # ---------------------------------------------------------------------------------------------
 # Composable, typed API: a PCollection of files in, typed signature and error rows out
-
-
-def file_info_from(element) -> FileInfo:
-    """A `FileInfo` from what a user's pipeline holds: Beam's `FileMetadata` (what
-    `fileio.MatchFiles` emits), a `fileio.ReadableFile`, a `FileInfo`, or a path string
-    (stat'ed through `FileSystems`). Raises MotionError("io_error") for a path that is not there."""
-    if isinstance(element, FileInfo):
-        return element
-    meta = getattr(element, "metadata", None)  # fileio.ReadableFile
-    if meta is not None and hasattr(meta, "size_in_bytes"):
-        element = meta
-    if hasattr(element, "size_in_bytes") and hasattr(element, "path"):
-        return FileInfo(path=element.path, size=int(element.size_in_bytes), mtime=float(element.last_updated_in_seconds or 0.0))
-    if isinstance(element, str):
-        try:
-            listed = FileSystems.match([element])[0].metadata_list
-        except Exception as exc:
-            raise MotionError("io_error", f"{element}: {exc}") from None
-        found = [m for m in listed if m.path == element] or listed[:1]
-        if not found:
-            raise MotionError("io_error", f"{element}: no such file")
-        return FileInfo(path=found[0].path, size=int(found[0].size_in_bytes), mtime=float(found[0].last_updated_in_seconds or 0.0))
-    raise TypeError(f"IndexFiles takes FileMetadata, ReadableFile, FileInfo or path strings, not {type(element).__name__}")
 
 
 class _ToFileInfoFn(beam.DoFn):

@@ -44,7 +44,8 @@ from apache_beam.metrics import Metrics
 from apache_beam.transforms import userstate, window
 
 from . import tables
-from .index import ERROR, SIBLING_SUFFIXES, SIGNATURE, ExpandClips, FileInfo, IndexClips, _match_pattern
+from .index import ERROR, SIBLING_SUFFIXES, SIGNATURE, ExpandClips, IndexClips
+from .matching import FileInfo, iter_matches
 from .motion import Limits, MotionError
 from .readers import format_for_name
 from .signature import SIGNATURE_FORMAT_VERSION
@@ -80,7 +81,7 @@ def list_files(patterns: Sequence[str]) -> tuple[FileInfo, ...]:
     """Every distinct file the patterns match now (the same matching as the batch index)."""
     found: dict[str, FileInfo] = {}
     for pattern in patterns:
-        for f in _match_pattern(pattern):
+        for f in iter_matches(pattern):
             found.setdefault(f.path, f)
     return tuple(found[p] for p in sorted(found))
 
@@ -118,7 +119,8 @@ def committed_stats(directory: str) -> dict[str, tuple[int, float]]:
     for table in ("signatures", "errors"):
         for path in tables.current_files(directory, table):
             with FileSystems.open(path) as f:
-                t = pq.read_table(f, columns=["container_path", "container_size", "container_mtime", "signature_version"])
+                t = pq.ParquetFile(f, pre_buffer=False).read(columns=["container_path", "container_size", "container_mtime", "signature_version"],
+                                                            use_threads=False)  # no Arrow pool threads alive at exit
             for p, s, m, v in zip(*(t.column(c).to_pylist() for c in t.column_names)):
                 if v == SIGNATURE_FORMAT_VERSION:
                     out[p] = (int(s), float(m))
@@ -136,7 +138,7 @@ def ranked_paths(directory: str) -> dict[str, str]:
     for table, col in (("results", "query_path"), ("errors", "container_path")):
         for m in (FileSystems.match([FileSystems.join(directory, f"{table}-*.parquet")])[0].metadata_list if FileSystems.exists(directory) else []):
             with FileSystems.open(m.path) as f:
-                out.update((p, SEEN) for p in pq.read_table(f, columns=[col]).column(0).to_pylist())
+                out.update((p, SEEN) for p in pq.ParquetFile(f, pre_buffer=False).read(columns=[col], use_threads=False).column(0).to_pylist())
     return out
 
 
