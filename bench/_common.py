@@ -6,7 +6,7 @@
   .npz, keyed on the file (name, size, mtime), the model file and the estimator options, so a
   re-run (or a diagnosis with other Motion options) never decodes / runs the model again.
 - `cached_motion(path, cache)`: a MoCap file's `Motion` as .npz, keyed on file size and mtime.
-- `average_precision`, `macro_map`: METHOD.md section 4 AP and the macro (per-class) MAP.
+AP and MAP come from the product's `transforms/metrics.py` (average_precision, macro_map).
 """
 
 from __future__ import annotations
@@ -118,29 +118,3 @@ def motion_cached_as(cache: Path, stem: str, key: str, read):
     np.savez_compressed(tmp, positions=m.positions, meta=np.asarray(json.dumps(meta)))
     os.replace(tmp, f)
     return m
-
-
-# ------------------------------------------------------------------------------------------------
-# Metrics (METHOD.md section 4)
-
-
-def average_precision(ranked_labels, label, n_relevant: int | None = None) -> float | None:
-    """AP = (1/R) sum_j I_j R_j / j; R = n_relevant (the relevant clips in the index; default:
-    those in the ranking, i.e. a complete ranking). None if R == 0."""
-    rel = np.asarray([x == label for x in ranked_labels], dtype=bool)
-    R = int(rel.sum()) if n_relevant is None else int(n_relevant)
-    if R == 0:
-        return None
-    hits = np.cumsum(rel)
-    j = np.arange(1, len(rel) + 1)
-    return float((rel * hits / j).sum() / R)
-
-
-def macro_map(aps: list[tuple[str, float]]) -> tuple[float, dict]:
-    """[(label, AP)] -> (mean over classes of the class mean AP, {label: class MAP})."""
-    by: dict[str, list[float]] = {}
-    for lab, ap in aps:
-        if ap is not None:
-            by.setdefault(lab, []).append(ap)
-    per = {k: float(np.mean(v)) for k, v in sorted(by.items())}
-    return (float(np.mean(list(per.values()))) if per else float("nan")), per

@@ -138,10 +138,36 @@ def summary(rows):
     by = defaultdict(list)
     for r in rows:
         by[r["label"]].append(r)
-    per = {lab: (sum(r["hit5"] for r in rs), len(rs), float(np.mean([r["ap"] for r in rs]))) for lab, rs in sorted(by.items())}
+    from mocap_retrieval.transforms.metrics import macro_map
+
+    mmap, class_map = macro_map([r["ap"] for r in rows], [r["label"] for r in rows])
+    per = {lab: (sum(r["hit5"] for r in rs), len(rs), class_map[lab]) for lab, rs in sorted(by.items())}
     hits = sum(r["hit5"] for r in rows)
-    return dict(hit5=hits, n=len(rows), hit5_share=hits / max(len(rows), 1),
-                macro_map=float(np.mean([v[2] for v in per.values()])) if per else float("nan"), per_class=per)
+    return dict(hit5=hits, n=len(rows), hit5_share=hits / max(len(rows), 1), macro_map=mmap, per_class=per)
+
+
+def compare_variants(index, queries, est, cache, spec, over):
+    """Side by side: hit@5 and macro MAP per half for each skeleton:depth_sigma variant."""
+    from mocap_retrieval.transforms.video import VideoOptions, VideoPoseEstimator
+
+    print("\nVideo-path variants (VideoOptions.skeleton : depth_sigma_frames), hit@5 (share) | macro MAP:")
+    print("| variant | half | " + " | ".join(CONFIGS) + " | rejected |")
+    print("|---|---|" + "---|" * len(CONFIGS) + "---|")
+    for item in spec.split(","):
+        sk, _, ds = item.partition(":")
+        o = VideoOptions(**{**over, "skeleton": sk, "depth_sigma_frames": float(ds or 0)})
+        e = VideoPoseEstimator(model=est.model, options=o, lifter=est.lifter if sk != "world" else None)
+        sigs = {q["name"]: video_signatures(e, q["path"], cache)[0] for q in queries}
+        res = {c: score(index, queries, sigs, c) for c in CONFIGS}
+        n_rej = sum(s is None for s in sigs.values())
+        for name, sel in (("A", "A"), ("B", "B"), ("all", None)):
+            cells = []
+            for c in CONFIGS:
+                s = summary([r for r in res[c] if sel is None or r["half"] == sel])
+                cells.append(f"{s['hit5']}/{s['n']} ({s['hit5_share']:.2f}) | {s['macro_map']:.3f}")
+            print(f"| {sk}:{float(ds or 0):g} | {name} | " + " | ".join(c.replace(' | ', ', ') for c in cells) +
+                  f" | {n_rej} |", flush=True)
+    print()
 
 
 def main(argv=None) -> int:
@@ -154,6 +180,12 @@ def main(argv=None) -> int:
     ap.add_argument("--json", default=None)
     ap.add_argument("--noise", action="store_true", help="also the metric with the degraded-view noise term (item 2)")
     ap.add_argument("--no-paper", action="store_true")
+    ap.add_argument("--variants", default="",
+                    help="video-path variants compared side by side before the main table, as skeleton:depth_sigma "
+                         "pairs, e.g. world:0,lifted:0,fusion:0,world:3 (VideoOptions.skeleton / depth_sigma_frames)")
+    ap.add_argument("--skeleton", default=None, help="VideoOptions.skeleton of the main table (default: as shipped)")
+    ap.add_argument("--depth-sigma", type=float, default=None,
+                    help="VideoOptions.depth_sigma_frames of the main table (default: as shipped)")
     args = ap.parse_args(argv)
     shared, cache = Path(args.shared), cache_dir(args.cache)
     t0 = time.perf_counter()
@@ -163,8 +195,12 @@ def main(argv=None) -> int:
         CONFIGS.remove("paper")
     index = WholeIndex(shared, cache, noise=args.noise)
     queries, unscored = real_queries(shared, set(index.labels.tolist()))
-    opts = VideoOptions() if args.min_valid_s is None else VideoOptions(min_valid_s=args.min_valid_s)
+    over = {k: v for k, v in (("min_valid_s", args.min_valid_s), ("skeleton", args.skeleton),
+                              ("depth_sigma_frames", args.depth_sigma)) if v is not None}
+    opts = VideoOptions(**over)
     est = VideoPoseEstimator(options=opts)
+    if args.variants:
+        compare_variants(index, queries, est, cache, args.variants, over)
     print(f"index: {index.index.n} labelled clips, {len(set(index.labels))} classes; metric {index.metric.dims} dims "
           f"(fitted on the index's labels); video min_valid_s {opts.min_valid_s:g}")
     print(f"queries: {len(queries)} labelled real videos of index classes "

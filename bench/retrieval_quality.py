@@ -48,6 +48,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _clips import cached_signatures, read_manifest  # noqa: E402
 from _common import cache_dir, default_shared  # noqa: E402
 
+from mocap_retrieval.transforms.metrics import average_precision, macro_map  # noqa: E402
+
 HDM = ("hdm05_bd", "hdm05_bk", "hdm05_dg")
 SIG_CONFIGS = ("paper", "generic", "canonical")
 
@@ -95,10 +97,7 @@ def folds_p2(data: Data):
 
 
 def _macro(aps, labels):
-    by = defaultdict(list)
-    for a, l in zip(aps, labels):
-        by[l].append(a)
-    return float(np.mean([np.mean(v) for v in by.values()])) if by else float("nan")
+    return macro_map(aps, labels)[0]
 
 
 class FoldResult:
@@ -118,8 +117,7 @@ def score_fold(d: np.ndarray, q: np.ndarray, idx: np.ndarray, data: Data, res: F
             continue
         dd = np.where(np.isnan(d[r]), np.inf, d[r])
         order = np.argsort(dd, kind="stable")
-        hits = np.flatnonzero(rel[order])
-        res.aps.append(float(np.sum(np.arange(1, hits.size + 1) / (hits + 1)) / R))
+        res.aps.append(average_precision(rel[order], R))
         res.labels.append(labels[qi])
         res.p10.append(float(rel[order[:10]].mean()))
         same = sources[idx] == sources[qi]

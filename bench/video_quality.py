@@ -38,7 +38,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import average_precision, cache_dir, cached_motion, cached_video_poses, default_shared  # noqa: E402
+from _common import cache_dir, cached_motion, cached_video_poses, default_shared  # noqa: E402
 
 ACTORS = ("bd", "bk", "dg")
 QUERY_ACTORS = list(ACTORS)  # --actors: the folds (query actors) to run
@@ -201,24 +201,22 @@ class Fold:
             ranked = self.ranked(sigs, config)
         except ValueError:  # no comparable signature: the query retrieves nothing
             return 0.0
-        ap = average_precision(ranked, label, n_relevant=self.labels.count(label))
+        from mocap_retrieval.transforms.metrics import average_precision
+
+        ap = average_precision([x == label for x in ranked], n_relevant=self.labels.count(label))
         return 0.0 if ap is None else ap
 
 
 def fold_macro(results):
     """results: [(actor, label, AP)] -> (mean over folds of per-fold macro MAP, {actor: MAP}, {label: MAP})."""
+    from mocap_retrieval.transforms.metrics import macro_map
+
     per_fold = {}
     for a in ACTORS:
-        by = defaultdict(list)
-        for actor, lab, ap in results:
-            if actor == a:
-                by[lab].append(ap)
-        if by:
-            per_fold[a] = float(np.mean([np.mean(v) for v in by.values()]))
-    by_class = defaultdict(list)
-    for actor, lab, ap in results:
-        by_class[lab].append(ap)
-    per_class = {k: float(np.mean(v)) for k, v in sorted(by_class.items())}
+        mine = [(lab, ap) for actor, lab, ap in results if actor == a]
+        if mine:
+            per_fold[a] = macro_map([ap for _, ap in mine], [lab for lab, _ in mine])[0]
+    per_class = macro_map([ap for _, _, ap in results], [lab for _, lab, _ in results])[1]
     return (float(np.mean(list(per_fold.values()))) if per_fold else float("nan")), per_fold, per_class
 
 
@@ -446,6 +444,9 @@ def main(argv=None) -> int:
     ap.add_argument("--json", default=None, help="write all numbers to this JSON file")
     ap.add_argument("--lr-flip-ratio", type=float, default=None,
                     help="VideoOptions.lr_flip_ratio (left/right flip repair, 0 = off; default: as shipped)")
+    ap.add_argument("--skeleton", default=None, help="VideoOptions.skeleton: world, lifted, fusion (default: as shipped)")
+    ap.add_argument("--depth-sigma", type=float, default=None,
+                    help="VideoOptions.depth_sigma_frames (default: as shipped)")
     ap.add_argument("--mirror", action="store_true",
                     help="add a column: the default config with RetrievalConfig.mirror toggled")
     ap.add_argument("--no-whole", action="store_true", help="skip the whole-shared-index table")
@@ -473,8 +474,11 @@ def main(argv=None) -> int:
           f"{len({c['label'] for c in mocap})} classes; signatures in {time.perf_counter() - t0:.1f} s")  # fmt: skip
     from mocap_retrieval.transforms.video import VideoOptions
 
-    vopts = VideoOptions() if args.lr_flip_ratio is None else VideoOptions(lr_flip_ratio=args.lr_flip_ratio)
-    print(f"video options: lr_flip_ratio {vopts.lr_flip_ratio:g}")
+    over = {k: v for k, v in (("lr_flip_ratio", args.lr_flip_ratio), ("skeleton", args.skeleton),
+                              ("depth_sigma_frames", args.depth_sigma)) if v is not None}
+    vopts = VideoOptions(**over)
+    print(f"video options: lr_flip_ratio {vopts.lr_flip_ratio:g}, skeleton {vopts.skeleton}, "
+          f"depth_sigma_frames {vopts.depth_sigma_frames:g}")
     videos = load_videos(shared, cache, views, args.limit, options=vopts)
     failed = [v["path"] for v in videos if isinstance(v["sigs"].get("canonical"), Exception)]
     if args.configs:

@@ -129,3 +129,14 @@ def test_empty_and_all_excluded():
     m = evaluate_rankings([[0, 1]], [None], ["a", "b"])
     assert m["macro_map"] is None and m["micro_map"] is None and m["n_evaluated"] == 0
     json.dumps(m, allow_nan=False)
+
+
+def test_macro_map_is_the_mean_of_class_means_and_skips_missing_aps():
+    from mocap_retrieval.transforms.metrics import macro_map
+
+    m, per = macro_map([1.0, 0.0, 0.5, None], ["a", "a", "b", "c"])
+    assert per == {"a": 0.5, "b": 0.5}
+    assert m == 0.5
+    m, per = macro_map([1.0, 1.0, 1.0, 0.0], ["a", "a", "a", "b"])
+    assert m == 0.5  # per class, not per query (micro would be 0.75)
+    assert np.isnan(macro_map([None], ["a"])[0])

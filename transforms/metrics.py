@@ -39,6 +39,7 @@ __all__ = [
     "METRICS_FORMAT_VERSION",
     "PR_RECALL_LEVELS",
     "average_precision",
+    "macro_map",
     "precision_at",
     "interpolated_precision",
     "own_source_share",
@@ -64,6 +65,17 @@ def average_precision(relevant: Sequence[bool], n_relevant: int | None = None) -
         raise ValueError("more relevant clips in the ranking than n_relevant")
     hits = np.flatnonzero(rel)  # 0-based ranks j-1 of the relevant clips
     return float(np.sum(np.arange(1, hits.size + 1) / (hits + 1)) / R)
+
+
+def macro_map(aps: Sequence[float | None], labels: Sequence) -> tuple[float, dict]:
+    """(macro MAP, {label: class MAP}) of per-query APs and the queries' labels: the mean over
+    classes of the class mean AP; None APs (no relevant clip) are left out; nan when none is left."""
+    by: dict = defaultdict(list)
+    for ap, lab in zip(aps, labels):
+        if ap is not None:
+            by[lab].append(ap)
+    per = {k: float(np.mean(v)) for k, v in sorted(by.items(), key=lambda kv: str(kv[0]))}
+    return (float(np.mean(list(per.values()))) if per else float("nan")), per
 
 
 def precision_at(relevant: Sequence[bool], n: int) -> float:

@@ -24,8 +24,44 @@ from .decode import VideoLimits, VideoStream, is_video_name
 from .detect import HogPersonDetector
 from .models import landmark_model_path
 from .pose import load_landmark_model
-from .smoothing import BLAZEPOSE_NAMES, poses_to_motion
+from .keypoints import H36M16, Keypoints2D, to_h36m16
+from .lift import H36M16_PARENTS
+from .smoothing import BLAZEPOSE_NAMES, MEDIAPIPE_TO_Y_UP, poses_to_motion, smooth
 from .track import PoseTracker
+
+SKELETONS = ("world", "lifted", "fusion")
+
+
+def world_to_h36m16(world: np.ndarray) -> np.ndarray:
+    """BlazePose world landmarks [F, 33, 3] -> the Human3.6M-16 joints [F, 16, 3] (the same
+    mapping as the 2D one, keypoints.to_h36m16, applied per coordinate pair)."""
+    w = np.asarray(world, np.float64)
+    xy = to_h36m16(Keypoints2D(w[..., :2], BLAZEPOSE_NAMES, 30.0))
+    yz = to_h36m16(Keypoints2D(w[..., 1:], BLAZEPOSE_NAMES, 30.0))
+    return np.concatenate([xy, yz[..., 1:]], axis=-1)
+
+
+def _bone_scale(x: np.ndarray, valid: np.ndarray) -> float:
+    d = np.linalg.norm(x[valid][:, 1:] - x[valid][:, list(H36M16_PARENTS[1:])], axis=-1)
+    return float(np.nanmedian(d.sum(axis=1))) if d.size else float("nan")
+
+
+def fuse_world_and_lifted(w16: np.ndarray, lifted: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """Mean of the two hip-centred skeletons [F, 16, 3], the world one scaled to the lifted
+    one's median total bone length (the lifter's Human3.6M scale)."""
+    w16 = w16 - w16[:, :1]
+    ok = valid & np.isfinite(w16).all(axis=(1, 2))
+    sw, sl = _bone_scale(w16, ok), _bone_scale(lifted, ok)
+    k = sl / sw if np.isfinite(sw) and sw > 1e-9 and np.isfinite(sl) else 1.0
+    return 0.5 * (k * w16 + lifted)
+
+
+def smooth_depth(m: Motion, sigma_frames: float) -> Motion:
+    """The Motion with its z axis (towards the camera) smoothed over time (Gaussian, frames)."""
+    p = np.array(m.positions, np.float64, copy=True)
+    p[..., 2] = smooth(p[..., 2], sigma_frames)
+    return m.replace(positions=p.astype(np.float32),
+                     notes=tuple(m.notes) + (f"depth axis smoothed, sigma {sigma_frames:g} frames",))
 
 __all__ = ["VideoPoses", "VideoPoseEstimator", "video_to_motion", "VideoOptions"]
 
@@ -49,6 +85,16 @@ class VideoOptions:
     # min_valid_fraction test whatever follows (from the container's frame count, with a 10 %
     # + 1 s margin; only when the container declares a count). The error is the same.
     early_stop: bool = True
+    # Which 3D skeleton the Motion holds (issue 11, item 3; bench/real_video_quality.py --skeleton):
+    # "world"  - BlazePose's world landmarks (33 points);
+    # "lifted" - BlazePose's 2D image landmarks lifted by the SemGCN lifter (Human3.6M-16, lift.py);
+    # "fusion" - the mean of the two on the Human3.6M-16 joints, the world skeleton scaled to the
+    #            lifted one's size (both hip-centred, same camera axes).
+    skeleton: str = "world"
+    # Extra Gaussian smoothing (frames) of the depth axis only: monocular depth is the noisiest
+    # coordinate (bench/real_video_diagnosis.py: most of the wrists' frame-to-frame motion in KTH
+    # clips is along the camera axis). 0: off.
+    depth_sigma_frames: float = 0.0
 
 
 @dataclass
@@ -73,7 +119,7 @@ class VideoPoseEstimator:
     """Holds ONE landmark-model session and one HOG detector; reuse it across videos."""
 
     def __init__(self, model_path=None, *, model_dir=None, variant: str = "full", options: VideoOptions | None = None,
-                 limits: VideoLimits | None = None, model=None):  # fmt: skip
+                 limits: VideoLimits | None = None, model=None, lifter=None):  # fmt: skip
         import cv2
 
         cv2.setNumThreads(1)
@@ -87,6 +133,18 @@ class VideoPoseEstimator:
             self.model_path = str(path)
             self.model = load_landmark_model(path)
         self.detector = HogPersonDetector(max_side=self.options.hog_max_side)
+        if self.options.skeleton not in SKELETONS:
+            raise ValueError(f"VideoOptions.skeleton {self.options.skeleton!r}: use one of {', '.join(SKELETONS)}")
+        self._lifter = lifter
+
+    @property
+    def lifter(self):
+        """The SemGCN lifter (built on first use: only the "lifted" / "fusion" skeletons need it)."""
+        if self._lifter is None:
+            from .lift import KeypointLifter
+
+            self._lifter = KeypointLifter()
+        return self._lifter
 
     def poses_from_video(self, path, *, source: str | None = None) -> VideoPoses:
         o = self.options
@@ -155,14 +213,44 @@ class VideoPoseEstimator:
     def motion_from_poses(self, vp: VideoPoses) -> Motion:
         o = self.options
         notes = list(vp.notes) + [
-            "BlazePose GHUM world landmarks (hip-centred, no global translation); x image-right, y up, z towards camera",
             f"person found in {int(vp.valid.sum())} of {len(vp.valid)} frames; HOG ran {vp.detections} times",
         ]
-        return poses_to_motion(
-            vp.world, vp.valid, vp.fps, source=vp.source, sigma_frames=o.sigma_frames, max_gap_s=o.max_gap_s,
-            min_valid_s=o.min_valid_s, min_valid_fraction=o.min_valid_fraction, joint_names=BLAZEPOSE_NAMES,
-            fmt="video", notes=notes, lr_flip_ratio=o.lr_flip_ratio,
-        )  # fmt: skip
+        common = dict(source=vp.source, sigma_frames=o.sigma_frames, max_gap_s=o.max_gap_s, min_valid_s=o.min_valid_s,
+                      min_valid_fraction=o.min_valid_fraction, fmt="video", lr_flip_ratio=o.lr_flip_ratio)  # fmt: skip
+        if o.skeleton == "world":
+            notes.insert(len(vp.notes), "BlazePose GHUM world landmarks (hip-centred, no global translation); "
+                                        "x image-right, y up, z towards camera")  # fmt: skip
+            m = poses_to_motion(vp.world, vp.valid, vp.fps, joint_names=BLAZEPOSE_NAMES, notes=notes, **common)
+        else:
+            lifted, valid = self._lifted_raw(vp)
+            x = lifted
+            what = "BlazePose 2D image landmarks lifted by SemGCN (Human3.6M-16)"
+            if o.skeleton == "fusion":
+                x = fuse_world_and_lifted(world_to_h36m16(vp.world), lifted, valid)
+                what = "mean of BlazePose world landmarks (as Human3.6M-16, scaled) and its lifted 2D landmarks"
+            notes.insert(len(vp.notes), what + "; hip-centred; x image-right, y up, z towards camera")
+            # Both skeletons share MediaPipe's / Human3.6M's camera axes (x right, y down, z away).
+            m = poses_to_motion(x, valid, vp.fps, joint_names=H36M16, notes=notes, root=0, parents=H36M16_PARENTS,
+                                **common)  # fmt: skip
+        if o.depth_sigma_frames and o.depth_sigma_frames > 0:
+            m = smooth_depth(m, o.depth_sigma_frames)
+        return m
+
+    def _lifted_raw(self, vp: VideoPoses) -> tuple[np.ndarray, np.ndarray]:
+        """Lifted 3D [F, 16, 3] (camera axes, y down) of the valid frames' 2D landmarks, and the
+        frames that had all the points the lifter needs."""
+        xy = np.where(vp.valid[:, None, None], vp.image[:, :, :2], np.nan).astype(np.float64)
+        kp = Keypoints2D(xy, BLAZEPOSE_NAMES, vp.fps, vp.width, vp.height, vp.source, "blazepose33")
+        k16 = to_h36m16(kp)
+        valid = np.isfinite(k16).all(axis=(1, 2))
+        out = np.full(k16.shape[:2] + (3,), np.nan)
+        if valid.any():
+            k = k16.copy()
+            k[~valid] = k16[valid][0]  # placeholders for gaps; poses_to_motion interpolates them
+            # lift() answers y-up; back to the camera axes the world landmarks use (y down, z away)
+            out = self.lifter.lift(k, normalize="auto") @ MEDIAPIPE_TO_Y_UP.T.astype(np.float64)
+            out[~valid] = np.nan
+        return out, valid
 
     def motion_from_video(self, path, *, source: str | None = None) -> Motion:
         return self.motion_from_poses(self.poses_from_video(path, source=source))

@@ -1,0 +1,125 @@
+"""What the video path reconstructs from the real labelled videos (issue 11, item 1): a diagnosis.
+
+For each scored query of bench/real_video_quality.py (or the classes given with --classes) it
+prints, from the BlazePose outputs (cached as in the quality bench, so nothing is re-run):
+
+- frames, sampled fps, the valid-frame fraction, the longest run of valid frames (s), and
+  whether the shipped `min_valid_s` (and a candidate value, --min-valid-s) rejects the clip;
+- person switches: jumps of the image hip centre between consecutive valid frames larger than
+  0.25 x the person's image height (a tracker that moved to someone else, or a re-detection);
+- left/right flips: frames `fix_left_right_flips` swaps back;
+- jitter: the median frame-to-frame second difference of the wrists, in metres (world landmarks)
+  and in body heights (image landmarks): noise the signature's smoothing has to absorb;
+- what moves: the range (5-95 %) of the two wrists relative to the hip centre, per world axis
+  (x image-right, y up, z towards the camera) and in the image plane (x, y over body height), and
+  the fraction of the wrists' motion energy along the camera axis (z) in the world landmarks:
+  a punch seen from the front moves mostly along z, which monocular BlazePose estimates least;
+- facing: the median angle of the shoulder line to the image plane (0 = facing the camera).
+
+It changes no parameter; it is a diagnosis of the development videos (both halves are printed,
+choices are made on half A).
+
+    python bench/real_video_diagnosis.py [--cache DIR] [--classes punch,clap,jog] [--min-valid-s 0.5]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import cache_dir, cached_video_poses, default_shared  # noqa: E402
+
+# BlazePose indices
+L_SH, R_SH, L_WR, R_WR, L_HIP, R_HIP, NOSE, L_ANK, R_ANK = 11, 12, 15, 16, 23, 24, 0, 27, 28
+
+
+def longest_run(valid: np.ndarray) -> int:
+    best = cur = 0
+    for v in valid:
+        cur = cur + 1 if v else 0
+        best = max(best, cur)
+    return best
+
+
+def diagnose(vp, opts) -> dict:
+    from mocap_retrieval.transforms.video.smoothing import fix_left_right_flips
+
+    v = np.asarray(vp.valid, bool)
+    n, nv = len(v), int(v.sum())
+    out = dict(frames=n, fps=vp.fps, valid=nv / max(n, 1), run_s=longest_run(v) / vp.fps, valid_s=nv / vp.fps)
+    if nv < 3:
+        return out
+    img = vp.image[v, :, :2].astype(np.float64)
+    wld = vp.world[v].astype(np.float64) * np.array([1.0, -1.0, -1.0])  # y up, z towards the camera
+    hip_img = 0.5 * (img[:, L_HIP] + img[:, R_HIP])
+    height = np.median(np.linalg.norm(img[:, NOSE] - 0.5 * (img[:, L_ANK] + img[:, R_ANK]), axis=1))
+    height = max(height, 1e-6)
+    jumps = np.linalg.norm(np.diff(hip_img, axis=0), axis=1) / height
+    out["switches"] = int((jumps > 0.25).sum())
+    _, out["lr_flips"] = fix_left_right_flips(vp.world, v, ratio=opts.lr_flip_ratio)
+    wr_w = wld[:, [L_WR, R_WR]]
+    wr_i = (img[:, [L_WR, R_WR]] - hip_img[:, None]) / height
+    if len(wr_w) >= 3:
+        out["jitter_w_mm"] = 1000 * float(np.median(np.linalg.norm(np.diff(wr_w, 2, axis=0), axis=-1)))
+        out["jitter_i_pct"] = 100 * float(np.median(np.linalg.norm(np.diff(wr_i, 2, axis=0), axis=-1)))
+    rng = lambda a: float(np.percentile(a, 95) - np.percentile(a, 5))  # noqa: E731
+    out["wrist_w"] = [rng(wr_w[..., k]) for k in range(3)]
+    out["wrist_i"] = [rng(wr_i[..., k]) for k in range(2)]
+    vel = np.diff(wr_w, axis=0)
+    e = (vel ** 2).sum(axis=(0, 1))
+    out["z_share"] = float(e[2] / max(e.sum(), 1e-12))
+    sh = wld[:, R_SH] - wld[:, L_SH]
+    out["facing_deg"] = float(np.degrees(np.median(np.abs(np.arctan2(sh[:, 2], np.abs(sh[:, 0]) + 1e-9)))))
+    return out
+
+
+def main(argv=None) -> int:
+    from real_video_quality import real_queries
+
+    from mocap_retrieval.transforms.motion import MotionError
+    from mocap_retrieval.transforms.video import VideoOptions, VideoPoseEstimator
+
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--shared", default=str(default_shared()))
+    ap.add_argument("--cache", default=None)
+    ap.add_argument("--classes", default="", help="only these query classes (default all scored ones)")
+    ap.add_argument("--min-valid-s", type=float, default=0.5, help="the candidate minimum to compare with")
+    args = ap.parse_args(argv)
+    shared, cache = Path(args.shared), cache_dir(args.cache)
+    index_classes = {"punch", "clap", "wave", "walk", "jog", "jump", "squat", "dance"}
+    queries, _ = real_queries(shared, index_classes)
+    if args.classes:
+        keep = set(args.classes.split(","))
+        queries = [q for q in queries if q["label"] in keep]
+    est = VideoPoseEstimator()
+    shipped = est.options.min_valid_s
+    cand = VideoPoseEstimator(model=est.model, options=VideoOptions(min_valid_s=args.min_valid_s))
+    print(f"{len(queries)} videos; shipped min_valid_s {shipped:g}, candidate {args.min_valid_s:g}\n")
+    print("| h | video | class | frames@fps | valid | run s | switch | L/R | jit mm | jit %h | wrist world x/y/z m "
+          "| wrist img x/y h | z share | facing | shipped | candidate |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for q in queries:
+        vp, _ = cached_video_poses(est, q["path"], cache)
+        d = diagnose(vp, est.options)
+        verdict = []
+        for e in (est, cand):
+            try:
+                e.motion_from_poses(vp)
+                verdict.append("ok")
+            except MotionError as exc:
+                verdict.append(exc.kind)
+        w = d.get("wrist_w", [np.nan] * 3)
+        i = d.get("wrist_i", [np.nan] * 2)
+        print(f"| {q['half']} | {Path(q['name']).stem[:40]} | {q['label']} | {d['frames']}@{d['fps']:g} | {d['valid']:.2f} "
+              f"| {d['run_s']:.2f} | {d.get('switches', '-')} | {d.get('lr_flips', '-')} | {d.get('jitter_w_mm', np.nan):.0f} "
+              f"| {d.get('jitter_i_pct', np.nan):.1f} | {w[0]:.2f}/{w[1]:.2f}/{w[2]:.2f} | {i[0]:.2f}/{i[1]:.2f} "
+              f"| {d.get('z_share', np.nan):.2f} | {d.get('facing_deg', np.nan):.0f} | {verdict[0]} | {verdict[1]} |")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
