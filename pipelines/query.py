@@ -183,10 +183,21 @@ def run_evaluate(job: QueryJob, pipeline_options: PipelineOptions | None = None)
     metrics["index"] = job.index
     metrics["exclusions"] = {"exclude_self": job.exclude_self, "exclude_same_performer": job.exclude_same_performer}
     metrics["query_errors"] = summary["errors"]
+    from mocap_retrieval.transforms.metric import leak_warning, leaky_queries
+
+    used_metric = job.metric == "auto" and tables.read_metric(job.index) is not None
+    leaky = leaky_queries(queries, [r["source_path"] for r in index if r["label"]]) if used_metric else []
+    warning = leak_warning(len(leaky), len(queries))
+    metrics["warnings"] = [warning] if warning else []
+    if warning:
+        import sys
+
+        print(warning, file=sys.stderr)
     with FileSystems.create(FileSystems.join(job.output, "metrics.json")) as f:
         f.write(json.dumps(metrics, indent=1, sort_keys=True, default=str).encode("utf-8"))
     html = render_report(metrics, title=f"mocap-retrieval evaluation ({job.config})")
     with FileSystems.create(FileSystems.join(job.output, "report.html")) as f:
         f.write(html.encode("utf-8"))
-    summary.update(macro_map=metrics.get("macro_map"), micro_map=metrics.get("micro_map"), p_at_n=metrics.get("p_at_n"))
+    summary.update(macro_map=metrics.get("macro_map"), micro_map=metrics.get("micro_map"), p_at_n=metrics.get("p_at_n"),
+                   warnings=metrics["warnings"])
     return summary

@@ -182,3 +182,26 @@ def test_cli_metric_option():
                 ["index", "--input", "x", "--output", "o"]):
         assert p.parse_args(cmd).metric == "auto"
         assert p.parse_args([*cmd, "--metric", "none"]).metric == "none"
+
+
+def test_evaluate_warns_when_the_queries_fitted_the_metric(dirs, tmp_path, capsys):
+    from mocap_retrieval.pipelines.query import run_evaluate
+
+    root = dirs["root"]
+    kw = dict(queries=[str(root / "clips" / "k0*.trc")], labels=str(root / "labels.csv"), exclude_self=True)
+    s = run_evaluate(QueryJob(index=dirs["auto"], output=str(tmp_path / "on"), **kw))
+    assert len(s["warnings"]) == 1 and "10 of 10 evaluated queries are labelled clips" in s["warnings"][0]
+    assert s["warnings"][0] in capsys.readouterr().err
+    for name, extra in (("auto", dict(metric="none")), ("none", {})):  # no metric ranks them: nothing to warn about
+        s = run_evaluate(QueryJob(index=dirs[name], output=str(tmp_path / f"off-{name}"), **kw, **extra))
+        assert s["warnings"] == []
+
+
+def test_leaky_queries_match_normalised_paths(tmp_path):
+    from mocap_retrieval.transforms.metric import leak_warning, leaky_queries
+
+    a = str(tmp_path / "a.bvh")
+    assert leaky_queries([str(tmp_path / "x" / ".." / "a.bvh"), str(tmp_path / "b.bvh")], [a]) == \
+        [str(tmp_path / "x" / ".." / "a.bvh")]
+    assert leaky_queries(["gs://b/a.bvh"], ["gs://b/a.bvh"]) == ["gs://b/a.bvh"]
+    assert leak_warning(0, 5) is None and leak_warning(2, 5).startswith("warning: 2 of 5")

@@ -66,6 +66,8 @@ __all__ = [
     "metric_bytes",
     "metric_from_bytes",
     "metric_path",
+    "leaky_queries",
+    "leak_warning",
 ]
 
 METRIC_FORMAT_VERSION = "mocap-metric/1"
@@ -547,3 +549,28 @@ def fit_metric_from_tables(signature_files: Sequence[str], open_file=None, norma
                                        normalization={"scale": (normalization or {}).get("scale", {})})
         metric.info["calibration"] = calibration_factor(metric, idx, "default")
     return metric, why
+
+
+def _path_key(p: str) -> str:
+    import os
+
+    p = str(p)
+    return p if "://" in p else os.path.normpath(os.path.abspath(p))
+
+
+def leaky_queries(query_paths: Sequence[str], labelled_index_paths: Sequence[str]) -> list[str]:
+    """The queries that are themselves labelled clips of the index (same path, normalised for
+    local files): with a learned metric their labels helped fit it, so an evaluation on them is
+    optimistic (the benches refit the metric without the query's fold instead)."""
+    labelled = {_path_key(p) for p in labelled_index_paths}
+    return [q for q in query_paths if _path_key(q) in labelled]
+
+
+def leak_warning(n_leaky: int, n_queries: int) -> str | None:
+    """The one-line warning `evaluate` prints when queries are labelled index clips and the
+    index's learned metric ranks them (None when there is nothing to warn about)."""
+    if not n_leaky:
+        return None
+    return (f"warning: {n_leaky} of {n_queries} evaluated queries are labelled clips of the index, whose learned "
+            "metric was fitted on their labels: the metrics are optimistic; evaluate clips the index was built "
+            "without, or use --metric none")
