@@ -14,7 +14,7 @@ made on A only; B is what to report (both are printed, and the total).
 
 Per query: hit@5 (a clip of the query's class among the top 5) and AP over the complete ranking
 (transforms/metrics.py); per class and overall (hit@5 share; macro MAP over classes). A video
-the product rejects (no person, too short: the 1 s minimum of VideoOptions.min_valid_s) counts
+the product rejects (no person, too short: VideoOptions.min_valid_s, 0.5 s, or the 50 % rule) counts
 as a miss with AP 0, and is listed. ``--min-valid-s S`` evaluates the video path with another
 minimum (a diagnosis of that choice; the shipped value is VideoOptions().min_valid_s).
 
@@ -84,13 +84,11 @@ class WholeIndex:
         self.metric.info["calibration"] = calibration_factor(self.metric, self.index, "default")
         self.scorers = {"learned": MetricScorer(self.metric, self.index, "default")}
         if noise:
-            from _degrade import degraded_features
+            from _degrade import product_noise_pairs
 
-            deg = degraded_features(shared, [rows[i] for i in have], cache)
-            ok = ~np.isnan(deg[:, :, 0])
             x = feature_matrix([sigs[i]["canonical"] for i in have])
-            clean = np.repeat(x[:, None, :], deg.shape[1], axis=1)[ok]
-            m = fit_metric(x, self.labels[have], noise=(clean, deg[ok]), noise_weight=NOISE_WEIGHT)
+            pairs, self.noise_info = product_noise_pairs(shared, [rows[i]["path"] for i in have], x, cache)
+            m = fit_metric(x, self.labels[have], noise=pairs, noise_weight=NOISE_WEIGHT)
             m.info["calibration"] = calibration_factor(m, self.index, "default")
             self.scorers[f"learned+noise {NOISE_WEIGHT:g}"] = MetricScorer(m, self.index, "default")
 
@@ -150,12 +148,14 @@ def compare_variants(index, queries, est, cache, spec, over):
     """Side by side: hit@5 and macro MAP per half for each skeleton:depth_sigma variant."""
     from mocap_retrieval.transforms.video import VideoOptions, VideoPoseEstimator
 
-    print("\nVideo-path variants (VideoOptions.skeleton : depth_sigma_frames), hit@5 (share) | macro MAP:")
+    print("\nVideo-path variants (VideoOptions skeleton : depth_sigma_frames : depth_smoothing_below_px), "
+          "hit@5 (share) | macro MAP:")
     print("| variant | half | " + " | ".join(CONFIGS) + " | rejected |")
     print("|---|---|" + "---|" * len(CONFIGS) + "---|")
     for item in spec.split(","):
-        sk, _, ds = item.partition(":")
-        o = VideoOptions(**{**over, "skeleton": sk, "depth_sigma_frames": float(ds or 0)})
+        sk, ds, below = (item.split(":") + ["", ""])[:3]
+        o = VideoOptions(**{**over, "skeleton": sk, "depth_sigma_frames": float(ds or 0),
+                            **({"depth_smoothing_below_px": float(below)} if below else {})})
         e = VideoPoseEstimator(model=est.model, options=o, lifter=est.lifter if sk != "world" else None)
         sigs = {q["name"]: video_signatures(e, q["path"], cache)[0] for q in queries}
         res = {c: score(index, queries, sigs, c) for c in CONFIGS}
@@ -165,7 +165,7 @@ def compare_variants(index, queries, est, cache, spec, over):
             for c in CONFIGS:
                 s = summary([r for r in res[c] if sel is None or r["half"] == sel])
                 cells.append(f"{s['hit5']}/{s['n']} ({s['hit5_share']:.2f}) | {s['macro_map']:.3f}")
-            print(f"| {sk}:{float(ds or 0):g} | {name} | " + " | ".join(c.replace(' | ', ', ') for c in cells) +
+            print(f"| {sk}:{float(ds or 0):g}:{o.depth_smoothing_below_px:g} | {name} | " + " | ".join(c.replace(' | ', ', ') for c in cells) +
                   f" | {n_rej} |", flush=True)
     print()
 
@@ -181,8 +181,9 @@ def main(argv=None) -> int:
     ap.add_argument("--noise", action="store_true", help="also the metric with the degraded-view noise term (item 2)")
     ap.add_argument("--no-paper", action="store_true")
     ap.add_argument("--variants", default="",
-                    help="video-path variants compared side by side before the main table, as skeleton:depth_sigma "
-                         "pairs, e.g. world:0,lifted:0,fusion:0,world:3 (VideoOptions.skeleton / depth_sigma_frames)")
+                    help="video-path variants compared side by side before the main table, as "
+                         "skeleton:depth_sigma[:below_px], e.g. world:0,world:8:inf,lifted:8,fusion:8 (VideoOptions "
+                         "skeleton / depth_sigma_frames / depth_smoothing_below_px)")
     ap.add_argument("--skeleton", default=None, help="VideoOptions.skeleton of the main table (default: as shipped)")
     ap.add_argument("--depth-sigma", type=float, default=None,
                     help="VideoOptions.depth_sigma_frames of the main table (default: as shipped)")

@@ -179,7 +179,7 @@ def product_distances(data: Data, config, q, idx, sig_configs=SIG_CONFIGS, max_c
     return np.stack([clip_distances(clip(i), index, cfg) for i in q])
 
 
-def metric_fold_distances(data: Data, q, idx, params=None, sig_configs=SIG_CONFIGS, return_metric=False):
+def metric_fold_distances(data: Data, q, idx, params=None, sig_configs=SIG_CONFIGS, return_metric=False, noise=None):
     """The learned metric, NESTED: fitted (transforms/metric.fit_metric, the shipped defaults
     unless `params`) on the fold's index clips only (their labels), calibrated on the fold's
     index as the index job does, and the queries ranked by the product's MetricScorer (the
@@ -196,7 +196,15 @@ def metric_fold_distances(data: Data, q, idx, params=None, sig_configs=SIG_CONFI
 
     canon = all_sigs["canonical"]
     have = np.array([isinstance(canon[i], Signature) for i in idx])
-    metric = fit_metric(feature_matrix([canon[i] for i in idx[have]]), data.labels[idx[have]], **(params or {}))
+    x = feature_matrix([canon[i] for i in idx[have]])
+    params = dict(params or {})
+    if noise is not None:  # the index job's degraded-view noise term (transforms/degrade.py), on the fold's index
+        from _degrade import product_noise_pairs
+
+        pairs, _ = product_noise_pairs(data.shared, [data.rows[i]["path"] for i in idx[have]], x, data.cache, noise)
+        if pairs is not None:
+            params.update(noise=pairs, noise_weight=noise.weight)
+    metric = fit_metric(x, data.labels[idx[have]], **params)
     index = RetrievalIndex.from_signatures([clip(i) for i in idx])
     norm = fit_normalization(index, configs=("default",))
     index = RetrievalIndex(index.n, index.packed, index.members, norm)
@@ -275,7 +283,7 @@ def nested_fit(sigs, planes, data: Data, idx, cfg, grid, rounds):
 
 
 def run_final(data: Data, nested: bool, grid, rounds, log=print, full=False, mirror=False, paper=True,
-              use_metric=True):
+              use_metric=True, noise=None):
     """mirror: also the default config with `mirror` toggled (RetrievalConfig.mirror), with
     DEFAULT_WEIGHTS and with the SAME nested weights per fold as the shipped setting (the weight
     fit itself scores without mirror); paper=False skips the paper config."""
@@ -301,6 +309,7 @@ def run_final(data: Data, nested: bool, grid, rounds, log=print, full=False, mir
                 ("default", "DEFAULT_WEIGHTS", default),
                 ("default", "nested fit", "nested"),
                 ("default + learned metric", "nested metric fit", "metric"),
+                ("default + learned metric + noise", "nested metric fit", "metric+noise"),
                 ("default, name-free (generic)", "DEFAULT_WEIGHTS", name_free)]  # fmt: skip
     if not paper:
         variants = variants[1:]
@@ -310,7 +319,9 @@ def run_final(data: Data, nested: bool, grid, rounds, log=print, full=False, mir
     table = []
     for proto, folds_fn, pooled in (("(a) P1 HDM05 LOAO", folds_p1, False), ("(b) P2 cross-source LOPO", folds_p2, True)):
         for cname, wname, cfg in variants:
-            if isinstance(cfg, str) and cfg != "metric" and (not nested or planes is None):
+            if isinstance(cfg, str) and not cfg.startswith("metric") and (not nested or planes is None):
+                continue
+            if cfg == "metric+noise" and (not use_metric or noise is None):
                 continue
             if cfg == "metric" and not use_metric:
                 continue
@@ -323,6 +334,8 @@ def run_final(data: Data, nested: bool, grid, rounds, log=print, full=False, mir
                 fr, fo = FoldResult(), FoldResult()
                 if cfg == "metric":
                     d = metric_fold_distances(data, q, idx)
+                elif cfg == "metric+noise":
+                    d = metric_fold_distances(data, q, idx, noise=noise)
                 elif isinstance(cfg, str):
                     use = toggled if cfg == "nested-toggled" else default
                     if (proto, g) not in fitted:
@@ -500,6 +513,15 @@ def print_experiments(rows, out=sys.stdout):
                   f"{r['P2_A']:.3f} | {r['P2_B']:.3f} | {r['P2']['own']:.3f} |\n")
 
 
+def _noise(args):
+    if not args.noise:
+        return None
+    from mocap_retrieval.transforms.degrade import NoiseOptions
+    from mocap_retrieval.transforms.metric import DEFAULT_NOISE
+
+    return DEFAULT_NOISE or NoiseOptions()
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--cache", default=None)
@@ -512,6 +534,8 @@ def main(argv=None):
                     help="also the default config with RetrievalConfig.mirror toggled (final table and --experiments)")
     ap.add_argument("--no-paper", action="store_true", help="skip the paper config in the final table")
     ap.add_argument("--no-metric", action="store_true", help="skip the learned metric (transforms/metric.py)")
+    ap.add_argument("--noise", action="store_true",
+                    help="also the metric with the index job's degraded-view noise term (metric.DEFAULT_NOISE)")
     ap.add_argument("--metric-dev", action="store_true",
                     help="the development-half grid that fixed the metric's hyper-parameters (split A only)")
     args = ap.parse_args(argv)
@@ -536,7 +560,7 @@ def main(argv=None):
         print_experiments(rows)
     else:
         table = run_final(data, not args.no_nested, DEFAULT_GRID, args.rounds, full=args.full, mirror=args.mirror,
-                          paper=not args.no_paper, use_metric=not args.no_metric)
+                          paper=not args.no_paper, use_metric=not args.no_metric, noise=_noise(args))
         print_table(table)
     print(f"\ntotal {time.perf_counter() - t:.0f} s")
 

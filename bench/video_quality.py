@@ -169,13 +169,12 @@ class Fold:
         self.metric.info["calibration"] = calibration_factor(self.metric, self.index, "default")
         self.scorers = {METRIC: MetricScorer(self.metric, self.index, "default")}
         if noise_weights:  # item 2: degraded views of the fold's own index clips (no labels, no video)
-            from _degrade import degraded_features
+            from _degrade import product_noise_pairs
 
-            deg = degraded_features(shared, [{"path": self.clips[i]["rel"]} for i in have], cache)  # [n, V, D]
-            ok = ~np.isnan(deg[:, :, 0])
-            clean = np.repeat(x[:, None, :], deg.shape[1], axis=1)[ok]
+            # the product's noise pairs (transforms/metric.degraded_noise_pairs, NoiseOptions defaults)
+            pairs, self.noise_info = product_noise_pairs(shared, [self.clips[i]["rel"] for i in have], x, cache)
             for w in noise_weights:
-                m = fit_metric(x, y, noise=(clean, deg[ok]), noise_weight=w)
+                m = fit_metric(x, y, noise=pairs, noise_weight=w)
                 m.info["calibration"] = calibration_factor(m, self.index, "default")
                 self.scorers[noise_column(w)] = MetricScorer(m, self.index, "default")
 
@@ -453,8 +452,8 @@ def main(argv=None) -> int:
     ap.add_argument("--actors", default="", help="query actors (folds) to run, e.g. bd,bk (default all three)")
     ap.add_argument("--configs", default="", help=f"columns to run (default all: {','.join(CONFIGS)})")
     ap.add_argument("--noise-weights", default="",
-                    help="item 2 experiment: comma-separated weights of the degraded-view noise covariance "
-                         "(bench/_degrade.py) in the metric; one extra column each (choose on fold bd only)")
+                    help="comma-separated weights of the degraded-view noise covariance in the metric (the "
+                         "product's pairs, transforms/degrade.py); one extra column each (choose on fold bd only)")
     args = ap.parse_args(argv)
     if args.actors:  # before the videos are loaded: only these actors' videos are queries
         QUERY_ACTORS[:] = [a for a in ACTORS if a in args.actors.split(",")]

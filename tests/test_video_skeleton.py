@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from mocap_retrieval.transforms.video import H36M16, VideoOptions, VideoPoseEstimator, VideoPoses
-from mocap_retrieval.transforms.video.estimator import fuse_world_and_lifted, world_to_h36m16
+from mocap_retrieval.transforms.video.estimator import fuse_world_and_lifted, person_height_px, world_to_h36m16
 from mocap_retrieval.transforms.video.smoothing import BLAZEPOSE_NAMES, poses_to_motion
 
 
@@ -25,14 +25,14 @@ class _FakeLifter:
         return (y - y[:, :1]) * np.array([1.0, -1.0, -1.0])
 
 
-def _poses(frames=40, seed=0, fps=25.0):
+def _poses(frames=40, seed=0, fps=25.0, px_per_m=600.0):
     rng = np.random.default_rng(seed)
     base = rng.normal(size=(1, 33, 3)) * 0.3
     t = np.arange(frames)[:, None, None] / fps
     world = (base + 0.1 * np.sin(2 * np.pi * t + rng.uniform(0, 6, size=(1, 33, 3)))).astype(np.float32)
     world[..., 2] += 0.05 * rng.normal(size=world[..., 2].shape)  # depth jitter
     image = np.zeros((frames, 33, 4), np.float32)
-    image[..., :2] = 320 + 200 * world[..., :2]
+    image[..., :2] = 320 + px_per_m * world[..., :2]
     image[..., 2:] = 1.0
     valid = np.ones(frames, bool)
     return VideoPoses(image, world, np.ones(frames, np.float32), valid, fps, 640, 480, "synthetic.mp4")
@@ -42,23 +42,30 @@ def _est(**kw):
     return VideoPoseEstimator(model=_NoModel(), options=VideoOptions(**kw), lifter=_FakeLifter())
 
 
-def test_default_is_the_world_skeleton_unchanged():
-    vp = _poses()
+def test_a_large_person_keeps_the_world_skeleton_as_before():
+    vp = _poses(px_per_m=600.0)
+    assert person_height_px(vp) > VideoOptions().depth_smoothing_below_px
     o = VideoOptions()
-    assert o.skeleton == "world" and o.depth_sigma_frames == 0
+    assert o.skeleton == "world"
     m = _est().motion_from_poses(vp)
     ref = poses_to_motion(vp.world, vp.valid, vp.fps, sigma_frames=o.sigma_frames, joint_names=BLAZEPOSE_NAMES)
     assert m.joint_names == BLAZEPOSE_NAMES
     np.testing.assert_array_equal(m.positions, ref.positions)
 
 
-def test_depth_smoothing_touches_only_the_depth_axis():
-    vp = _poses()
-    a = _est().motion_from_poses(vp).positions
-    b = _est(depth_sigma_frames=4).motion_from_poses(vp).positions
+def test_depth_of_a_small_person_is_smoothed_and_nothing_else():
+    small = _poses(px_per_m=120.0)
+    assert person_height_px(small) < VideoOptions().depth_smoothing_below_px
+    a = _est(depth_sigma_frames=0).motion_from_poses(small).positions
+    b = _est().motion_from_poses(small).positions
     np.testing.assert_array_equal(a[..., :2], b[..., :2])
     jit = lambda x: np.abs(np.diff(x[..., 2], 2, axis=0)).mean()  # noqa: E731
     assert jit(b) < 0.5 * jit(a)
+    # the threshold decides: 0 never smooths, inf always does (the large person too)
+    np.testing.assert_array_equal(_est(depth_smoothing_below_px=0).motion_from_poses(small).positions, a)
+    large = _poses(px_per_m=600.0)
+    c = _est(depth_smoothing_below_px=float("inf")).motion_from_poses(large).positions
+    assert jit(c) < 0.5 * jit(_est().motion_from_poses(large).positions)
 
 
 def test_lifted_and_fusion_give_human36m_joints():
@@ -108,3 +115,21 @@ def test_real_lifter_on_reference_landmarks(shared_dir):
     assert p.shape == (f, 16, 3) and np.isfinite(p).all()
     head_y = p[:, H36M16.index("Head"), 1] - p[:, 0, 1]  # y up: the head is above the hip
     assert np.median(head_y) > 0.3
+
+
+def test_a_runner_seen_for_0_7_s_is_kept_and_0_4_s_is_not():
+    from mocap_retrieval.transforms.motion import MotionError
+
+    vp = _poses(frames=36, fps=30.0)  # a 1.2 s clip
+    for seen, ok in ((21, True), (12, False)):  # 0.7 s / 0.4 s of it with a person (>= 50 % / < 50 %)
+        valid = np.zeros(36, bool)
+        valid[:seen] = True
+        if seen < 18:  # keep the 50 % rule satisfied so the seconds decide: a 0.8 s clip, 0.4 s seen
+            vp2 = VideoPoses(vp.image[:24], vp.world[:24], vp.presence[:24], valid[:24], 30.0, 640, 480, "s.mp4")
+        else:
+            vp2 = VideoPoses(vp.image, vp.world, vp.presence, valid, 30.0, 640, 480, "s.mp4")
+        if ok:
+            assert _est().motion_from_poses(vp2).frame_count == seen
+        else:
+            with pytest.raises(MotionError, match=">= 0.50 s"):
+                _est().motion_from_poses(vp2)

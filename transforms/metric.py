@@ -46,6 +46,7 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
+from .degrade import NoiseOptions
 from .signature import N_FEATURES, SIGNATURE_FORMAT_VERSION, Signature
 
 __all__ = [
@@ -53,6 +54,7 @@ __all__ = [
     "DEFAULT_PCA_DIMS",
     "DEFAULT_SHRINKAGE",
     "DEFAULT_TRANSFORM",
+    "DEFAULT_NOISE",
     "MIN_CLASSES",
     "MIN_PER_CLASS",
     "FEATURE_TRANSFORMS",
@@ -66,6 +68,7 @@ __all__ = [
     "metric_bytes",
     "metric_from_bytes",
     "metric_path",
+    "degraded_noise_pairs",
     "leaky_queries",
     "leak_warning",
 ]
@@ -80,6 +83,8 @@ DEFAULT_TRANSFORM = "ssqrt"
 # `--metric auto` fits only when the labels cover at least MIN_CLASSES classes with at least
 # MIN_PER_CLASS labelled clips each (fewer: a within-class covariance cannot be estimated).
 MIN_CLASSES = 3
+# The degraded-view noise term of `index --metric auto` (transforms/degrade.py; None: off).
+DEFAULT_NOISE: NoiseOptions | None = NoiseOptions()
 MIN_PER_CLASS = 2
 STD_FLOOR = 1e-9
 
@@ -501,12 +506,19 @@ def _config_distances(query_signatures, index, config, keep, shortlist, coarse, 
 
 
 def fit_metric_from_tables(signature_files: Sequence[str], open_file=None, normalization: dict | None = None,
-                           **params) -> tuple[Metric | None, str]:
+                           noise: NoiseOptions | None = DEFAULT_NOISE, read_clip=None, **params) -> tuple[Metric | None, str]:
     """Fit the metric on the labelled rows of a signature table (their `label` column, set by
     `index --labels`) that have a canonical signature: (metric or None, why). The calibration
     of fallback distances (`calibration_factor`, on up to 40 canonical clips of the table, with
     the table's normalization) is stored in metric.info["calibration"]. Reads only the label and
-    canonical columns; holds the labelled rows' features in memory ([N, 2520] float64)."""
+    canonical columns; holds the labelled rows' features in memory ([N, 2520] float64).
+
+    noise: a `degrade.NoiseOptions` (None: no noise term): a deterministic sample of at most
+    noise.max_clips labelled clips is read back from its source_path (`read_clip(path)` ->
+    Motion; default: the product's reader for local files), noise.n_views degraded views of each
+    are made (transforms/degrade.py) and the covariance of (view - clip) in the metric's space
+    is whitened too (`fit_metric(noise=...)`, weight noise.weight). A clip that cannot be read
+    is left out of the sample (counted in metric.info["noise"])."""
     import pyarrow.compute as pc
     import pyarrow.parquet as pq
 
@@ -514,7 +526,7 @@ def fit_metric_from_tables(signature_files: Sequence[str], open_file=None, norma
     from .signature import N_FEATURES as NF
 
     open_file = open_file or (lambda p: open(p, "rb"))
-    xs, ys, sample = [], [], []
+    xs, ys, sample, paths = [], [], [], []
     for path in sorted(signature_files):
         with open_file(path) as f:
             pf = pq.ParquetFile(f)
@@ -538,17 +550,78 @@ def fit_metric_from_tables(signature_files: Sequence[str], open_file=None, norma
         f3 = flat.astype(np.float64).reshape(lab.num_rows, CANONICAL_PAIRS, NF)
         xs.append(f3[:, :, 1:].reshape(lab.num_rows, -1))
         ys.extend(lab.column("label").to_pylist())
+        paths.extend(lab.column("source_path").to_pylist() if "source_path" in lab.column_names else [None] * lab.num_rows)
     if not ys:  # an unlabelled table: nothing to say (its normalization stays as without a metric)
         return None, ""
     ok, why = metric_eligible(ys)
     if not ok:
         return None, why
-    metric = fit_metric(np.concatenate(xs), ys, **params)
+    x = np.concatenate(xs)
+    noise_info = None
+    if noise is not None:
+        params = dict(params)
+        pairs, noise_info = degraded_noise_pairs(x, paths, noise, read_clip, open_file)
+        if pairs is not None:
+            params.update(noise=pairs, noise_weight=noise.weight)
+    metric = fit_metric(x, ys, **params)
+    if noise_info is not None:
+        metric.info["noise"] = noise_info
     if len(sample) >= 2:
         idx = RetrievalIndex.from_rows(sample, configs=("canonical",),
                                        normalization={"scale": (normalization or {}).get("scale", {})})
         metric.info["calibration"] = calibration_factor(metric, idx, "default")
     return metric, why
+
+
+def _clip_reader(open_file):
+    """source_path -> Motion: local files (and "<archive>/<member>") by the product's reader,
+    other URLs through open_file (bytes; an AMC's ASF sibling is then not found: left out)."""
+    from .readers import read_motion, read_motion_bytes
+
+    def read(path: str):
+        if "://" not in path:
+            return read_motion(path)
+        with open_file(path) as f:
+            return read_motion_bytes(f.read(), path)
+
+    return read
+
+
+def degraded_noise_pairs(x: np.ndarray, paths: Sequence[str | None], noise, read_clip=None, open_file=None,
+                         view_signatures=None):
+    """((clean [M, 2520], degraded [M, 2520]) or None, info): the noise pairs of a deterministic
+    sample of the rows (x [N, 2520] their features, paths their source_path) for `fit_metric`.
+    view_signatures(path) -> the degraded views' canonical signatures (default: read_clip, then
+    degrade.noise_signatures; a bench passes a memoised one: the views of a clip never change)."""
+    import time
+
+    from .degrade import DEGRADE_VERSION, noise_sample, noise_signatures
+
+    t0 = time.perf_counter()
+    read_clip = read_clip or _clip_reader(open_file or (lambda p: open(p, "rb")))
+    row_of = {}
+    for i, p in enumerate(paths):
+        if p:
+            row_of.setdefault(p, i)
+    chosen = noise_sample(row_of, noise.max_clips, noise.seed)
+    clean, deg, unread = [], [], 0
+    views = view_signatures or (lambda p: noise_signatures(read_clip(p), p, noise.n_views, noise.seed))
+    for p in chosen:
+        try:
+            sigs = views(p)
+        except Exception:  # noqa: BLE001 - moved, unreadable or remote without siblings: the fit goes on without it
+            unread += 1
+            continue
+        for sig in sigs:
+            if sig is not None and sig.features.shape[0] == CANONICAL_PAIRS:
+                clean.append(x[row_of[p]])
+                deg.append(feature_matrix([sig])[0])
+    info = {"version": DEGRADE_VERSION,
+            "clips": len(chosen) - unread, "unreadable": unread, "pairs": len(deg), "n_views": noise.n_views,
+            "seed": noise.seed, "weight": noise.weight, "seconds": round(time.perf_counter() - t0, 2)}
+    if len(deg) < 2:
+        return None, info
+    return (np.stack(clean), np.stack(deg)), info
 
 
 def _path_key(p: str) -> str:

@@ -26,7 +26,7 @@ from .models import landmark_model_path
 from .pose import load_landmark_model
 from .keypoints import H36M16, Keypoints2D, to_h36m16
 from .lift import H36M16_PARENTS
-from .smoothing import BLAZEPOSE_NAMES, MEDIAPIPE_TO_Y_UP, poses_to_motion, smooth
+from .smoothing import BLAZEPOSE_NAMES, MEDIAPIPE_TO_Y_UP, MIN_VALID_S, poses_to_motion, smooth
 from .track import PoseTracker
 
 SKELETONS = ("world", "lifted", "fusion")
@@ -56,6 +56,17 @@ def fuse_world_and_lifted(w16: np.ndarray, lifted: np.ndarray, valid: np.ndarray
     return 0.5 * (k * w16 + lifted)
 
 
+def person_height_px(vp: "VideoPoses") -> float:
+    """Median over valid frames of the image distance from the nose to the ankles' midpoint
+    (BlazePose image landmarks; inf when no frame is valid: nothing is then smoothed)."""
+    img = np.asarray(vp.image)[np.asarray(vp.valid, bool), :, :2].astype(np.float64)
+    if img.shape[0] == 0:
+        return float("inf")
+    h = np.linalg.norm(img[:, 0] - 0.5 * (img[:, 27] + img[:, 28]), axis=1)
+    h = h[np.isfinite(h)]
+    return float(np.median(h)) if h.size else float("inf")
+
+
 def smooth_depth(m: Motion, sigma_frames: float) -> Motion:
     """The Motion with its z axis (towards the camera) smoothed over time (Gaussian, frames)."""
     p = np.array(m.positions, np.float64, copy=True)
@@ -73,7 +84,7 @@ class VideoOptions:
     sigma_frames: float = 1.0
     lr_flip_ratio: float = 0.5  # smoothing.fix_left_right_flips threshold; 0 disables
     max_gap_s: float = 0.5
-    min_valid_s: float = 1.0
+    min_valid_s: float = MIN_VALID_S  # smoothing.py: why 0.5 s
     min_valid_fraction: float = 0.5
     refine_heatmap: bool = True
     hog_max_side: int = 640
@@ -91,10 +102,17 @@ class VideoOptions:
     # "fusion" - the mean of the two on the Human3.6M-16 joints, the world skeleton scaled to the
     #            lifted one's size (both hip-centred, same camera axes).
     skeleton: str = "world"
-    # Extra Gaussian smoothing (frames) of the depth axis only: monocular depth is the noisiest
-    # coordinate (bench/real_video_diagnosis.py: most of the wrists' frame-to-frame motion in KTH
-    # clips is along the camera axis). 0: off.
-    depth_sigma_frames: float = 0.0
+    # Extra Gaussian smoothing (frames) of the depth axis only, for a person seen SMALL: the
+    # median image height (nose to ankles) under `depth_smoothing_below_px`. BlazePose's depth
+    # from a person a few dozen pixels tall (a 256-px model crop upsampled 2-4x) is mostly noise:
+    # in the 160 x 120 KTH clips (people 58-78 px) 65-86 % of the wrists' frame-to-frame motion
+    # is along the camera axis for punch / wave / jog (bench/real_video_diagnosis.py), and
+    # smoothing it took the development half's hit@5 from 5/16 to 9/16; people of 184-633 px
+    # (rendered HDM05, the tfjs / sports2d clips) keep their depth, which carries motion there
+    # (smoothing it cost rendered videos 0.742 -> 0.714 on the development fold). sigma 0, or
+    # a threshold of 0, disables it; a threshold of inf applies it to every clip.
+    depth_sigma_frames: float = 8.0
+    depth_smoothing_below_px: float = 128.0
 
 
 @dataclass
@@ -232,7 +250,7 @@ class VideoPoseEstimator:
             # Both skeletons share MediaPipe's / Human3.6M's camera axes (x right, y down, z away).
             m = poses_to_motion(x, valid, vp.fps, joint_names=H36M16, notes=notes, root=0, parents=H36M16_PARENTS,
                                 **common)  # fmt: skip
-        if o.depth_sigma_frames and o.depth_sigma_frames > 0:
+        if o.depth_sigma_frames and o.depth_sigma_frames > 0 and person_height_px(vp) < o.depth_smoothing_below_px:
             m = smooth_depth(m, o.depth_sigma_frames)
         return m
 

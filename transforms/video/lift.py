@@ -28,7 +28,7 @@ import numpy as np
 from ..motion import Motion, MotionError
 from .keypoints import H36M16, Keypoints2D, read_keypoints, to_h36m16
 from .models import lifter_model_path
-from .smoothing import poses_to_motion
+from .smoothing import MIN_VALID_S, poses_to_motion
 
 __all__ = ["H36M16_PARENTS", "KeypointLifter", "keypoints_to_motion", "motion_from_keypoint_file", "normalise_2d"]
 
@@ -105,7 +105,7 @@ def _fill_2d(k16: np.ndarray):
 
 
 def keypoints_to_motion(kp: Keypoints2D, lifter: KeypointLifter, *, normalize: str = "auto", sigma_frames: float = 1.0,
-                        max_gap_s: float = 0.5, min_valid_s: float = 1.0, min_valid_fraction: float = 0.5) -> Motion:  # fmt: skip
+                        max_gap_s: float = 0.5, min_valid_s: float = MIN_VALID_S, min_valid_fraction: float = 0.5) -> Motion:  # fmt: skip
     k16 = to_h36m16(kp)
     k, valid = _fill_2d(k16)
     if not valid.any():

@@ -6,7 +6,12 @@ a longer interior gap is also interpolated but only when the clip still has enou
 (it is rare: tracking re-acquires on the next frame). The clip fails with
 MotionError("no_motion") when fewer than `MIN_VALID_FRAMES` (8, the signature's minimum)
 frames, or fewer than `min_valid_fraction` (50 %) of the sampled frames, have a person, or when
-the valid frames span less than `min_valid_s` (1 s) of a clip that is itself longer than that.
+the valid frames span less than `min_valid_s` (MIN_VALID_S, 0.5 s) of a clip that is itself longer
+than that. 0.5 s, not 1 s: a runner crossing the frame, a single punch or a jump is over in
+0.5-1 s, and a user who films one wants it matched; under 0.5 s (15 frames at 30 fps) the
+signature's smoothing leaves too little. The 50 % rule is what rejects two of the four KTH jogging
+clips (the runner is in 44-49 % of their frames, for 0.96-1.0 s; bench/real_video_diagnosis.py);
+it is left as it is because the no-person early stop (estimator.py) is derived from it.
 A short clip tracked throughout is kept: "too little left" is judged against what the clip has
 (rendered HDM05 jumps last 0.7-0.9 s, and their MoCap originals have signatures).
 
@@ -40,7 +45,7 @@ from scipy.ndimage import gaussian_filter1d
 
 from ..motion import Motion, MotionError
 
-__all__ = ["BLAZEPOSE_NAMES", "fill_gaps", "smooth", "poses_to_motion", "MEDIAPIPE_TO_Y_UP", "left_right_permutation",
+__all__ = ["BLAZEPOSE_NAMES", "MIN_VALID_S", "fill_gaps", "smooth", "poses_to_motion", "MEDIAPIPE_TO_Y_UP", "left_right_permutation",
            "fix_left_right_flips"]
 
 BLAZEPOSE_NAMES = (
@@ -122,6 +127,7 @@ def smooth(x: np.ndarray, sigma_frames: float) -> np.ndarray:
 
 
 MIN_VALID_FRAMES = 8  # = signature.MIN_FRAMES: fewer frames give no usable second derivatives
+MIN_VALID_S = 0.5  # see the module docstring
 
 
 def poses_to_motion(
@@ -132,7 +138,7 @@ def poses_to_motion(
     source: str = "",
     sigma_frames: float = 1.0,
     max_gap_s: float = 0.5,
-    min_valid_s: float = 1.0,
+    min_valid_s: float = MIN_VALID_S,
     min_valid_fraction: float = 0.5,
     joint_names=BLAZEPOSE_NAMES,
     fmt: str = "video",
