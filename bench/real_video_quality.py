@@ -40,7 +40,6 @@ from _common import cache_dir, cached_video_poses, default_shared  # noqa: E402
 
 SIG_CONFIGS = ("paper", "generic", "canonical")
 CONFIGS = ["paper", "default", "learned"]
-NOISE_WEIGHT = 1.0  # item 2 (bench/_degrade.py); fixed on the rendered videos' development fold (bd), not here
 
 
 def real_queries(shared: Path, index_classes) -> tuple[list[dict], list[dict]]:
@@ -65,7 +64,8 @@ def real_queries(shared: Path, index_classes) -> tuple[list[dict], list[dict]]:
 
 
 class WholeIndex:
-    def __init__(self, shared: Path, cache: Path, noise=False):
+    def __init__(self, shared: Path, cache: Path, noise=None):
+        """noise: {column name: degrade.NoiseOptions} metrics with the index job's noise term."""
         from _clips import cached_signatures, read_manifest
 
         from mocap_retrieval.transforms.distance import RetrievalIndex, fit_normalization
@@ -87,10 +87,11 @@ class WholeIndex:
             from _degrade import product_noise_pairs
 
             x = feature_matrix([sigs[i]["canonical"] for i in have])
-            pairs, self.noise_info = product_noise_pairs(shared, [rows[i]["path"] for i in have], x, cache)
-            m = fit_metric(x, self.labels[have], noise=pairs, noise_weight=NOISE_WEIGHT)
-            m.info["calibration"] = calibration_factor(m, self.index, "default")
-            self.scorers[f"learned+noise {NOISE_WEIGHT:g}"] = MetricScorer(m, self.index, "default")
+            for name, opts in noise.items():
+                pairs, _ = product_noise_pairs(shared, [rows[i]["path"] for i in have], x, cache, opts)
+                m = fit_metric(x, self.labels[have], noise=pairs, noise_weight=opts.weight)
+                m.info["calibration"] = calibration_factor(m, self.index, "default")
+                self.scorers[name] = MetricScorer(m, self.index, "default")
 
     def distances(self, q, config):
         from mocap_retrieval.transforms.distance import clip_distances
@@ -178,7 +179,10 @@ def main(argv=None) -> int:
     ap.add_argument("--cache", default=None)
     ap.add_argument("--min-valid-s", type=float, default=None, help="VideoOptions.min_valid_s (default: as shipped)")
     ap.add_argument("--json", default=None)
-    ap.add_argument("--noise", action="store_true", help="also the metric with the degraded-view noise term (item 2)")
+    ap.add_argument("--noise", action="store_true",
+                    help="also the metric with the index job's degraded-view noise term (metric.DEFAULT_NOISE)")
+    ap.add_argument("--noise-variants", default="",
+                    help="more noise-term columns, as weight:depth_smoothing pairs, e.g. 1:0.5,3:0.5")
     ap.add_argument("--no-paper", action="store_true")
     ap.add_argument("--variants", default="",
                     help="video-path variants compared side by side before the main table, as "
@@ -190,11 +194,19 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     shared, cache = Path(args.shared), cache_dir(args.cache)
     t0 = time.perf_counter()
+    from mocap_retrieval.transforms.degrade import NoiseOptions
+    from mocap_retrieval.transforms.metric import DEFAULT_NOISE
+
+    noise = {}
     if args.noise:
-        CONFIGS.append(f"learned+noise {NOISE_WEIGHT:g}")
+        noise["learned+noise"] = DEFAULT_NOISE or NoiseOptions()
+    for item in filter(None, args.noise_variants.split(",")):
+        w, _, ds = item.partition(":")
+        noise[f"learned+noise {w}:{ds or 0}"] = NoiseOptions(weight=float(w), depth_smoothing=float(ds or 0))
+    CONFIGS.extend(noise)
     if args.no_paper:
         CONFIGS.remove("paper")
-    index = WholeIndex(shared, cache, noise=args.noise)
+    index = WholeIndex(shared, cache, noise=noise)
     queries, unscored = real_queries(shared, set(index.labels.tolist()))
     over = {k: v for k, v in (("min_valid_s", args.min_valid_s), ("skeleton", args.skeleton),
                               ("depth_sigma_frames", args.depth_sigma)) if v is not None}

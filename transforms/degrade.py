@@ -47,6 +47,8 @@ class NoiseOptions:
     n_views: int = 3
     seed: int = 0
     weight: float = 1.0
+    depth_smoothing: float = 0.0  # share of views whose depth axis is smoothed as the video path does for
+    #                               a small person (estimator.VideoOptions.depth_sigma_frames); 0: none
 
 
 def _to_y_up(x: np.ndarray, up_axis: str) -> np.ndarray:
@@ -61,9 +63,16 @@ def view_rng(key: str, seed: int = 0) -> np.random.Generator:
     return np.random.default_rng([int(seed), h])
 
 
-def degraded_views(motion, n_views: int, rng: np.random.Generator):
+DEPTH_SIGMA_FRAMES = 8.0  # at 30 fps: the video path's depth smoothing (estimator.VideoOptions)
+
+
+def degraded_views(motion, n_views: int, rng: np.random.Generator, depth_smoothing: float = 0.0):
     """Up to n_views degraded Motions (human36m names, y up, hip-centred) of `motion` (none when
-    its joint names have no canonical mapping)."""
+    its joint names have no canonical mapping). depth_smoothing: the probability that a view's
+    depth axis is also Gaussian-smoothed over time (DEPTH_SIGMA_FRAMES), as the video path does
+    for a person seen small; 0 draws nothing more (the views are those of DEGRADE_VERSION 1)."""
+    from scipy.ndimage import gaussian_filter1d
+
     from .canonical import canonical_points
     from .motion import Motion
     from .signature import resample
@@ -84,6 +93,8 @@ def degraded_views(motion, n_views: int, rng: np.random.Generator):
         v[..., 2] = mean_z + rng.uniform(0.4, 1.0) * (v[..., 2] - mean_z)
         v[..., 2] += rng.normal(size=v.shape[:2]) * rng.uniform(0.02, 0.06)
         v += rng.normal(size=v.shape) * rng.uniform(0.005, 0.03)
+        if depth_smoothing > 0 and rng.random() < depth_smoothing:
+            v[..., 2] = gaussian_filter1d(v[..., 2], DEPTH_SIGMA_FRAMES, axis=0, mode="nearest")
         # facing: the canonical body faces +z of its own frame only roughly; use the shoulder line
         sh = v[:, 7] - v[:, 4]  # right - left shoulder
         back = np.median(sh[:, 0]) > 0 and abs(np.median(sh[:, 2])) < abs(np.median(sh[:, 0])) * np.tan(np.pi / 3)
@@ -117,13 +128,13 @@ def noise_sample(keys: Iterable[str], max_clips: int, seed: int = 0) -> list[str
     return sorted(rank[: max(0, int(max_clips))])
 
 
-def noise_signatures(motion, key: str, n_views: int = 3, seed: int = 0) -> list:
+def noise_signatures(motion, key: str, n_views: int = 3, seed: int = 0, depth_smoothing: float = 0.0) -> list:
     """The canonical Signatures of a clip's degraded views (None where a view has none)."""
     from .motion import MotionError
     from .signature import compute_signature
 
     out = []
-    for v in degraded_views(motion, n_views, view_rng(key, seed)):
+    for v in degraded_views(motion, n_views, view_rng(key, seed), depth_smoothing):
         try:
             out.append(compute_signature(v, "canonical"))
         except (MotionError, ValueError):
