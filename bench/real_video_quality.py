@@ -14,7 +14,7 @@ made on A only; B is what to report (both are printed, and the total).
 
 Per query: hit@5 (a clip of the query's class among the top 5) and AP over the complete ranking
 (transforms/metrics.py); per class and overall (hit@5 share; macro MAP over classes). A video
-the product rejects (no person, too short: the 1 s minimum of VideoOptions.min_valid_s) counts
+the product rejects (no person, too short: VideoOptions.min_valid_s, 0.5 s, or the 50 % rule) counts
 as a miss with AP 0, and is listed. ``--min-valid-s S`` evaluates the video path with another
 minimum (a diagnosis of that choice; the shipped value is VideoOptions().min_valid_s).
 
@@ -42,7 +42,6 @@ from mocap_retrieval.schemas.signatures import config_names  # noqa: E402
 
 SIG_CONFIGS = config_names()  # every registered signature configuration (schemas/signatures.py)
 CONFIGS = ["paper", "default", "learned"]
-NOISE_WEIGHT = 1.0  # item 2 (bench/_degrade.py); fixed on the rendered videos' development fold (bd), not here
 
 
 def real_queries(shared: Path, index_classes) -> tuple[list[dict], list[dict]]:
@@ -67,7 +66,8 @@ def real_queries(shared: Path, index_classes) -> tuple[list[dict], list[dict]]:
 
 
 class WholeIndex:
-    def __init__(self, shared: Path, cache: Path, noise=False):
+    def __init__(self, shared: Path, cache: Path, noise=None):
+        """noise: {column name: degrade.NoiseOptions} metrics with the index job's noise term."""
         from _clips import cached_signatures, read_manifest
 
         from mocap_retrieval.transforms.normalization import fit_normalization
@@ -87,15 +87,14 @@ class WholeIndex:
         self.metric.info["calibration"] = calibration_factor(self.metric, self.index, "default")
         self.scorers = {"learned": MetricScorer(self.metric, self.index, "default")}
         if noise:
-            from _degrade import degraded_features
+            from _degrade import product_noise_pairs
 
-            deg = degraded_features(shared, [rows[i] for i in have], cache)
-            ok = ~np.isnan(deg[:, :, 0])
             x = feature_matrix([sigs[i]["canonical"] for i in have])
-            clean = np.repeat(x[:, None, :], deg.shape[1], axis=1)[ok]
-            m = fit_metric(x, self.labels[have], noise=(clean, deg[ok]), noise_weight=NOISE_WEIGHT)
-            m.info["calibration"] = calibration_factor(m, self.index, "default")
-            self.scorers[f"learned+noise {NOISE_WEIGHT:g}"] = MetricScorer(m, self.index, "default")
+            for name, opts in noise.items():
+                pairs, _ = product_noise_pairs(shared, [rows[i]["path"] for i in have], x, cache, opts)
+                m = fit_metric(x, self.labels[have], noise=pairs, noise_weight=opts.weight)
+                m.info["calibration"] = calibration_factor(m, self.index, "default")
+                self.scorers[name] = MetricScorer(m, self.index, "default")
 
     def distances(self, q, config):
         from mocap_retrieval.transforms.retrieval import clip_distances
@@ -141,10 +140,38 @@ def summary(rows):
     by = defaultdict(list)
     for r in rows:
         by[r["label"]].append(r)
-    per = {lab: (sum(r["hit5"] for r in rs), len(rs), float(np.mean([r["ap"] for r in rs]))) for lab, rs in sorted(by.items())}
+    from mocap_retrieval.transforms.metrics import macro_map
+
+    mmap, class_map = macro_map([r["ap"] for r in rows], [r["label"] for r in rows])
+    per = {lab: (sum(r["hit5"] for r in rs), len(rs), class_map[lab]) for lab, rs in sorted(by.items())}
     hits = sum(r["hit5"] for r in rows)
-    return dict(hit5=hits, n=len(rows), hit5_share=hits / max(len(rows), 1),
-                macro_map=float(np.mean([v[2] for v in per.values()])) if per else float("nan"), per_class=per)
+    return dict(hit5=hits, n=len(rows), hit5_share=hits / max(len(rows), 1), macro_map=mmap, per_class=per)
+
+
+def compare_variants(index, queries, est, cache, spec, over):
+    """Side by side: hit@5 and macro MAP per half for each skeleton:depth_sigma variant."""
+    from mocap_retrieval.transforms.video import VideoOptions, VideoPoseEstimator
+
+    print("\nVideo-path variants (VideoOptions skeleton : depth_sigma_frames : depth_smoothing_below_px), "
+          "hit@5 (share) | macro MAP:")
+    print("| variant | half | " + " | ".join(CONFIGS) + " | rejected |")
+    print("|---|---|" + "---|" * len(CONFIGS) + "---|")
+    for item in spec.split(","):
+        sk, ds, below = (item.split(":") + ["", ""])[:3]
+        o = VideoOptions(**{**over, "skeleton": sk, "depth_sigma_frames": float(ds or 0),
+                            **({"depth_smoothing_below_px": float(below)} if below else {})})
+        e = VideoPoseEstimator(model=est.model, options=o, lifter=est.lifter if sk != "world" else None)
+        sigs = {q["name"]: video_signatures(e, q["path"], cache)[0] for q in queries}
+        res = {c: score(index, queries, sigs, c) for c in CONFIGS}
+        n_rej = sum(s is None for s in sigs.values())
+        for name, sel in (("A", "A"), ("B", "B"), ("all", None)):
+            cells = []
+            for c in CONFIGS:
+                s = summary([r for r in res[c] if sel is None or r["half"] == sel])
+                cells.append(f"{s['hit5']}/{s['n']} ({s['hit5_share']:.2f}) | {s['macro_map']:.3f}")
+            print(f"| {sk}:{float(ds or 0):g}:{o.depth_smoothing_below_px:g} | {name} | " + " | ".join(c.replace(' | ', ', ') for c in cells) +
+                  f" | {n_rej} |", flush=True)
+    print()
 
 
 def main(argv=None) -> int:
@@ -155,19 +182,41 @@ def main(argv=None) -> int:
     ap.add_argument("--cache", default=None)
     ap.add_argument("--min-valid-s", type=float, default=None, help="VideoOptions.min_valid_s (default: as shipped)")
     ap.add_argument("--json", default=None)
-    ap.add_argument("--noise", action="store_true", help="also the metric with the degraded-view noise term (item 2)")
+    ap.add_argument("--noise", action="store_true",
+                    help="also the metric with the index job's degraded-view noise term (metric.DEFAULT_NOISE)")
+    ap.add_argument("--noise-variants", default="",
+                    help="more noise-term columns, as weight:depth_smoothing pairs, e.g. 1:0.5,3:0.5")
     ap.add_argument("--no-paper", action="store_true")
+    ap.add_argument("--variants", default="",
+                    help="video-path variants compared side by side before the main table, as "
+                         "skeleton:depth_sigma[:below_px], e.g. world:0,world:8:inf,lifted:8,fusion:8 (VideoOptions "
+                         "skeleton / depth_sigma_frames / depth_smoothing_below_px)")
+    ap.add_argument("--skeleton", default=None, help="VideoOptions.skeleton of the main table (default: as shipped)")
+    ap.add_argument("--depth-sigma", type=float, default=None,
+                    help="VideoOptions.depth_sigma_frames of the main table (default: as shipped)")
     args = ap.parse_args(argv)
     shared, cache = Path(args.shared), cache_dir(args.cache)
     t0 = time.perf_counter()
+    from mocap_retrieval.transforms.degrade import NoiseOptions
+    from mocap_retrieval.transforms.metric import DEFAULT_NOISE
+
+    noise = {}
     if args.noise:
-        CONFIGS.append(f"learned+noise {NOISE_WEIGHT:g}")
+        noise["learned+noise"] = DEFAULT_NOISE or NoiseOptions()
+    for item in filter(None, args.noise_variants.split(",")):
+        w, _, ds = item.partition(":")
+        noise[f"learned+noise {w}:{ds or 0}"] = NoiseOptions(weight=float(w), depth_smoothing=float(ds or 0))
+    CONFIGS.extend(noise)
     if args.no_paper:
         CONFIGS.remove("paper")
-    index = WholeIndex(shared, cache, noise=args.noise)
+    index = WholeIndex(shared, cache, noise=noise)
     queries, unscored = real_queries(shared, set(index.labels.tolist()))
-    opts = VideoOptions() if args.min_valid_s is None else VideoOptions(min_valid_s=args.min_valid_s)
+    over = {k: v for k, v in (("min_valid_s", args.min_valid_s), ("skeleton", args.skeleton),
+                              ("depth_sigma_frames", args.depth_sigma)) if v is not None}
+    opts = VideoOptions(**over)
     est = VideoPoseEstimator(options=opts)
+    if args.variants:
+        compare_variants(index, queries, est, cache, args.variants, over)
     print(f"index: {index.index.n} labelled clips, {len(set(index.labels))} classes; metric {index.metric.dims} dims "
           f"(fitted on the index's labels); video min_valid_s {opts.min_valid_s:g}")
     print(f"queries: {len(queries)} labelled real videos of index classes "

@@ -38,7 +38,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import average_precision, cache_dir, cached_motion, cached_video_poses, default_shared  # noqa: E402
+from _common import cache_dir, cached_motion, cached_video_poses, default_shared  # noqa: E402
 
 from mocap_retrieval.schemas.signatures import config_names  # noqa: E402
 
@@ -172,13 +172,12 @@ class Fold:
         self.metric.info["calibration"] = calibration_factor(self.metric, self.index, "default")
         self.scorers = {METRIC: MetricScorer(self.metric, self.index, "default")}
         if noise_weights:  # item 2: degraded views of the fold's own index clips (no labels, no video)
-            from _degrade import degraded_features
+            from _degrade import product_noise_pairs
 
-            deg = degraded_features(shared, [{"path": self.clips[i]["rel"]} for i in have], cache)  # [n, V, D]
-            ok = ~np.isnan(deg[:, :, 0])
-            clean = np.repeat(x[:, None, :], deg.shape[1], axis=1)[ok]
+            # the product's noise pairs (transforms/metric.degraded_noise_pairs, NoiseOptions defaults)
+            pairs, self.noise_info = product_noise_pairs(shared, [self.clips[i]["rel"] for i in have], x, cache)
             for w in noise_weights:
-                m = fit_metric(x, y, noise=(clean, deg[ok]), noise_weight=w)
+                m = fit_metric(x, y, noise=pairs, noise_weight=w)
                 m.info["calibration"] = calibration_factor(m, self.index, "default")
                 self.scorers[noise_column(w)] = MetricScorer(m, self.index, "default")
 
@@ -204,24 +203,22 @@ class Fold:
             ranked = self.ranked(sigs, config)
         except ValueError:  # no comparable signature: the query retrieves nothing
             return 0.0
-        ap = average_precision(ranked, label, n_relevant=self.labels.count(label))
+        from mocap_retrieval.transforms.metrics import average_precision
+
+        ap = average_precision([x == label for x in ranked], n_relevant=self.labels.count(label))
         return 0.0 if ap is None else ap
 
 
 def fold_macro(results):
     """results: [(actor, label, AP)] -> (mean over folds of per-fold macro MAP, {actor: MAP}, {label: MAP})."""
+    from mocap_retrieval.transforms.metrics import macro_map
+
     per_fold = {}
     for a in ACTORS:
-        by = defaultdict(list)
-        for actor, lab, ap in results:
-            if actor == a:
-                by[lab].append(ap)
-        if by:
-            per_fold[a] = float(np.mean([np.mean(v) for v in by.values()]))
-    by_class = defaultdict(list)
-    for actor, lab, ap in results:
-        by_class[lab].append(ap)
-    per_class = {k: float(np.mean(v)) for k, v in sorted(by_class.items())}
+        mine = [(lab, ap) for actor, lab, ap in results if actor == a]
+        if mine:
+            per_fold[a] = macro_map([ap for _, ap in mine], [lab for lab, _ in mine])[0]
+    per_class = macro_map([ap for _, _, ap in results], [lab for _, lab, _ in results])[1]
     return (float(np.mean(list(per_fold.values()))) if per_fold else float("nan")), per_fold, per_class
 
 
@@ -449,14 +446,17 @@ def main(argv=None) -> int:
     ap.add_argument("--json", default=None, help="write all numbers to this JSON file")
     ap.add_argument("--lr-flip-ratio", type=float, default=None,
                     help="VideoOptions.lr_flip_ratio (left/right flip repair, 0 = off; default: as shipped)")
+    ap.add_argument("--skeleton", default=None, help="VideoOptions.skeleton: world, lifted, fusion (default: as shipped)")
+    ap.add_argument("--depth-sigma", type=float, default=None,
+                    help="VideoOptions.depth_sigma_frames (default: as shipped)")
     ap.add_argument("--mirror", action="store_true",
                     help="add a column: the default config with RetrievalConfig.mirror toggled")
     ap.add_argument("--no-whole", action="store_true", help="skip the whole-shared-index table")
     ap.add_argument("--actors", default="", help="query actors (folds) to run, e.g. bd,bk (default all three)")
     ap.add_argument("--configs", default="", help=f"columns to run (default all: {','.join(CONFIGS)})")
     ap.add_argument("--noise-weights", default="",
-                    help="item 2 experiment: comma-separated weights of the degraded-view noise covariance "
-                         "(bench/_degrade.py) in the metric; one extra column each (choose on fold bd only)")
+                    help="comma-separated weights of the degraded-view noise covariance in the metric (the "
+                         "product's pairs, transforms/degrade.py); one extra column each (choose on fold bd only)")
     args = ap.parse_args(argv)
     if args.actors:  # before the videos are loaded: only these actors' videos are queries
         QUERY_ACTORS[:] = [a for a in ACTORS if a in args.actors.split(",")]
@@ -476,8 +476,11 @@ def main(argv=None) -> int:
           f"{len({c['label'] for c in mocap})} classes; signatures in {time.perf_counter() - t0:.1f} s")  # fmt: skip
     from mocap_retrieval.transforms.video import VideoOptions
 
-    vopts = VideoOptions() if args.lr_flip_ratio is None else VideoOptions(lr_flip_ratio=args.lr_flip_ratio)
-    print(f"video options: lr_flip_ratio {vopts.lr_flip_ratio:g}")
+    over = {k: v for k, v in (("lr_flip_ratio", args.lr_flip_ratio), ("skeleton", args.skeleton),
+                              ("depth_sigma_frames", args.depth_sigma)) if v is not None}
+    vopts = VideoOptions(**over)
+    print(f"video options: lr_flip_ratio {vopts.lr_flip_ratio:g}, skeleton {vopts.skeleton}, "
+          f"depth_sigma_frames {vopts.depth_sigma_frames:g}")
     videos = load_videos(shared, cache, views, args.limit, options=vopts)
     failed = [v["path"] for v in videos if isinstance(v["sigs"].get("canonical"), Exception)]
     if args.configs:
