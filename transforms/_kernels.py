@@ -205,91 +205,121 @@ if _numba is not None:
                 _moments(buf[c], out, k, 3 * c)
         return out
 
-    @_jit_sum
-    def _row_cost(a, ra, b, rb, L):  # pragma: no cover - compiled
-        acc = 0.0
-        for l in range(L):
-            acc += abs(a[ra, l] - b[rb, l])
-        return acc
-
     @_jit
-    def _nearest(s, lo, hi, target):  # pragma: no cover - compiled
-        """First index of the run of values of s[lo:hi] (ascending) nearest to target; ties
-        between a left and a right neighbour -> the left one (as distance._nearest_first)."""
-        a, b = lo, hi  # searchsorted left: first index with s >= target
-        while a < b:
-            m = (a + b) >> 1
-            if s[m] < target:
-                a = m + 1
+    def _dir_windows(ts, t_rank, t_run, s, s_rank, s_run, lo, hi, w, wlo, whi):  # pragma: no cover - compiled
+        # For each target row a (values ts ascending, its rank / run length inside its run of
+        # equal values): the window [wlo[a], whi[a]] of rows of s[lo:hi] (ascending) it is
+        # compared with, positions relative to lo. The same nearest / tie / clipping rules as
+        # _nearest + _run_stop + distance._tie_position, found by one forward walk (ts and s
+        # are both ascending, so the first row >= the target only moves forward) instead of
+        # two binary searches per row.
+        pos = lo
+        for a in range(ts.shape[0]):
+            t = ts[a]
+            while pos < hi and s[pos] < t:
+                pos += 1
+            has_right = pos < hi
+            has_left = pos > lo
+            d_right = abs(s[pos] - t) if has_right else np.inf
+            d_left = abs(t - s[pos - 1]) if has_left else np.inf
+            if has_left and d_left <= d_right:
+                j = pos - 1 - s_rank[pos - 1]  # first row of the run holding s[pos - 1]
             else:
-                b = m
-        pos = a
-        has_right = pos < hi
-        has_left = pos > lo
-        d_right = abs(s[pos] - target) if has_right else np.inf
-        d_left = abs(target - s[pos - 1]) if has_left else np.inf
-        if has_left and d_left <= d_right:
-            v = s[pos - 1]
-            a, b = lo, pos - 1  # first index holding v
-            while a < b:
-                m = (a + b) >> 1
-                if s[m] < v:
-                    a = m + 1
-                else:
-                    b = m
-            return a
-        return pos if has_right else hi - 1
+                j = pos  # s[pos - 1] < t <= s[pos]: pos starts its run
+            stop = j + s_run[j]
+            j = j + ((2 * t_rank[a] + 1) * (stop - j)) // (2 * t_run[a])
+            wlo[a] = (j - w if j - w > lo else lo) - lo
+            whi[a] = (j + w if j + w < hi - 1 else hi - 1) - lo
 
     @_jit
-    def _run_stop(s, first, hi):  # pragma: no cover - compiled
-        v = s[first]
-        a, b = first + 1, hi  # first index > first with s > v
-        while a < b:
-            m = (a + b) >> 1
-            if s[m] <= v:
-                a = m + 1
-            else:
-                b = m
-        return a
+    def _lanes16(src, stride, u, rows, row, out):  # pragma: no cover - compiled
+        # out[t] = sum over l of |src[l * stride + u + t] - rows[row, l]|, t = 0..15: the costs
+        # of one row against 16 consecutive rows of the other side, stored transposed in src
+        # (flat [L * stride]). 16 independent sums, each sequential in feature order (the same
+        # float64 value whichever side is transposed: |a - b| = |b - a|); LLVM's SLP
+        # vectoriser makes them vector operations (see _slp_compile). Unsigned indices, no
+        # array views: numba's negative-index wraparound and view reference counting would
+        # each defeat the vectoriser.
+        a0 = a1 = a2 = a3 = a4 = a5 = a6 = a7 = a8 = a9 = a10 = a11 = a12 = a13 = a14 = a15 = 0.0
+        at = np.uint64(u)
+        step = np.uint64(stride)
+        for l in range(rows.shape[1]):
+            v = rows[row, l]
+            a0 += abs(src[at + np.uint64(0)] - v); a1 += abs(src[at + np.uint64(1)] - v); a2 += abs(src[at + np.uint64(2)] - v); a3 += abs(src[at + np.uint64(3)] - v)
+            a4 += abs(src[at + np.uint64(4)] - v); a5 += abs(src[at + np.uint64(5)] - v); a6 += abs(src[at + np.uint64(6)] - v); a7 += abs(src[at + np.uint64(7)] - v)
+            a8 += abs(src[at + np.uint64(8)] - v); a9 += abs(src[at + np.uint64(9)] - v); a10 += abs(src[at + np.uint64(10)] - v); a11 += abs(src[at + np.uint64(11)] - v)
+            a12 += abs(src[at + np.uint64(12)] - v); a13 += abs(src[at + np.uint64(13)] - v); a14 += abs(src[at + np.uint64(14)] - v); a15 += abs(src[at + np.uint64(15)] - v)
+            at += step
+        out[np.uint64(0)] = a0; out[np.uint64(1)] = a1; out[np.uint64(2)] = a2; out[np.uint64(3)] = a3
+        out[np.uint64(4)] = a4; out[np.uint64(5)] = a5; out[np.uint64(6)] = a6; out[np.uint64(7)] = a7
+        out[np.uint64(8)] = a8; out[np.uint64(9)] = a9; out[np.uint64(10)] = a10; out[np.uint64(11)] = a11
+        out[np.uint64(12)] = a12; out[np.uint64(13)] = a13; out[np.uint64(14)] = a14; out[np.uint64(15)] = a15
 
     @_jit
-    def _registered_nb(qw, qs, q_rank, q_run, xw, s, offsets, x_rank, x_run, w, m1, m2):  # pragma: no cover
+    def _window_best(src, stride, lo, span, rows, row, out):  # pragma: no cover - compiled
+        # min of the costs of `row` against the other side's rows lo..lo+span (16 at a time)
+        best = np.inf
+        for b in range(0, span + 1, 16):
+            _lanes16(src, stride, lo + b, rows, row, out)
+            for t in range(min(16, span + 1 - b)):
+                best = min(best, out[t])
+        return best
+
+    @_jit
+    def _transpose_rows(xw, off, R, xt, sx):  # pragma: no cover - compiled
+        # xt[l * sx + r] = xw[off + r, l] for r < R (unsigned flat indices: no wraparound checks)
+        L = xw.shape[1]
+        xf = xw.reshape(-1)
+        src = np.uint64(off * L)
+        step = np.uint64(sx)
+        for r in range(R):
+            dst = np.uint64(r)
+            for l in range(L):
+                xt[dst] = xf[src]
+                dst += step
+                src += np.uint64(1)
+
+    @_jit
+    def _registered_lanes_nb(qw, qs, q_rank, q_run, xw, s, offsets, x_rank, x_run, w, m1, m2):  # pragma: no cover
+        # (m1, m2) of distance._registered_core: for each clip, each query row's minimal cost
+        # over its window of clip rows (direction 1), each clip row's over its window of query
+        # rows (direction 2). The other side's rows are transposed (query: once; clip: per
+        # clip) so that one row is compared with 16 consecutive rows at once (_lanes16); the
+        # windows come from one forward walk per direction (_dir_windows).
         P = qw.shape[0]
         L = qw.shape[1]
         n = offsets.shape[0] - 1
+        max_r = 1
+        for k in range(n):
+            max_r = max(max_r, offsets[k + 1] - offsets[k])
+        pad = 16 * ((2 * w + 16) // 16)  # a window's last block may run past the last row
+        sx = max_r + pad
+        sq = P + pad
+        xt = np.zeros(L * sx)
+        qt = np.zeros(L * sq)
+        for l in range(L):
+            for i in range(P):
+                qt[l * sq + i] = qw[i, l]
+        out = np.empty(16)
+        lo1 = np.empty(P, dtype=np.int64)
+        hi1 = np.empty(P, dtype=np.int64)
+        lo2 = np.empty(max_r, dtype=np.int64)
+        hi2 = np.empty(max_r, dtype=np.int64)
         for k in range(n):
             off = offsets[k]
             end = offsets[k + 1]
-            # direction 1: each query row against a window of clip k's rows
+            R = end - off
+            _transpose_rows(xw, off, R, xt, sx)
+            _dir_windows(qs, q_rank, q_run, s, x_rank, x_run, off, end, w, lo1, hi1)
+            _dir_windows(s[off:end], x_rank[off:end], x_run[off:end], qs, q_rank, q_run, 0, P, w, lo2, hi2)
             tot = 0.0
             for i in range(P):
-                j = _nearest(s, off, end, qs[i])
-                stop = _run_stop(s, j, end)
-                j = j + ((2 * q_rank[i] + 1) * (stop - j)) // (2 * q_run[i])
-                lo = j - w if j - w > off else off
-                hi = j + w if j + w < end - 1 else end - 1
-                best = _row_cost(xw, lo, qw, i, L)
-                for r in range(lo + 1, hi + 1):
-                    c = _row_cost(xw, r, qw, i, L)
-                    if c < best:
-                        best = c
-                tot += best
+                tot += _window_best(xt, sx, lo1[i], hi1[i] - lo1[i], qw, i, out)
             m1[k] = tot / P
-            # direction 2: each clip row against a window of the query's rows
             tot = 0.0
-            for r in range(off, end):
-                i = _nearest(qs, 0, P, s[r])
-                stop = _run_stop(qs, i, P)
-                i = i + ((2 * x_rank[r] + 1) * (stop - i)) // (2 * x_run[r])
-                lo = i - w if i - w > 0 else 0
-                hi = i + w if i + w < P - 1 else P - 1
-                best = _row_cost(qw, lo, xw, r, L)
-                for q in range(lo + 1, hi + 1):
-                    c = _row_cost(qw, q, xw, r, L)
-                    if c < best:
-                        best = c
-                tot += best
-            m2[k] = tot / (end - off)
+            for r in range(R):
+                tot += _window_best(qt, sq, lo2[r], hi2[r] - lo2[r], xw, off + r, out)
+            m2[k] = tot / R
         return m1, m2
 
     @_jit_sum
@@ -312,17 +342,38 @@ def pair_statistics(p: np.ndarray, vel: np.ndarray, acc: np.ndarray, pairs: np.n
                                np.ascontiguousarray(pairs, dtype=np.int64), out)
 
 
+def _slp_compile(dispatcher, args) -> None:
+    """Compile `dispatcher` for `args` with LLVM's SLP vectoriser on (numba leaves it off by
+    default, config.SLP_VECTORIZE): the band kernel's 24 independent per-lane sums are
+    straight-line code, which only the SLP vectoriser turns into vector operations (~3x).
+    Under numba's global compiler lock, so no other compilation sees the switch; a compiled or
+    cached signature is used as it is."""
+    from numba.core.compiler_lock import global_compiler_lock
+
+    if dispatcher.signatures:
+        return
+    with global_compiler_lock:
+        if dispatcher.signatures:
+            return
+        old = _nconfig.SLP_VECTORIZE
+        _nconfig.SLP_VECTORIZE = 1
+        try:
+            dispatcher.compile(tuple(_numba.typeof(a) for a in args))
+        finally:
+            _nconfig.SLP_VECTORIZE = old
+
+
 def registered_costs(qw, qs, q_rank, q_run, xw, s, offsets, x_rank, x_run, window: int):
     """(m1 [N], m2 [N]) of distance._registered_core (want_args=False) for float64 rows."""
     n = offsets.shape[0] - 1
-    m1 = np.empty(n)
-    m2 = np.empty(n)
     f64 = np.float64
-    return _registered_nb(np.ascontiguousarray(qw, dtype=f64), np.ascontiguousarray(qs, dtype=f64),
-                          np.ascontiguousarray(q_rank, dtype=np.int64), np.ascontiguousarray(q_run, dtype=np.int64),
-                          np.ascontiguousarray(xw, dtype=f64), np.ascontiguousarray(s, dtype=f64),
-                          np.ascontiguousarray(offsets, dtype=np.int64), np.ascontiguousarray(x_rank, dtype=np.int64),
-                          np.ascontiguousarray(x_run, dtype=np.int64), int(window), m1, m2)
+    args = (np.ascontiguousarray(qw, dtype=f64), np.ascontiguousarray(qs, dtype=f64),
+            np.ascontiguousarray(q_rank, dtype=np.int64), np.ascontiguousarray(q_run, dtype=np.int64),
+            np.ascontiguousarray(xw, dtype=f64), np.ascontiguousarray(s, dtype=f64),
+            np.ascontiguousarray(offsets, dtype=np.int64), np.ascontiguousarray(x_rank, dtype=np.int64),
+            np.ascontiguousarray(x_run, dtype=np.int64), int(window), np.empty(n), np.empty(n))
+    _slp_compile(_registered_lanes_nb, args)
+    return _registered_lanes_nb(*args)
 
 
 def canonical_l1(q: np.ndarray, x: np.ndarray) -> np.ndarray:
