@@ -133,12 +133,16 @@ def main(argv=None):
             for mode, store in (("numpy", npy), ("auto", fast)):
                 os.environ[KERNEL_ENV] = mode
                 rank(queries[0], index, cfg)  # warm-up (caches of the weighted rows, JIT cache load)
+            same = 0  # queries whose whole ranking is identical on both paths
             for q in queries:
+                orders = []
                 for mode, store in (("numpy", npy), ("auto", fast)):
                     os.environ[KERNEL_ENV] = mode
                     t = clock()
                     order, _ = rank(q, index, cfg)
                     store.append(clock() - t)
+                    orders.append(order)
+                same += int(np.array_equal(orders[0], orders[1]))
             os.environ[KERNEL_ENV] = "auto"
             # naive reference: one signature_distance call per clip
             sub = min(n, args.naive_max)
@@ -160,7 +164,8 @@ def main(argv=None):
             results.append(r)
             print(f"  N={n:>6d} {cname:8s} compiled {r['fast_ms']:9.2f} ms/query ({r['fast_ms'] / n * 1e3:.1f} us/clip)"
                   f"   numpy path {r['numpy_ms']:9.2f} ms/query ({r['numpy_ms'] / n * 1e3:.1f} us/clip)"
-                  f"   compiled vs numpy {r['numpy_ms'] / r['fast_ms']:.1f}x   naive {r['naive_ms']:11.1f} ms/query"
+                  f"   compiled vs numpy {r['numpy_ms'] / r['fast_ms']:.1f}x (identical rankings {same}/{len(queries)})"
+                  f"   naive {r['naive_ms']:11.1f} ms/query"
                   + (f" (extrapolated from {sub} clips)" if r["extrapolated"] else ""), flush=True)
             if cname == "default" and metric is not None:
                 # the query job's path with the metric: MetricScorer (clips embedded once, not

@@ -227,7 +227,10 @@ if _numba is not None:
             else:
                 j = pos  # s[pos - 1] < t <= s[pos]: pos starts its run
             stop = j + s_run[j]
-            j = j + ((2 * t_rank[a] + 1) * (stop - j)) // (2 * t_run[a])
+            if t_run[a] == 1:  # the usual unique s: the same integer without a division
+                j = j + ((stop - j) >> 1)
+            else:
+                j = j + ((2 * t_rank[a] + 1) * (stop - j)) // (2 * t_run[a])
             wlo[a] = (j - w if j - w > lo else lo) - lo
             whi[a] = (j + w if j + w < hi - 1 else hi - 1) - lo
 
@@ -266,6 +269,61 @@ if _numba is not None:
         return best
 
     @_jit
+    def _lanes16x2(src, stride, u, rows, row, u2, row2, out):  # pragma: no cover - compiled
+        # _lanes16 for two rows at once (out[0:16]: row against u.., out[16:32]: row2 against
+        # u2..): two independent chains of additions in one loop, so the adds' latency overlaps.
+        a0 = a1 = a2 = a3 = a4 = a5 = a6 = a7 = a8 = a9 = a10 = a11 = a12 = a13 = a14 = a15 = 0.0
+        b0 = b1 = b2 = b3 = b4 = b5 = b6 = b7 = b8 = b9 = b10 = b11 = b12 = b13 = b14 = b15 = 0.0
+        at = np.uint64(u)
+        bt = np.uint64(u2)
+        step = np.uint64(stride)
+        for l in range(rows.shape[1]):
+            v = rows[row, l]
+            y = rows[row2, l]
+            a0 += abs(src[at + np.uint64(0)] - v); a1 += abs(src[at + np.uint64(1)] - v); a2 += abs(src[at + np.uint64(2)] - v); a3 += abs(src[at + np.uint64(3)] - v)
+            a4 += abs(src[at + np.uint64(4)] - v); a5 += abs(src[at + np.uint64(5)] - v); a6 += abs(src[at + np.uint64(6)] - v); a7 += abs(src[at + np.uint64(7)] - v)
+            a8 += abs(src[at + np.uint64(8)] - v); a9 += abs(src[at + np.uint64(9)] - v); a10 += abs(src[at + np.uint64(10)] - v); a11 += abs(src[at + np.uint64(11)] - v)
+            a12 += abs(src[at + np.uint64(12)] - v); a13 += abs(src[at + np.uint64(13)] - v); a14 += abs(src[at + np.uint64(14)] - v); a15 += abs(src[at + np.uint64(15)] - v)
+            b0 += abs(src[bt + np.uint64(0)] - y); b1 += abs(src[bt + np.uint64(1)] - y); b2 += abs(src[bt + np.uint64(2)] - y); b3 += abs(src[bt + np.uint64(3)] - y)
+            b4 += abs(src[bt + np.uint64(4)] - y); b5 += abs(src[bt + np.uint64(5)] - y); b6 += abs(src[bt + np.uint64(6)] - y); b7 += abs(src[bt + np.uint64(7)] - y)
+            b8 += abs(src[bt + np.uint64(8)] - y); b9 += abs(src[bt + np.uint64(9)] - y); b10 += abs(src[bt + np.uint64(10)] - y); b11 += abs(src[bt + np.uint64(11)] - y)
+            b12 += abs(src[bt + np.uint64(12)] - y); b13 += abs(src[bt + np.uint64(13)] - y); b14 += abs(src[bt + np.uint64(14)] - y); b15 += abs(src[bt + np.uint64(15)] - y)
+            at += step
+            bt += step
+        out[np.uint64(0)] = a0; out[np.uint64(1)] = a1; out[np.uint64(2)] = a2; out[np.uint64(3)] = a3
+        out[np.uint64(4)] = a4; out[np.uint64(5)] = a5; out[np.uint64(6)] = a6; out[np.uint64(7)] = a7
+        out[np.uint64(8)] = a8; out[np.uint64(9)] = a9; out[np.uint64(10)] = a10; out[np.uint64(11)] = a11
+        out[np.uint64(12)] = a12; out[np.uint64(13)] = a13; out[np.uint64(14)] = a14; out[np.uint64(15)] = a15
+        out[np.uint64(16)] = b0; out[np.uint64(17)] = b1; out[np.uint64(18)] = b2; out[np.uint64(19)] = b3
+        out[np.uint64(20)] = b4; out[np.uint64(21)] = b5; out[np.uint64(22)] = b6; out[np.uint64(23)] = b7
+        out[np.uint64(24)] = b8; out[np.uint64(25)] = b9; out[np.uint64(26)] = b10; out[np.uint64(27)] = b11
+        out[np.uint64(28)] = b12; out[np.uint64(29)] = b13; out[np.uint64(30)] = b14; out[np.uint64(31)] = b15
+
+    @_jit
+    def _windows_sum(src, stride, lo, hi, count, rows, row0, out):  # pragma: no cover - compiled
+        # sum over a < count of the minimal cost of rows[row0 + a] against the other side's
+        # rows lo[a]..hi[a]; windows of at most 16 rows go two at a time (_lanes16x2).
+        tot = 0.0
+        a = 0
+        while a < count:
+            span = hi[a] - lo[a]
+            if span < 16 and a + 1 < count and hi[a + 1] - lo[a + 1] < 16:
+                _lanes16x2(src, stride, lo[a], rows, row0 + a, lo[a + 1], row0 + a + 1, out)
+                best = np.inf
+                for t in range(span + 1):
+                    best = min(best, out[t])
+                best2 = np.inf
+                for t in range(16, 17 + hi[a + 1] - lo[a + 1]):
+                    best2 = min(best2, out[t])
+                tot += best
+                tot += best2
+                a += 2
+            else:
+                tot += _window_best(src, stride, lo[a], span, rows, row0 + a, out)
+                a += 1
+        return tot
+
+    @_jit
     def _transpose_rows(xw, off, R, xt, sx):  # pragma: no cover - compiled
         # xt[l * sx + r] = xw[off + r, l] for r < R (unsigned flat indices: no wraparound checks)
         L = xw.shape[1]
@@ -300,7 +358,7 @@ if _numba is not None:
         for l in range(L):
             for i in range(P):
                 qt[l * sq + i] = qw[i, l]
-        out = np.empty(16)
+        out = np.empty(32)
         lo1 = np.empty(P, dtype=np.int64)
         hi1 = np.empty(P, dtype=np.int64)
         lo2 = np.empty(max_r, dtype=np.int64)
@@ -312,14 +370,8 @@ if _numba is not None:
             _transpose_rows(xw, off, R, xt, sx)
             _dir_windows(qs, q_rank, q_run, s, x_rank, x_run, off, end, w, lo1, hi1)
             _dir_windows(s[off:end], x_rank[off:end], x_run[off:end], qs, q_rank, q_run, 0, P, w, lo2, hi2)
-            tot = 0.0
-            for i in range(P):
-                tot += _window_best(xt, sx, lo1[i], hi1[i] - lo1[i], qw, i, out)
-            m1[k] = tot / P
-            tot = 0.0
-            for r in range(R):
-                tot += _window_best(qt, sq, lo2[r], hi2[r] - lo2[r], xw, off + r, out)
-            m2[k] = tot / R
+            m1[k] = _windows_sum(xt, sx, lo1, hi1, P, qw, 0, out) / P
+            m2[k] = _windows_sum(qt, sq, lo2, hi2, R, xw, off, out) / R
         return m1, m2
 
     @_jit_sum
