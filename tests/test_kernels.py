@@ -210,3 +210,64 @@ def test_real_rankings_identical(monkeypatch, mocap_dir):
             (oa, da), (ob, db) = _both(lambda: rank(q, index, config), monkeypatch)
             np.testing.assert_array_equal(oa, ob)
             np.testing.assert_allclose(db, da, rtol=1e-12, atol=1e-12)
+
+
+# ------------------------------------------------------------------------------ number parsing
+
+
+@needs_numba
+def test_parse_decimals_exact_against_float():
+    """Plain decimals: bit-identical to float() (correctly rounded) for every digit count and
+    exponent of the fast path; random tokens of the shapes MoCap exporters write."""
+    rng = np.random.default_rng(0)
+    toks = ["0", "-0", "-0.0000", "+1", "1.", ".5", "-.5", "7e3", "1E-3", "2.5e+04", "123456789012345",
+            "9007199254740991", "0.1", "0.3", "1e22", "1e-22", "4.35", "-12.000001", "000012.5"]
+    for _ in range(3000):
+        digits = int(rng.integers(1, 16))
+        m = str(int(rng.integers(0, 10 ** digits)))
+        cut = int(rng.integers(0, len(m) + 1))
+        t = (m[:cut] or "0") + "." + m[cut:]
+        if rng.random() < 0.3:
+            t += f"e{int(rng.integers(-8, 8))}"
+        toks.append(("-" if rng.random() < 0.5 else "") + t)
+    data = (" \n\t".join(toks) + "\r\n").encode()
+    got = _kernels.parse_decimals(data)
+    want = np.array([float(t) for t in toks])
+    assert got is not None and got.shape == want.shape
+    np.testing.assert_array_equal(got.view(np.int64), want.view(np.int64))  # bitwise, -0.0 included
+
+
+@needs_numba
+@pytest.mark.parametrize("data", [b"1 2 nan", b"1 inf", b"1,2", b"1 2 x", b"1.2.3", b"- 1", b"1e", b"1\x0b2",
+                                  b"12345678901234567890", b"1e-30", b"1e23", b"0x1p3"])
+def test_parse_decimals_leaves_the_rest_to_the_general_parser(data):
+    assert _kernels.parse_decimals(data) is None
+
+
+def _bvh_parse_both(path, monkeypatch):
+    from mocap_retrieval.transforms.readers import bvh
+    from mocap_retrieval.transforms.readers.base import ReadContext
+
+    data = open(path, "rb").read()
+    out = []
+    for mode in ("numpy", "numba"):  # numpy: np.loadtxt as before; numba: parse_decimals first
+        monkeypatch.setenv(_kernels.ENV, mode)
+        out.append(bvh.parse_bvh(data, ReadContext(name=os.path.basename(path)))[3])
+    return out
+
+
+@needs_numba
+def test_bvh_values_and_positions_identical_on_real_files(monkeypatch, mocap_dir):
+    """Old (loadtxt) and new (compiled) parse: bit-identical motion values and positions."""
+    from mocap_retrieval.transforms import read_motion
+
+    files = sorted(glob.glob(str(mocap_dir / "cmu" / "*.bvh")))
+    files = files[:: max(1, len(files) // 6)][:6] + sorted(glob.glob(str(mocap_dir / "**" / "*.bvh"), recursive=True))[-2:]
+    assert files, "expected BVH files in ../shared"
+    for f in files:
+        a, b = _bvh_parse_both(f, monkeypatch)
+        assert a.shape == b.shape
+        np.testing.assert_array_equal(a.view(np.int64), b.view(np.int64))
+        (ma, mb) = _both(lambda: read_motion(f), monkeypatch)
+        np.testing.assert_array_equal(ma.positions, mb.positions)
+        assert ma.notes == mb.notes

@@ -374,6 +374,81 @@ if _numba is not None:
             m2[k] = _windows_sum(qt, sq, lo2, hi2, R, xw, off, out) / R
         return m1, m2
 
+    _POW10 = np.array([10.0 ** k for k in range(23)])  # exact doubles: 10^0 .. 10^22
+
+    @_jit
+    def _decimals_nb(buf, out, pow10):  # pragma: no cover - compiled
+        # Whitespace-separated decimal numbers ([+-]digits[.digits][(e|E)[+-]digits]) of buf
+        # (uint8) into out; returns the count, or -1 when anything else is there or a number
+        # is outside the exact fast path (then the caller's general parser decides).
+        # Exact: a mantissa m < 2^53 and a power 10^k with |k| <= 22 are both exact doubles,
+        # so m * 10^k or m / 10^-k is one correctly rounded operation: the value strtod (and
+        # np.loadtxt) gives for the token (Clinger's fast path).
+        n = buf.shape[0]
+        count = 0
+        p = 0
+        limit = 1 << 53
+        while True:
+            while p < n and (buf[p] == 32 or buf[p] == 10 or buf[p] == 9 or buf[p] == 13):
+                p += 1
+            if p >= n:
+                return count
+            neg = False
+            if buf[p] == 45 or buf[p] == 43:  # - +
+                neg = buf[p] == 45
+                p += 1
+            m = 0
+            digits = 0
+            frac = 0
+            while p < n and 48 <= buf[p] <= 57:
+                m = m * 10 + (buf[p] - 48)
+                digits += 1
+                if m >= limit:
+                    return -1
+                p += 1
+            if p < n and buf[p] == 46:  # .
+                p += 1
+                while p < n and 48 <= buf[p] <= 57:
+                    m = m * 10 + (buf[p] - 48)
+                    digits += 1
+                    frac += 1
+                    if m >= limit:
+                        return -1
+                    p += 1
+            if digits == 0:
+                return -1
+            e = 0
+            if p < n and (buf[p] == 101 or buf[p] == 69):  # e E
+                p += 1
+                eneg = False
+                if p < n and (buf[p] == 45 or buf[p] == 43):
+                    eneg = buf[p] == 45
+                    p += 1
+                ed = 0
+                while p < n and 48 <= buf[p] <= 57:
+                    e = e * 10 + (buf[p] - 48)
+                    ed += 1
+                    if ed > 4:
+                        return -1
+                    p += 1
+                if ed == 0:
+                    return -1
+                if eneg:
+                    e = -e
+            if p < n and not (buf[p] == 32 or buf[p] == 10 or buf[p] == 9 or buf[p] == 13):
+                return -1  # a token that is not a plain decimal
+            k = e - frac
+            v = float(m)
+            if m != 0:
+                if 0 <= k <= 22:
+                    v = v * pow10[k]
+                elif -22 <= k < 0:
+                    v = v / pow10[-k]
+                else:
+                    return -1
+            out[count] = -v if neg else v
+            count += 1
+
     @_jit_sum
     def _canonical_nb(q, x, out):  # pragma: no cover - compiled
         # q: [M] flattened weighted query rows; x: [N, M]; out[k] = sum |x[k] - q|
@@ -426,6 +501,16 @@ def registered_costs(qw, qs, q_rank, q_run, xw, s, offsets, x_rank, x_run, windo
             np.ascontiguousarray(x_run, dtype=np.int64), int(window), np.empty(n), np.empty(n))
     _slp_compile(_registered_lanes_nb, args)
     return _registered_lanes_nb(*args)
+
+
+def parse_decimals(data: bytes) -> np.ndarray | None:
+    """The whitespace-separated numbers of `data` (float64, token order), exactly as np.loadtxt
+    / float() read them, or None when `data` holds anything but plain decimals within the exact
+    fast path (see _decimals_nb): the caller's general parser handles those."""
+    buf = np.frombuffer(data, dtype=np.uint8)
+    out = np.empty(buf.size // 2 + 1)
+    k = _decimals_nb(buf, out, _POW10)
+    return None if k < 0 else out[:k]
 
 
 def canonical_l1(q: np.ndarray, x: np.ndarray) -> np.ndarray:

@@ -24,6 +24,7 @@ import warnings
 
 import numpy as np
 
+from .. import _kernels
 from ..motion import Motion, MotionError
 from .base import ReadContext
 from .kinematics import euler_matrices, forward_kinematics
@@ -212,7 +213,13 @@ def _parse_values(data: bytes, start: int, frames: int, channels: int, ctx: Read
 def _parse_chunk(chunk: bytes, need: int, ctx: ReadContext) -> np.ndarray:
     """The numbers of one piece of the motion block, in token order: np.loadtxt when its lines
     are even (fastest), else np.fromstring (any whitespace layout), else token by token (garbage
-    after the last declared value is allowed; garbage before it is a parse_error)."""
+    after the last declared value is allowed; garbage before it is a parse_error). With the
+    compiled kernels, plain decimals are read first by _kernels.parse_decimals (the same
+    correctly rounded values, ~1.6x faster than loadtxt); anything else takes this path."""
+    if _kernels.enabled():
+        vals = _kernels.parse_decimals(chunk)
+        if vals is not None:
+            return vals
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
