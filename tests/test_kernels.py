@@ -271,3 +271,63 @@ def test_bvh_values_and_positions_identical_on_real_files(monkeypatch, mocap_dir
         (ma, mb) = _both(lambda: read_motion(f), monkeypatch)
         np.testing.assert_array_equal(ma.positions, mb.positions)
         assert ma.notes == mb.notes
+
+
+def _fk_both(joints, values):
+    from mocap_retrieval.transforms.readers import bvh
+    from mocap_retrieval.transforms.readers.kinematics import forward_kinematics
+
+    rot, off = bvh._local_transforms(joints, values)
+    a = forward_kinematics([j.parent for j in joints], rot, off, frames=len(values))
+    return a, bvh._fk_compiled(joints, values)
+
+
+SYNTH_BVH = b"""HIERARCHY
+ROOT Hips
+{ OFFSET 1 2 3
+  CHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation
+  JOINT Chest { OFFSET 0 5.5 0.25 CHANNELS 3 Xrotation Yrotation Zrotation
+    JOINT Neck { OFFSET 0.1 4 0 CHANNELS 2 Yrotation Xrotation
+      End Site { OFFSET 0 3 0 } }
+    JOINT Arm { OFFSET 3 0 -0.5 CHANNELS 4 Yposition Zrotation Yrotation Xrotation
+      End Site { OFFSET 2 0 0 } } }
+  JOINT Fixed { OFFSET -1 -4 0 CHANNELS 0
+    JOINT Leg { OFFSET 0 -5 0 CHANNELS 1 Xrotation } }
+}
+ROOT Prop
+{ OFFSET 0 0 0 CHANNELS 3 Xposition Yposition Zposition
+  JOINT Lid { OFFSET 0 1 0 CHANNELS 3 Yrotation Xrotation Zrotation } }
+MOTION
+"""
+
+
+@needs_numba
+def test_bvh_compiled_fk_bit_identical_synthetic():
+    """Every joint kind (6/4/3/2/1/0 channels, position channels off the root, End Sites, a
+    fixed joint under the root, a second ROOT without rotation): float64 positions bitwise."""
+    from mocap_retrieval.transforms.readers import bvh
+    from mocap_retrieval.transforms.readers.base import ReadContext
+
+    rng = np.random.default_rng(4)
+    channels = 6 + 3 + 2 + 4 + 1 + 3 + 3
+    for frames in (2, 3, 17, 300):
+        vals = rng.uniform(-400, 400, size=(frames, channels))
+        text = SYNTH_BVH + f"Frames: {frames}\nFrame Time: 0.01\n".encode()
+        text += b"\n".join(b" ".join(b"%.6f" % v for v in row) for row in vals) + b"\n"
+        joints, roots, _, values, _ = bvh.parse_bvh(text, ReadContext(name="synth.bvh"))
+        assert roots == 2
+        a, b = _fk_both(joints, values)
+        np.testing.assert_array_equal(a.view(np.int64), b.view(np.int64))
+
+
+@needs_numba
+def test_bvh_compiled_fk_bit_identical_real(mocap_dir):
+    from mocap_retrieval.transforms.readers import bvh
+    from mocap_retrieval.transforms.readers.base import ReadContext
+
+    files = sorted(glob.glob(str(mocap_dir / "**" / "*.bvh"), recursive=True))
+    assert files, "expected BVH files in ../shared"
+    for f in files[:: max(1, len(files) // 8)]:
+        joints, _, _, values, _ = bvh.parse_bvh(open(f, "rb").read(), ReadContext(name=f))
+        a, b = _fk_both(joints, values[:500])
+        np.testing.assert_array_equal(a.view(np.int64), b.view(np.int64))

@@ -449,6 +449,68 @@ if _numba is not None:
             out[count] = -v if neg else v
             count += 1
 
+    @_jit
+    def _axis_matrix(code, c, s):  # pragma: no cover - compiled
+        # readers/kinematics.axis_rotations for one angle (code 0/1/2 = x/y/z): 9 entries, row-major
+        if code == 0:
+            return 1.0, 0.0, 0.0, 0.0, c, -s, 0.0, s, c
+        if code == 1:
+            return c, 0.0, s, 0.0, 1.0, 0.0, -s, 0.0, c
+        return c, -s, 0.0, s, c, 0.0, 0.0, 0.0, 1.0
+
+    @_jit
+    def _matmul3(a, b):  # pragma: no cover - compiled
+        # a @ b (9-tuples, row-major), each entry (a0 b0 + a1 b1) + a2 b2: np.einsum's order, no FMA
+        return ((a[0] * b[0] + a[1] * b[3]) + a[2] * b[6], (a[0] * b[1] + a[1] * b[4]) + a[2] * b[7],
+                (a[0] * b[2] + a[1] * b[5]) + a[2] * b[8], (a[3] * b[0] + a[4] * b[3]) + a[5] * b[6],
+                (a[3] * b[1] + a[4] * b[4]) + a[5] * b[7], (a[3] * b[2] + a[4] * b[5]) + a[5] * b[8],
+                (a[6] * b[0] + a[7] * b[3]) + a[8] * b[6], (a[6] * b[1] + a[7] * b[4]) + a[8] * b[7],
+                (a[6] * b[2] + a[7] * b[5]) + a[8] * b[8])
+
+    @_jit
+    def _bvh_fk_nb(values, parents, offsets, pos_cols, rot_slot, n_axes, axis_codes, cos, sin, out):  # pragma: no cover
+        # readers/bvh.py _local_transforms + kinematics.forward_kinematics, frame by frame, with
+        # the same operations in the same order (cos / sin come from numpy: bit-identical).
+        # out: [F, J, 3] world positions in file units.
+        F = values.shape[0]
+        J = parents.shape[0]
+        world = np.empty((J, 9))
+        has_world = np.zeros(J, dtype=np.bool_)
+        for n in range(F):
+            for j in range(J):
+                o0 = values[n, pos_cols[j, 0]] if pos_cols[j, 0] >= 0 else offsets[j, 0]
+                o1 = values[n, pos_cols[j, 1]] if pos_cols[j, 1] >= 0 else offsets[j, 1]
+                o2 = values[n, pos_cols[j, 2]] if pos_cols[j, 2] >= 0 else offsets[j, 2]
+                r = rot_slot[j]
+                loc = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
+                if r >= 0:
+                    loc = _axis_matrix(axis_codes[r, 0], cos[r, 0, n], sin[r, 0, n])
+                    for a in range(1, n_axes[r]):
+                        loc = _matmul3(loc, _axis_matrix(axis_codes[r, a], cos[r, a, n], sin[r, a, n]))
+                p = parents[j]
+                if p < 0 or not has_world[p]:
+                    if p < 0:
+                        out[n, j, 0] = o0
+                        out[n, j, 1] = o1
+                        out[n, j, 2] = o2
+                    else:  # no rotation anywhere above: a plain translation
+                        out[n, j, 0] = out[n, p, 0] + o0
+                        out[n, j, 1] = out[n, p, 1] + o1
+                        out[n, j, 2] = out[n, p, 2] + o2
+                    wj = loc
+                    has_world[j] = r >= 0
+                else:
+                    pw = (world[p, 0], world[p, 1], world[p, 2], world[p, 3], world[p, 4], world[p, 5],
+                          world[p, 6], world[p, 7], world[p, 8])
+                    out[n, j, 0] = out[n, p, 0] + ((pw[0] * o0 + pw[1] * o1) + pw[2] * o2)
+                    out[n, j, 1] = out[n, p, 1] + ((pw[3] * o0 + pw[4] * o1) + pw[5] * o2)
+                    out[n, j, 2] = out[n, p, 2] + ((pw[6] * o0 + pw[7] * o1) + pw[8] * o2)
+                    wj = _matmul3(pw, loc) if r >= 0 else pw
+                    has_world[j] = True
+                for a in range(9):
+                    world[j, a] = wj[a]
+        return out
+
     @_jit_sum
     def _canonical_nb(q, x, out):  # pragma: no cover - compiled
         # q: [M] flattened weighted query rows; x: [N, M]; out[k] = sum |x[k] - q|
@@ -511,6 +573,16 @@ def parse_decimals(data: bytes) -> np.ndarray | None:
     out = np.empty(buf.size // 2 + 1)
     k = _decimals_nb(buf, out, _POW10)
     return None if k < 0 else out[:k]
+
+
+def bvh_forward_kinematics(values, parents, offsets, pos_cols, rot_slot, n_axes, axis_codes, cos, sin):
+    """World positions [F, J, 3] (file units) of a BVH block: see readers/bvh.py _fk_compiled."""
+    out = np.empty((values.shape[0], len(parents), 3))
+    return _bvh_fk_nb(np.ascontiguousarray(values, dtype=np.float64), np.asarray(parents, dtype=np.int64),
+                      np.ascontiguousarray(offsets, dtype=np.float64), np.ascontiguousarray(pos_cols, dtype=np.int64),
+                      np.asarray(rot_slot, dtype=np.int64), np.asarray(n_axes, dtype=np.int64),
+                      np.ascontiguousarray(axis_codes, dtype=np.int64), np.ascontiguousarray(cos, dtype=np.float64),
+                      np.ascontiguousarray(sin, dtype=np.float64), out)
 
 
 def canonical_l1(q: np.ndarray, x: np.ndarray) -> np.ndarray:

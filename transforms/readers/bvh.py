@@ -322,6 +322,53 @@ def _local_transforms(joints: list[_Joint], values: np.ndarray):
     return rotations, offsets
 
 
+def _fk_compiled(joints: list[_Joint], values: np.ndarray) -> np.ndarray:
+    """World positions [F, J, 3] in file units, as _local_transforms + forward_kinematics give
+    them, bit for bit: the angles' cos / sin are computed by numpy exactly as axis_rotations
+    does (same arrays, same layout), the 3x3 products and sums in the compiled kernel in
+    np.einsum's order (checked against the numpy path in tests/test_kernels.py). Frame by frame:
+    no [3, 3, F] stacks."""
+    frames = values.shape[0]
+    J = len(joints)
+    pos_cols = np.full((J, 3), -1, dtype=np.int64)
+    offsets = np.array([j.offset for j in joints], dtype=np.float64).reshape(J, 3)
+    rot_slot = np.full(J, -1, dtype=np.int64)
+    groups: dict[str, list[tuple[int, list[int]]]] = {}
+    col = 0
+    for index, j in enumerate(joints):
+        rot_axes, rot_cols = "", []
+        for name in j.channels:
+            kind, what = _CHANNELS[name]
+            if kind == "r":
+                rot_axes += what
+                rot_cols.append(col)
+            else:
+                pos_cols[index, what] = col
+            col += 1
+        if rot_axes:
+            groups.setdefault(rot_axes, []).append((index, rot_cols))
+    n_rot = sum(len(m) for m in groups.values())
+    cos = np.empty((n_rot, 3, frames))
+    sin = np.empty((n_rot, 3, frames))
+    n_axes = np.zeros(n_rot, dtype=np.int64)
+    codes = np.zeros((n_rot, 3), dtype=np.int64)
+    slot = 0
+    for axes, members in groups.items():
+        cols = np.array([c for _, c in members])
+        angles = np.radians(values[:, cols]).transpose(1, 0, 2).reshape(-1, len(axes))  # as _local_transforms
+        for k, axis in enumerate(axes):
+            a = np.asarray(angles[:, k], dtype=np.float64).reshape(-1)  # as axis_rotations
+            cos[slot:slot + len(members), k] = np.cos(a).reshape(len(members), frames)
+            sin[slot:slot + len(members), k] = np.sin(a).reshape(len(members), frames)
+        for g, (index, _) in enumerate(members):
+            rot_slot[index] = slot + g
+            n_axes[slot + g] = len(axes)
+            codes[slot + g, : len(axes)] = ["xyz".index(x) for x in axes]
+        slot += len(members)
+    return _kernels.bvh_forward_kinematics(values, [j.parent for j in joints], offsets, pos_cols, rot_slot, n_axes,
+                                           codes, cos, sin)
+
+
 def infer_unit(rest_positions: np.ndarray, frame_positions: np.ndarray | None = None) -> tuple[str, float, float]:
     """The "auto" unit rule. Returns (unit, height in file units, implied height in metres).
 
@@ -355,6 +402,10 @@ def read_bvh(data: bytes, ctx: ReadContext) -> Motion:
     with np.errstate(over="ignore", invalid="ignore"):  # overflow (1e308 offsets) is reported by Limits.check_motion
         for a in range(0, frames, _FK_FRAMES):
             block = values[a : a + _FK_FRAMES]
+            if len(block) > 1 and _kernels.enabled():
+                # compiled, the same numbers (einsum sums a 1-frame block in another order)
+                positions[a : a + len(block)] = _fk_compiled(joints, block)
+                continue
             rotations, offsets = _local_transforms(joints, block)
             positions[a : a + len(block)] = forward_kinematics(parents, rotations, offsets, frames=len(block))
 
