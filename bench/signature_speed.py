@@ -1,6 +1,8 @@
 """Signature speed on the same real clips, side by side in one run, CPU seconds
 (time.process_time, one thread), for the signature alone and with read + forward kinematics
-(the same reader for every path, timed once) added:
+(the same reader for every path, timed once) added; the readers' own numpy path
+(MOCAP_RETRIEVAL_KERNELS=numpy: np.loadtxt and the numpy forward kinematics) is timed beside
+it, and one extra line adds it to the reference instead:
 
 - reference: the faithful numpy implementation of the method (bench/_reference.py);
 - numpy: the package's pure-numpy path (MOCAP_RETRIEVAL_KERNELS=numpy, what main shipped);
@@ -125,9 +127,19 @@ def main(argv=None) -> int:
     t = time.process_time()
     motions = [read_motion(f) for f in files]
     read_s = time.process_time() - t
+    # the readers' pure-numpy path (np.loadtxt and the numpy FK: the readers before the
+    # compiled parser / FK), timed in the same run, for the "old reader" line below
+    os.environ[ENV] = "numpy"
+    t = time.process_time()
+    old_motions = [read_motion(f) for f in files]
+    read_numpy_s = time.process_time() - t
+    os.environ[ENV] = "auto"
+    same = all(np.array_equal(a.positions, b.positions) for a, b in zip(motions, old_motions))
     for c in args.configs.split(","):
         run_path(motions[:1], c, "compiled")
-    print(f"read + forward kinematics alone: {read_s:.2f} CPU s (the same for every path; added below)")
+    print(f"read + forward kinematics alone: {read_s:.2f} CPU s (the same for every path; added below); "
+          f"the readers' numpy path: {read_numpy_s:.2f} CPU s ({read_numpy_s / read_s:.1f}x; "
+          f"positions {'identical' if same else 'DIFFERENT'})")
     paths = ("reference", "numpy", "compiled")
     for config in args.configs.split(","):
         best = {p: np.inf for p in paths}
@@ -150,6 +162,8 @@ def main(argv=None) -> int:
             print(f"  {b} vs {a}: signature {best[a] / best[b]:5.1f}x | with read {(read_s + best[a]) / (read_s + best[b]):5.1f}x")
         print(f"  compiled vs numpy path: max relative difference {rel:.2e} (target <= 1e-5)")
         print(f"  compiled vs reference: max difference / feature range {ref:.2e} (per-column sorted values)")
+        r3 = (read_numpy_s + best["reference"]) / (read_s + best["compiled"])
+        print(f"  compiled (compiled reader) vs reference (readers' numpy path): with read {r3:5.1f}x")
         r1, r2 = best["reference"] / best["compiled"], (read_s + best["reference"]) / (read_s + best["compiled"])
         print(f"  target >= 10x the reference: signature {r1:.1f}x -> {'met' if r1 >= 10 else 'NOT met'}; "
               f"read + FK + signature {r2:.1f}x -> {'met' if r2 >= 10 else 'NOT met'}")
