@@ -211,3 +211,124 @@ def test_real_rankings_identical(monkeypatch, mocap_dir):
             (oa, da), (ob, db) = _both(lambda: rank(q, index, config), monkeypatch)
             np.testing.assert_array_equal(oa, ob)
             np.testing.assert_allclose(db, da, rtol=1e-12, atol=1e-12)
+
+
+# ------------------------------------------------------------------------------ number parsing
+
+
+@needs_numba
+def test_parse_decimals_exact_against_float():
+    """Plain decimals: bit-identical to float() (correctly rounded) for every digit count and
+    exponent of the fast path; random tokens of the shapes MoCap exporters write."""
+    rng = np.random.default_rng(0)
+    toks = ["0", "-0", "-0.0000", "+1", "1.", ".5", "-.5", "7e3", "1E-3", "2.5e+04", "123456789012345",
+            "9007199254740991", "0.1", "0.3", "1e22", "1e-22", "4.35", "-12.000001", "000012.5"]
+    for _ in range(3000):
+        digits = int(rng.integers(1, 16))
+        m = str(int(rng.integers(0, 10 ** digits)))
+        cut = int(rng.integers(0, len(m) + 1))
+        t = (m[:cut] or "0") + "." + m[cut:]
+        if rng.random() < 0.3:
+            t += f"e{int(rng.integers(-8, 8))}"
+        toks.append(("-" if rng.random() < 0.5 else "") + t)
+    data = (" \n\t".join(toks) + "\r\n").encode()
+    got = _kernels.parse_decimals(data)
+    want = np.array([float(t) for t in toks])
+    assert got is not None and got.shape == want.shape
+    np.testing.assert_array_equal(got.view(np.int64), want.view(np.int64))  # bitwise, -0.0 included
+
+
+@needs_numba
+@pytest.mark.parametrize("data", [b"1 2 nan", b"1 inf", b"1,2", b"1 2 x", b"1.2.3", b"- 1", b"1e", b"1\x0b2",
+                                  b"12345678901234567890", b"1e-30", b"1e23", b"0x1p3"])
+def test_parse_decimals_leaves_the_rest_to_the_general_parser(data):
+    assert _kernels.parse_decimals(data) is None
+
+
+def _bvh_parse_both(path, monkeypatch):
+    from mocap_retrieval.transforms.readers import bvh
+    from mocap_retrieval.transforms.readers.base import ReadContext
+
+    data = open(path, "rb").read()
+    out = []
+    for mode in ("numpy", "numba"):  # numpy: np.loadtxt as before; numba: parse_decimals first
+        monkeypatch.setenv(_kernels.ENV, mode)
+        out.append(bvh.parse_bvh(data, ReadContext(name=os.path.basename(path)))[3])
+    return out
+
+
+@needs_numba
+def test_bvh_values_and_positions_identical_on_real_files(monkeypatch, mocap_dir):
+    """Old (loadtxt) and new (compiled) parse: bit-identical motion values and positions."""
+    from mocap_retrieval.transforms import read_motion
+
+    files = sorted(glob.glob(str(mocap_dir / "cmu" / "*.bvh")))
+    files = files[:: max(1, len(files) // 6)][:6] + sorted(glob.glob(str(mocap_dir / "**" / "*.bvh"), recursive=True))[-2:]
+    assert files, "expected BVH files in ../shared"
+    for f in files:
+        a, b = _bvh_parse_both(f, monkeypatch)
+        assert a.shape == b.shape
+        np.testing.assert_array_equal(a.view(np.int64), b.view(np.int64))
+        (ma, mb) = _both(lambda: read_motion(f), monkeypatch)
+        np.testing.assert_array_equal(ma.positions, mb.positions)
+        assert ma.notes == mb.notes
+
+
+def _fk_both(joints, values):
+    from mocap_retrieval.transforms.readers import bvh
+    from mocap_retrieval.transforms.readers.kinematics import forward_kinematics
+
+    rot, off = bvh._local_transforms(joints, values)
+    a = forward_kinematics([j.parent for j in joints], rot, off, frames=len(values))
+    return a, bvh._fk_compiled(joints, values)
+
+
+SYNTH_BVH = b"""HIERARCHY
+ROOT Hips
+{ OFFSET 1 2 3
+  CHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation
+  JOINT Chest { OFFSET 0 5.5 0.25 CHANNELS 3 Xrotation Yrotation Zrotation
+    JOINT Neck { OFFSET 0.1 4 0 CHANNELS 2 Yrotation Xrotation
+      End Site { OFFSET 0 3 0 } }
+    JOINT Arm { OFFSET 3 0 -0.5 CHANNELS 4 Yposition Zrotation Yrotation Xrotation
+      End Site { OFFSET 2 0 0 } } }
+  JOINT Fixed { OFFSET -1 -4 0 CHANNELS 0
+    JOINT Leg { OFFSET 0 -5 0 CHANNELS 1 Xrotation } }
+}
+ROOT Prop
+{ OFFSET 0 0 0 CHANNELS 3 Xposition Yposition Zposition
+  JOINT Lid { OFFSET 0 1 0 CHANNELS 3 Yrotation Xrotation Zrotation } }
+MOTION
+"""
+
+
+@needs_numba
+def test_bvh_compiled_fk_bit_identical_synthetic():
+    """Every joint kind (6/4/3/2/1/0 channels, position channels off the root, End Sites, a
+    fixed joint under the root, a second ROOT without rotation): float64 positions bitwise."""
+    from mocap_retrieval.transforms.readers import bvh
+    from mocap_retrieval.transforms.readers.base import ReadContext
+
+    rng = np.random.default_rng(4)
+    channels = 6 + 3 + 2 + 4 + 1 + 3 + 3
+    for frames in (2, 3, 17, 300):
+        vals = rng.uniform(-400, 400, size=(frames, channels))
+        text = SYNTH_BVH + f"Frames: {frames}\nFrame Time: 0.01\n".encode()
+        text += b"\n".join(b" ".join(b"%.6f" % v for v in row) for row in vals) + b"\n"
+        joints, roots, _, values, _ = bvh.parse_bvh(text, ReadContext(name="synth.bvh"))
+        assert roots == 2
+        a, b = _fk_both(joints, values)
+        np.testing.assert_array_equal(a.view(np.int64), b.view(np.int64))
+
+
+@needs_numba
+def test_bvh_compiled_fk_bit_identical_real(mocap_dir):
+    from mocap_retrieval.transforms.readers import bvh
+    from mocap_retrieval.transforms.readers.base import ReadContext
+
+    files = sorted(glob.glob(str(mocap_dir / "**" / "*.bvh"), recursive=True))
+    assert files, "expected BVH files in ../shared"
+    for f in files[:: max(1, len(files) // 8)]:
+        joints, _, _, values, _ = bvh.parse_bvh(open(f, "rb").read(), ReadContext(name=f))
+        a, b = _fk_both(joints, values[:500])
+        np.testing.assert_array_equal(a.view(np.int64), b.view(np.int64))

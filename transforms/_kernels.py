@@ -205,92 +205,311 @@ if _numba is not None:
                 _moments(buf[c], out, k, 3 * c)
         return out
 
-    @_jit_sum
-    def _row_cost(a, ra, b, rb, L):  # pragma: no cover - compiled
-        acc = 0.0
-        for l in range(L):
-            acc += abs(a[ra, l] - b[rb, l])
-        return acc
-
     @_jit
-    def _nearest(s, lo, hi, target):  # pragma: no cover - compiled
-        """First index of the run of values of s[lo:hi] (ascending) nearest to target; ties
-        between a left and a right neighbour -> the left one (as distance._nearest_first)."""
-        a, b = lo, hi  # searchsorted left: first index with s >= target
-        while a < b:
-            m = (a + b) >> 1
-            if s[m] < target:
-                a = m + 1
+    def _dir_windows(ts, t_rank, t_run, s, s_rank, s_run, lo, hi, w, wlo, whi):  # pragma: no cover - compiled
+        # For each target row a (values ts ascending, its rank / run length inside its run of
+        # equal values): the window [wlo[a], whi[a]] of rows of s[lo:hi] (ascending) it is
+        # compared with, positions relative to lo. The same nearest / tie / clipping rules as
+        # _nearest + _run_stop + distance._tie_position, found by one forward walk (ts and s
+        # are both ascending, so the first row >= the target only moves forward) instead of
+        # two binary searches per row.
+        pos = lo
+        for a in range(ts.shape[0]):
+            t = ts[a]
+            while pos < hi and s[pos] < t:
+                pos += 1
+            has_right = pos < hi
+            has_left = pos > lo
+            d_right = abs(s[pos] - t) if has_right else np.inf
+            d_left = abs(t - s[pos - 1]) if has_left else np.inf
+            if has_left and d_left <= d_right:
+                j = pos - 1 - s_rank[pos - 1]  # first row of the run holding s[pos - 1]
             else:
-                b = m
-        pos = a
-        has_right = pos < hi
-        has_left = pos > lo
-        d_right = abs(s[pos] - target) if has_right else np.inf
-        d_left = abs(target - s[pos - 1]) if has_left else np.inf
-        if has_left and d_left <= d_right:
-            v = s[pos - 1]
-            a, b = lo, pos - 1  # first index holding v
-            while a < b:
-                m = (a + b) >> 1
-                if s[m] < v:
-                    a = m + 1
-                else:
-                    b = m
-            return a
-        return pos if has_right else hi - 1
-
-    @_jit
-    def _run_stop(s, first, hi):  # pragma: no cover - compiled
-        v = s[first]
-        a, b = first + 1, hi  # first index > first with s > v
-        while a < b:
-            m = (a + b) >> 1
-            if s[m] <= v:
-                a = m + 1
+                j = pos  # s[pos - 1] < t <= s[pos]: pos starts its run
+            stop = j + s_run[j]
+            if t_run[a] == 1:  # the usual unique s: the same integer without a division
+                j = j + ((stop - j) >> 1)
             else:
-                b = m
-        return a
+                j = j + ((2 * t_rank[a] + 1) * (stop - j)) // (2 * t_run[a])
+            wlo[a] = (j - w if j - w > lo else lo) - lo
+            whi[a] = (j + w if j + w < hi - 1 else hi - 1) - lo
 
     @_jit
-    def _registered_nb(qw, qs, q_rank, q_run, xw, s, offsets, x_rank, x_run, w, m1, m2):  # pragma: no cover
+    def _lanes16(src, stride, u, rows, row, out):  # pragma: no cover - compiled
+        # out[t] = sum over l of |src[l * stride + u + t] - rows[row, l]|, t = 0..15: the costs
+        # of one row against 16 consecutive rows of the other side, stored transposed in src
+        # (flat [L * stride]). 16 independent sums, each sequential in feature order (the same
+        # float64 value whichever side is transposed: |a - b| = |b - a|); LLVM's SLP
+        # vectoriser makes them vector operations (see _slp_compile). Unsigned indices, no
+        # array views: numba's negative-index wraparound and view reference counting would
+        # each defeat the vectoriser.
+        a0 = a1 = a2 = a3 = a4 = a5 = a6 = a7 = a8 = a9 = a10 = a11 = a12 = a13 = a14 = a15 = 0.0
+        at = np.uint64(u)
+        step = np.uint64(stride)
+        for l in range(rows.shape[1]):
+            v = rows[row, l]
+            a0 += abs(src[at + np.uint64(0)] - v); a1 += abs(src[at + np.uint64(1)] - v); a2 += abs(src[at + np.uint64(2)] - v); a3 += abs(src[at + np.uint64(3)] - v)
+            a4 += abs(src[at + np.uint64(4)] - v); a5 += abs(src[at + np.uint64(5)] - v); a6 += abs(src[at + np.uint64(6)] - v); a7 += abs(src[at + np.uint64(7)] - v)
+            a8 += abs(src[at + np.uint64(8)] - v); a9 += abs(src[at + np.uint64(9)] - v); a10 += abs(src[at + np.uint64(10)] - v); a11 += abs(src[at + np.uint64(11)] - v)
+            a12 += abs(src[at + np.uint64(12)] - v); a13 += abs(src[at + np.uint64(13)] - v); a14 += abs(src[at + np.uint64(14)] - v); a15 += abs(src[at + np.uint64(15)] - v)
+            at += step
+        out[np.uint64(0)] = a0; out[np.uint64(1)] = a1; out[np.uint64(2)] = a2; out[np.uint64(3)] = a3
+        out[np.uint64(4)] = a4; out[np.uint64(5)] = a5; out[np.uint64(6)] = a6; out[np.uint64(7)] = a7
+        out[np.uint64(8)] = a8; out[np.uint64(9)] = a9; out[np.uint64(10)] = a10; out[np.uint64(11)] = a11
+        out[np.uint64(12)] = a12; out[np.uint64(13)] = a13; out[np.uint64(14)] = a14; out[np.uint64(15)] = a15
+
+    @_jit
+    def _window_best(src, stride, lo, span, rows, row, out):  # pragma: no cover - compiled
+        # min of the costs of `row` against the other side's rows lo..lo+span (16 at a time)
+        best = np.inf
+        for b in range(0, span + 1, 16):
+            _lanes16(src, stride, lo + b, rows, row, out)
+            for t in range(min(16, span + 1 - b)):
+                best = min(best, out[t])
+        return best
+
+    @_jit
+    def _lanes16x2(src, stride, u, rows, row, u2, row2, out):  # pragma: no cover - compiled
+        # _lanes16 for two rows at once (out[0:16]: row against u.., out[16:32]: row2 against
+        # u2..): two independent chains of additions in one loop, so the adds' latency overlaps.
+        a0 = a1 = a2 = a3 = a4 = a5 = a6 = a7 = a8 = a9 = a10 = a11 = a12 = a13 = a14 = a15 = 0.0
+        b0 = b1 = b2 = b3 = b4 = b5 = b6 = b7 = b8 = b9 = b10 = b11 = b12 = b13 = b14 = b15 = 0.0
+        at = np.uint64(u)
+        bt = np.uint64(u2)
+        step = np.uint64(stride)
+        for l in range(rows.shape[1]):
+            v = rows[row, l]
+            y = rows[row2, l]
+            a0 += abs(src[at + np.uint64(0)] - v); a1 += abs(src[at + np.uint64(1)] - v); a2 += abs(src[at + np.uint64(2)] - v); a3 += abs(src[at + np.uint64(3)] - v)
+            a4 += abs(src[at + np.uint64(4)] - v); a5 += abs(src[at + np.uint64(5)] - v); a6 += abs(src[at + np.uint64(6)] - v); a7 += abs(src[at + np.uint64(7)] - v)
+            a8 += abs(src[at + np.uint64(8)] - v); a9 += abs(src[at + np.uint64(9)] - v); a10 += abs(src[at + np.uint64(10)] - v); a11 += abs(src[at + np.uint64(11)] - v)
+            a12 += abs(src[at + np.uint64(12)] - v); a13 += abs(src[at + np.uint64(13)] - v); a14 += abs(src[at + np.uint64(14)] - v); a15 += abs(src[at + np.uint64(15)] - v)
+            b0 += abs(src[bt + np.uint64(0)] - y); b1 += abs(src[bt + np.uint64(1)] - y); b2 += abs(src[bt + np.uint64(2)] - y); b3 += abs(src[bt + np.uint64(3)] - y)
+            b4 += abs(src[bt + np.uint64(4)] - y); b5 += abs(src[bt + np.uint64(5)] - y); b6 += abs(src[bt + np.uint64(6)] - y); b7 += abs(src[bt + np.uint64(7)] - y)
+            b8 += abs(src[bt + np.uint64(8)] - y); b9 += abs(src[bt + np.uint64(9)] - y); b10 += abs(src[bt + np.uint64(10)] - y); b11 += abs(src[bt + np.uint64(11)] - y)
+            b12 += abs(src[bt + np.uint64(12)] - y); b13 += abs(src[bt + np.uint64(13)] - y); b14 += abs(src[bt + np.uint64(14)] - y); b15 += abs(src[bt + np.uint64(15)] - y)
+            at += step
+            bt += step
+        out[np.uint64(0)] = a0; out[np.uint64(1)] = a1; out[np.uint64(2)] = a2; out[np.uint64(3)] = a3
+        out[np.uint64(4)] = a4; out[np.uint64(5)] = a5; out[np.uint64(6)] = a6; out[np.uint64(7)] = a7
+        out[np.uint64(8)] = a8; out[np.uint64(9)] = a9; out[np.uint64(10)] = a10; out[np.uint64(11)] = a11
+        out[np.uint64(12)] = a12; out[np.uint64(13)] = a13; out[np.uint64(14)] = a14; out[np.uint64(15)] = a15
+        out[np.uint64(16)] = b0; out[np.uint64(17)] = b1; out[np.uint64(18)] = b2; out[np.uint64(19)] = b3
+        out[np.uint64(20)] = b4; out[np.uint64(21)] = b5; out[np.uint64(22)] = b6; out[np.uint64(23)] = b7
+        out[np.uint64(24)] = b8; out[np.uint64(25)] = b9; out[np.uint64(26)] = b10; out[np.uint64(27)] = b11
+        out[np.uint64(28)] = b12; out[np.uint64(29)] = b13; out[np.uint64(30)] = b14; out[np.uint64(31)] = b15
+
+    @_jit
+    def _windows_sum(src, stride, lo, hi, count, rows, row0, out):  # pragma: no cover - compiled
+        # sum over a < count of the minimal cost of rows[row0 + a] against the other side's
+        # rows lo[a]..hi[a]; windows of at most 16 rows go two at a time (_lanes16x2).
+        tot = 0.0
+        a = 0
+        while a < count:
+            span = hi[a] - lo[a]
+            if span < 16 and a + 1 < count and hi[a + 1] - lo[a + 1] < 16:
+                _lanes16x2(src, stride, lo[a], rows, row0 + a, lo[a + 1], row0 + a + 1, out)
+                best = np.inf
+                for t in range(span + 1):
+                    best = min(best, out[t])
+                best2 = np.inf
+                for t in range(16, 17 + hi[a + 1] - lo[a + 1]):
+                    best2 = min(best2, out[t])
+                tot += best
+                tot += best2
+                a += 2
+            else:
+                tot += _window_best(src, stride, lo[a], span, rows, row0 + a, out)
+                a += 1
+        return tot
+
+    @_jit
+    def _transpose_rows(xw, off, R, xt, sx):  # pragma: no cover - compiled
+        # xt[l * sx + r] = xw[off + r, l] for r < R (unsigned flat indices: no wraparound checks)
+        L = xw.shape[1]
+        xf = xw.reshape(-1)
+        src = np.uint64(off * L)
+        step = np.uint64(sx)
+        for r in range(R):
+            dst = np.uint64(r)
+            for l in range(L):
+                xt[dst] = xf[src]
+                dst += step
+                src += np.uint64(1)
+
+    @_jit
+    def _registered_lanes_nb(qw, qs, q_rank, q_run, xw, s, offsets, x_rank, x_run, w, m1, m2):  # pragma: no cover
+        # (m1, m2) of distance._registered_core: for each clip, each query row's minimal cost
+        # over its window of clip rows (direction 1), each clip row's over its window of query
+        # rows (direction 2). The other side's rows are transposed (query: once; clip: per
+        # clip) so that one row is compared with 16 consecutive rows at once (_lanes16); the
+        # windows come from one forward walk per direction (_dir_windows).
         P = qw.shape[0]
         L = qw.shape[1]
         n = offsets.shape[0] - 1
+        max_r = 1
+        for k in range(n):
+            max_r = max(max_r, offsets[k + 1] - offsets[k])
+        pad = 16 * ((2 * w + 16) // 16)  # a window's last block may run past the last row
+        sx = max_r + pad
+        sq = P + pad
+        xt = np.zeros(L * sx)
+        qt = np.zeros(L * sq)
+        for l in range(L):
+            for i in range(P):
+                qt[l * sq + i] = qw[i, l]
+        out = np.empty(32)
+        lo1 = np.empty(P, dtype=np.int64)
+        hi1 = np.empty(P, dtype=np.int64)
+        lo2 = np.empty(max_r, dtype=np.int64)
+        hi2 = np.empty(max_r, dtype=np.int64)
         for k in range(n):
             off = offsets[k]
             end = offsets[k + 1]
-            # direction 1: each query row against a window of clip k's rows
-            tot = 0.0
-            for i in range(P):
-                j = _nearest(s, off, end, qs[i])
-                stop = _run_stop(s, j, end)
-                j = j + ((2 * q_rank[i] + 1) * (stop - j)) // (2 * q_run[i])
-                lo = j - w if j - w > off else off
-                hi = j + w if j + w < end - 1 else end - 1
-                best = _row_cost(xw, lo, qw, i, L)
-                for r in range(lo + 1, hi + 1):
-                    c = _row_cost(xw, r, qw, i, L)
-                    if c < best:
-                        best = c
-                tot += best
-            m1[k] = tot / P
-            # direction 2: each clip row against a window of the query's rows
-            tot = 0.0
-            for r in range(off, end):
-                i = _nearest(qs, 0, P, s[r])
-                stop = _run_stop(qs, i, P)
-                i = i + ((2 * x_rank[r] + 1) * (stop - i)) // (2 * x_run[r])
-                lo = i - w if i - w > 0 else 0
-                hi = i + w if i + w < P - 1 else P - 1
-                best = _row_cost(qw, lo, xw, r, L)
-                for q in range(lo + 1, hi + 1):
-                    c = _row_cost(qw, q, xw, r, L)
-                    if c < best:
-                        best = c
-                tot += best
-            m2[k] = tot / (end - off)
+            R = end - off
+            _transpose_rows(xw, off, R, xt, sx)
+            _dir_windows(qs, q_rank, q_run, s, x_rank, x_run, off, end, w, lo1, hi1)
+            _dir_windows(s[off:end], x_rank[off:end], x_run[off:end], qs, q_rank, q_run, 0, P, w, lo2, hi2)
+            m1[k] = _windows_sum(xt, sx, lo1, hi1, P, qw, 0, out) / P
+            m2[k] = _windows_sum(qt, sq, lo2, hi2, R, xw, off, out) / R
         return m1, m2
+
+    _POW10 = np.array([10.0 ** k for k in range(23)])  # exact doubles: 10^0 .. 10^22
+
+    @_jit
+    def _decimals_nb(buf, out, pow10):  # pragma: no cover - compiled
+        # Whitespace-separated decimal numbers ([+-]digits[.digits][(e|E)[+-]digits]) of buf
+        # (uint8) into out; returns the count, or -1 when anything else is there or a number
+        # is outside the exact fast path (then the caller's general parser decides).
+        # Exact: a mantissa m < 2^53 and a power 10^k with |k| <= 22 are both exact doubles,
+        # so m * 10^k or m / 10^-k is one correctly rounded operation: the value strtod (and
+        # np.loadtxt) gives for the token (Clinger's fast path).
+        n = buf.shape[0]
+        count = 0
+        p = 0
+        limit = 1 << 53
+        while True:
+            while p < n and (buf[p] == 32 or buf[p] == 10 or buf[p] == 9 or buf[p] == 13):
+                p += 1
+            if p >= n:
+                return count
+            neg = False
+            if buf[p] == 45 or buf[p] == 43:  # - +
+                neg = buf[p] == 45
+                p += 1
+            m = 0
+            digits = 0
+            frac = 0
+            while p < n and 48 <= buf[p] <= 57:
+                m = m * 10 + (buf[p] - 48)
+                digits += 1
+                if m >= limit:
+                    return -1
+                p += 1
+            if p < n and buf[p] == 46:  # .
+                p += 1
+                while p < n and 48 <= buf[p] <= 57:
+                    m = m * 10 + (buf[p] - 48)
+                    digits += 1
+                    frac += 1
+                    if m >= limit:
+                        return -1
+                    p += 1
+            if digits == 0:
+                return -1
+            e = 0
+            if p < n and (buf[p] == 101 or buf[p] == 69):  # e E
+                p += 1
+                eneg = False
+                if p < n and (buf[p] == 45 or buf[p] == 43):
+                    eneg = buf[p] == 45
+                    p += 1
+                ed = 0
+                while p < n and 48 <= buf[p] <= 57:
+                    e = e * 10 + (buf[p] - 48)
+                    ed += 1
+                    if ed > 4:
+                        return -1
+                    p += 1
+                if ed == 0:
+                    return -1
+                if eneg:
+                    e = -e
+            if p < n and not (buf[p] == 32 or buf[p] == 10 or buf[p] == 9 or buf[p] == 13):
+                return -1  # a token that is not a plain decimal
+            k = e - frac
+            v = float(m)
+            if m != 0:
+                if 0 <= k <= 22:
+                    v = v * pow10[k]
+                elif -22 <= k < 0:
+                    v = v / pow10[-k]
+                else:
+                    return -1
+            out[count] = -v if neg else v
+            count += 1
+
+    @_jit
+    def _axis_matrix(code, c, s):  # pragma: no cover - compiled
+        # readers/kinematics.axis_rotations for one angle (code 0/1/2 = x/y/z): 9 entries, row-major
+        if code == 0:
+            return 1.0, 0.0, 0.0, 0.0, c, -s, 0.0, s, c
+        if code == 1:
+            return c, 0.0, s, 0.0, 1.0, 0.0, -s, 0.0, c
+        return c, -s, 0.0, s, c, 0.0, 0.0, 0.0, 1.0
+
+    @_jit
+    def _matmul3(a, b):  # pragma: no cover - compiled
+        # a @ b (9-tuples, row-major), each entry (a0 b0 + a1 b1) + a2 b2: np.einsum's order, no FMA
+        return ((a[0] * b[0] + a[1] * b[3]) + a[2] * b[6], (a[0] * b[1] + a[1] * b[4]) + a[2] * b[7],
+                (a[0] * b[2] + a[1] * b[5]) + a[2] * b[8], (a[3] * b[0] + a[4] * b[3]) + a[5] * b[6],
+                (a[3] * b[1] + a[4] * b[4]) + a[5] * b[7], (a[3] * b[2] + a[4] * b[5]) + a[5] * b[8],
+                (a[6] * b[0] + a[7] * b[3]) + a[8] * b[6], (a[6] * b[1] + a[7] * b[4]) + a[8] * b[7],
+                (a[6] * b[2] + a[7] * b[5]) + a[8] * b[8])
+
+    @_jit
+    def _bvh_fk_nb(values, parents, offsets, pos_cols, rot_slot, n_axes, axis_codes, cos, sin, out):  # pragma: no cover
+        # readers/bvh.py _local_transforms + kinematics.forward_kinematics, frame by frame, with
+        # the same operations in the same order (cos / sin come from numpy: bit-identical).
+        # out: [F, J, 3] world positions in file units.
+        F = values.shape[0]
+        J = parents.shape[0]
+        world = np.empty((J, 9))
+        has_world = np.zeros(J, dtype=np.bool_)
+        for n in range(F):
+            for j in range(J):
+                o0 = values[n, pos_cols[j, 0]] if pos_cols[j, 0] >= 0 else offsets[j, 0]
+                o1 = values[n, pos_cols[j, 1]] if pos_cols[j, 1] >= 0 else offsets[j, 1]
+                o2 = values[n, pos_cols[j, 2]] if pos_cols[j, 2] >= 0 else offsets[j, 2]
+                r = rot_slot[j]
+                loc = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
+                if r >= 0:
+                    loc = _axis_matrix(axis_codes[r, 0], cos[r, 0, n], sin[r, 0, n])
+                    for a in range(1, n_axes[r]):
+                        loc = _matmul3(loc, _axis_matrix(axis_codes[r, a], cos[r, a, n], sin[r, a, n]))
+                p = parents[j]
+                if p < 0 or not has_world[p]:
+                    if p < 0:
+                        out[n, j, 0] = o0
+                        out[n, j, 1] = o1
+                        out[n, j, 2] = o2
+                    else:  # no rotation anywhere above: a plain translation
+                        out[n, j, 0] = out[n, p, 0] + o0
+                        out[n, j, 1] = out[n, p, 1] + o1
+                        out[n, j, 2] = out[n, p, 2] + o2
+                    wj = loc
+                    has_world[j] = r >= 0
+                else:
+                    pw = (world[p, 0], world[p, 1], world[p, 2], world[p, 3], world[p, 4], world[p, 5],
+                          world[p, 6], world[p, 7], world[p, 8])
+                    out[n, j, 0] = out[n, p, 0] + ((pw[0] * o0 + pw[1] * o1) + pw[2] * o2)
+                    out[n, j, 1] = out[n, p, 1] + ((pw[3] * o0 + pw[4] * o1) + pw[5] * o2)
+                    out[n, j, 2] = out[n, p, 2] + ((pw[6] * o0 + pw[7] * o1) + pw[8] * o2)
+                    wj = _matmul3(pw, loc) if r >= 0 else pw
+                    has_world[j] = True
+                for a in range(9):
+                    world[j, a] = wj[a]
+        return out
 
     @_jit_sum
     def _canonical_nb(q, x, out):  # pragma: no cover - compiled
@@ -312,17 +531,58 @@ def pair_statistics(p: np.ndarray, vel: np.ndarray, acc: np.ndarray, pairs: np.n
                                np.ascontiguousarray(pairs, dtype=np.int64), out)
 
 
+def _slp_compile(dispatcher, args) -> None:
+    """Compile `dispatcher` for `args` with LLVM's SLP vectoriser on (numba leaves it off by
+    default, config.SLP_VECTORIZE): the band kernel's 24 independent per-lane sums are
+    straight-line code, which only the SLP vectoriser turns into vector operations (~3x).
+    Under numba's global compiler lock, so no other compilation sees the switch; a compiled or
+    cached signature is used as it is."""
+    from numba.core.compiler_lock import global_compiler_lock
+
+    if dispatcher.signatures:
+        return
+    with global_compiler_lock:
+        if dispatcher.signatures:
+            return
+        old = _nconfig.SLP_VECTORIZE
+        _nconfig.SLP_VECTORIZE = 1
+        try:
+            dispatcher.compile(tuple(_numba.typeof(a) for a in args))
+        finally:
+            _nconfig.SLP_VECTORIZE = old
+
+
 def registered_costs(qw, qs, q_rank, q_run, xw, s, offsets, x_rank, x_run, window: int):
     """(m1 [N], m2 [N]) of distance._registered_core (want_args=False) for float64 rows."""
     n = offsets.shape[0] - 1
-    m1 = np.empty(n)
-    m2 = np.empty(n)
     f64 = np.float64
-    return _registered_nb(np.ascontiguousarray(qw, dtype=f64), np.ascontiguousarray(qs, dtype=f64),
-                          np.ascontiguousarray(q_rank, dtype=np.int64), np.ascontiguousarray(q_run, dtype=np.int64),
-                          np.ascontiguousarray(xw, dtype=f64), np.ascontiguousarray(s, dtype=f64),
-                          np.ascontiguousarray(offsets, dtype=np.int64), np.ascontiguousarray(x_rank, dtype=np.int64),
-                          np.ascontiguousarray(x_run, dtype=np.int64), int(window), m1, m2)
+    args = (np.ascontiguousarray(qw, dtype=f64), np.ascontiguousarray(qs, dtype=f64),
+            np.ascontiguousarray(q_rank, dtype=np.int64), np.ascontiguousarray(q_run, dtype=np.int64),
+            np.ascontiguousarray(xw, dtype=f64), np.ascontiguousarray(s, dtype=f64),
+            np.ascontiguousarray(offsets, dtype=np.int64), np.ascontiguousarray(x_rank, dtype=np.int64),
+            np.ascontiguousarray(x_run, dtype=np.int64), int(window), np.empty(n), np.empty(n))
+    _slp_compile(_registered_lanes_nb, args)
+    return _registered_lanes_nb(*args)
+
+
+def parse_decimals(data: bytes) -> np.ndarray | None:
+    """The whitespace-separated numbers of `data` (float64, token order), exactly as np.loadtxt
+    / float() read them, or None when `data` holds anything but plain decimals within the exact
+    fast path (see _decimals_nb): the caller's general parser handles those."""
+    buf = np.frombuffer(data, dtype=np.uint8)
+    out = np.empty(buf.size // 2 + 1)
+    k = _decimals_nb(buf, out, _POW10)
+    return None if k < 0 else out[:k]
+
+
+def bvh_forward_kinematics(values, parents, offsets, pos_cols, rot_slot, n_axes, axis_codes, cos, sin):
+    """World positions [F, J, 3] (file units) of a BVH block: see readers/bvh.py _fk_compiled."""
+    out = np.empty((values.shape[0], len(parents), 3))
+    return _bvh_fk_nb(np.ascontiguousarray(values, dtype=np.float64), np.asarray(parents, dtype=np.int64),
+                      np.ascontiguousarray(offsets, dtype=np.float64), np.ascontiguousarray(pos_cols, dtype=np.int64),
+                      np.asarray(rot_slot, dtype=np.int64), np.asarray(n_axes, dtype=np.int64),
+                      np.ascontiguousarray(axis_codes, dtype=np.int64), np.ascontiguousarray(cos, dtype=np.float64),
+                      np.ascontiguousarray(sin, dtype=np.float64), out)
 
 
 def canonical_l1(q: np.ndarray, x: np.ndarray) -> np.ndarray:
