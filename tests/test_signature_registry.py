@@ -123,7 +123,7 @@ def test_a_registered_configuration_is_indexed_stored_and_ranked(probe, trc_clip
     for label, shortlist in (("exact", None), ("coarse", 2)):
         with TestPipeline() as p:
             ranked = (p | beam.Create([mt.read_motion(str(trc_clips / "k3.trc"))]) | mt.MotionsToQueries()
-                      | mt.RankQueries(files, 5, normalization=norm, config=PROBE_RANK, top_k=2,
+                      | mt.RankQueries(mt.IndexTable.from_files(files, normalization=norm), config=PROBE_RANK, top_k=2,
                                        index_token=f"{stage}-{label}", shortlist=shortlist))
             top = ranked | beam.Filter(lambda kr: kr[0] == "result" and kr[1]["rank"] == 1) | beam.Map(
                 lambda kr: (kr[1]["clip_path"].rsplit("/", 1)[-1], kr[1]["distance"], kr[1]["config"]))
