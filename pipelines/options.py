@@ -18,6 +18,13 @@ import argparse
 
 from apache_beam.options.pipeline_options import PipelineOptions
 
+
+def retrieval_config_names() -> list[str]:
+    """The named retrieval configurations (transforms/retrieval.py), "default" first."""
+    from ..transforms.retrieval import RETRIEVAL_CONFIGS
+
+    return sorted(RETRIEVAL_CONFIGS, key=lambda name: (name != "default", name))
+
 __all__ = ["JobOptions", "IndexOptions", "QueryOptions", "EvaluateOptions", "FitWeightsOptions", "SampleOptions",
            "JOBS", "BEAM_JOBS", "BVH_UNITS", "BothSpellings", "add_limits", "add_verbose", "limits_of", "reader_options_of"]
 
@@ -147,7 +154,7 @@ def _add_query_args(parser, evaluate: bool) -> None:
         parser.add_argument("--shortlist", type=int, nargs="?", const=DEFAULT_SHORTLIST, default=None, metavar="K",
                             help="coarse stage: exact distances only on the K clips (per shard) nearest by the coarse vectors "
                                  f"(K omitted: {DEFAULT_SHORTLIST}); default: exact search on every clip")
-    parser.add_argument("--config", default="default", choices=["default", "paper"], help="retrieval configuration (default: %(default)s)")
+    parser.add_argument("--config", default="default", choices=retrieval_config_names(), help="retrieval configuration (default: %(default)s)")
     parser.add_argument("--weights", metavar="FILE", help="feature weights JSON from `fit-weights`")
     parser.add_argument("--metric", default="auto", choices=["auto", "none"], help="auto: the index's learned metric when it has one; none: without it")
     parser.add_argument("--labels", metavar="CSV", required=evaluate, help="labels CSV for the queries (path,label[,performer][,source])")
@@ -194,7 +201,7 @@ class FitWeightsOptions(JobOptions):
         parser.add_argument("--index", required=True, metavar="DIR")
         parser.add_argument("--labels", required=True, metavar="CSV", help="labels CSV with label and performer columns")
         parser.add_argument("--output", required=True, metavar="FILE", help="weights JSON")
-        parser.add_argument("--config", default="default", choices=["default", "paper"])
+        parser.add_argument("--config", default="default", choices=retrieval_config_names())
         add_verbose(parser)
 
 
