@@ -24,6 +24,7 @@ from mocap_retrieval.transforms.motion import Limits
 from mocap_retrieval.transforms.rows import parse_labels
 
 from ..transforms import tables
+from ..transforms.staged import write_normalization  # noqa: F401 - the job calls it (tests patch it here)
 
 __all__ = ["IndexJob", "run_index", "load_labels", "read_existing_rows", "commit_index_generation", "check_inputs",
            "deletion_check", "DEFAULT_MAX_DELETE_FRACTION"]
@@ -130,31 +131,6 @@ def build_index_pipeline(p: beam.Pipeline, job: IndexJob, generation: str, exist
         rows = p | "Index" >> IndexMotionFiles(job.inputs, labels, job.limits, job.reader_options, indexed_at, allow_empty=job.allow_empty)
     rows | "Write" >> WriteIndexTables(tables.staging_dir(job.output, generation), num_shards=job.num_shards, generation=generation)
     return rows
-
-
-def write_normalization(stage: str, generation: str, metric: str = "none") -> dict:
-    """Per-feature scales (and the generic->canonical calibration) of the staged signature
-    table, written beside it as normalization-<generation>.json; committed with the table.
-    metric="auto": also the learned metric (transforms/metric.py) on the table's labelled rows,
-    as metric-<generation>.npz, when the labels cover enough classes."""
-    import json
-
-    from mocap_retrieval.transforms.normalization import normalization_from_tables
-
-    files = tables.list_paths(FileSystems.join(stage, "signatures-*.parquet"))
-    norm = normalization_from_tables(files, open_file=FileSystems.open)
-    norm["generation"] = generation
-    if metric == "auto":
-        from mocap_retrieval.transforms.metric import fit_metric_from_tables, metric_path, save_metric
-
-        fitted, why = fit_metric_from_tables(files, FileSystems.open, norm)
-        if why:
-            norm["metric"] = why
-        if fitted is not None:
-            save_metric(fitted, metric_path(stage, generation), generation)
-    tables.write_durable(FileSystems.join(stage, f"normalization-{generation}.json"),
-                         json.dumps(norm, indent=1, sort_keys=True).encode("utf-8"))
-    return norm
 
 
 def _container_counts(files: list[str]) -> dict[str, int]:

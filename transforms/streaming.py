@@ -44,6 +44,7 @@ from apache_beam.metrics import Metrics
 from apache_beam.transforms import userstate, window
 
 from . import tables
+from .staged import write_normalization
 from .index import ERROR, SIBLING_SUFFIXES, SIGNATURE, ExpandClips, IndexClips
 from .matching import FileInfo, iter_matches
 from .motion import Limits, MotionError
@@ -396,8 +397,6 @@ def commit_window(directory: str, items: Sequence[tuple[str, object]], window_en
     new generation through `transforms.tables.commit_tables` (nothing is written when the window
     changes nothing and a table exists). metric="auto": also fit the learned metric on the
     table's labelled rows, as the batch `index --labels` does. Returns a summary."""
-    from mocap_retrieval.pipelines.index import write_normalization
-
     merged, stats = merge_window(_read_committed(directory), items)
     if not stats["changed"] and tables.read_manifest(directory) is not None:
         return dict(stats, generation=None)
