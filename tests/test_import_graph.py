@@ -77,3 +77,20 @@ def test_no_import_circles():
     mods = _modules()
     assert "mocap_retrieval.transforms.distance" in mods
     assert _cycles(_graph(mods)) == []
+
+
+def test_layers_import_downwards_only():
+    """schemas/ imports nothing of the package above it; transforms/ never imports pipelines/."""
+    graph = _graph(_modules())
+    up = {mod: sorted(d for d in deps if d.startswith("mocap_retrieval.pipelines"))
+          for mod, deps in graph.items() if mod.startswith("mocap_retrieval.transforms")}
+    assert {m: d for m, d in up.items() if d} == {}
+    schema_up = {mod: sorted(d for d in deps if not d.startswith("mocap_retrieval.schemas"))
+                 for mod, deps in graph.items() if mod.startswith("mocap_retrieval.schemas")}
+    assert {m: d for m, d in schema_up.items() if d} == {}
+
+
+def test_no_module_over_the_size_bound():
+    """One concept per module: none of the package's modules grows past ~700 lines."""
+    sizes = {mod: len(path.read_text().splitlines()) for mod, path in _modules().items()}
+    assert {m: n for m, n in sizes.items() if n > 720} == {}
