@@ -32,6 +32,7 @@ from .matching import (  # noqa: F401
 )
 from .motion import Limits, MotionError
 from .readers import format_for_name, is_archive_name, read_motion_bytes
+from .readers.formats import SIBLING_SUFFIXES, needs_siblings
 from .rows import LabelInfo, Provenance, content_hash, error_row, index_options, lookup_label, signature_row
 from .signature import SIGNATURE_FORMAT_VERSION
 
@@ -55,8 +56,6 @@ __all__ = [
 SIGNATURE = "signature"
 ERROR = "error"
 NAMESPACE = "mocap_retrieval.index"
-# Files a clip reader may need beside it; inside archives they travel with the member.
-SIBLING_SUFFIXES = (".asf", ".urdf")
 OPEN_ARCHIVES = 4  # archives a clip worker keeps open for members read by reference
 
 log = logging.getLogger(__name__)
@@ -168,7 +167,8 @@ class _ExpandClipsFn(beam.DoFn):
 
 
 def _wants_siblings(name: str) -> bool:
-    return format_for_name(name) in ("amc", "deepmimic")
+    # Inside archives the files a reader may need beside a clip travel with the member.
+    return needs_siblings(name)
 
 
 def _archive_siblings(opener) -> Iterable[tuple[str, bytes]]:

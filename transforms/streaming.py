@@ -45,10 +45,10 @@ from apache_beam.transforms import userstate, window
 
 from . import tables
 from .staged import write_normalization
-from .index import ERROR, SIBLING_SUFFIXES, SIGNATURE, ExpandClips, IndexClips
+from .index import ERROR, SIGNATURE, ExpandClips, IndexClips
 from .matching import FileInfo, iter_matches
 from .motion import Limits, MotionError
-from .readers import format_for_name
+from .readers.formats import SIBLING_SUFFIXES, needs_siblings
 from .signature import SIGNATURE_FORMAT_VERSION
 
 __all__ = [
@@ -151,7 +151,7 @@ def snapshot_events(previous: dict[str, tuple[int, float]], files: Sequence[File
     changed = {p for p, f in now.items() if previous.get(p) not in ((f.size, f.mtime), SEEN)}
     dirs = {posixpath.dirname(p) for p in changed if p.lower().endswith(SIBLING_SUFFIXES)}
     if dirs:
-        changed |= {p for p in now if posixpath.dirname(p) in dirs and format_for_name(p) in ("amc", "deepmimic")}
+        changed |= {p for p in now if posixpath.dirname(p) in dirs and needs_siblings(p)}
     events += [FileEvent(UPSERT, p, poll_time, now[p]) for p in sorted(changed)]
     return events
 
