@@ -103,11 +103,12 @@ class _ExpandClipsFn(beam.DoFn):
 
     def process(self, f: FileInfo):
         self.files.inc()
-        from .readers import is_video_name
+        # Which query files are one query as they are: the query modalities' home decides.
+        from .query_reader import is_whole_file_query
 
         if f.problem is not None:
             yield (ERROR, error_row(_provenance(f), "match", MotionError(*f.problem), self._now()))
-        elif self.query_mode and is_video_name(f.path):
+        elif self.query_mode and is_whole_file_query(f.path):
             yield ClipTask(source_path=f.path, container=f)
         elif is_archive_name(f.path):
             self.archives.inc()
@@ -127,10 +128,10 @@ class _ExpandClipsFn(beam.DoFn):
             self.limits.check("archive bytes", f.size, f_limit)
             data = _read_file(f.path, f_limit)
             f = dataclasses.replace(f, sha256=hashlib.sha256(data).hexdigest())
-            if self.query_mode and f.path.lower().endswith(".zip"):
-                from .query_reader import is_keypoint_zip
+            if self.query_mode:
+                from .query_reader import is_whole_archive_query
 
-                if is_keypoint_zip(data):  # OpenPose frames: the whole archive is one query
+                if is_whole_archive_query(f.path, data):  # e.g. OpenPose frames: one query
                     yield ClipTask(source_path=f.path, container=f, data=data)
                     return
             if not archives.is_gzip_archive(data):

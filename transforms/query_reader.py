@@ -24,7 +24,7 @@ import numpy as np
 from .motion import Limits, Motion, MotionError
 from .readers import is_video_name, read_motion_bytes
 
-__all__ = ["QueryMotionReader", "is_query_name"]
+__all__ = ["QueryMotionReader", "is_query_name", "is_whole_file_query", "is_whole_archive_query"]
 
 
 def _is_keypoint_npz(data: bytes) -> bool:
@@ -43,6 +43,16 @@ def is_keypoint_zip(data: bytes) -> bool:
     except Exception:
         return False
     return bool(names) and all(n.lower().endswith(".json") for n in names)
+
+
+def is_whole_file_query(name: str) -> bool:
+    """A query file that is one query as it is, never expanded (a video)."""
+    return is_video_name(name)
+
+
+def is_whole_archive_query(name: str, data: bytes) -> bool:
+    """An archive that is ONE query, not a folder of clips (OpenPose JSON frames in a zip)."""
+    return name.lower().endswith(".zip") and is_keypoint_zip(data)
 
 
 def is_query_name(name: str) -> bool:
