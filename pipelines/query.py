@@ -60,13 +60,13 @@ def load_weights(path: str | None, config):
     return cfg.with_weights(*check_weights_file(data, cfg))  # finite, bounded, not all zero
 
 
-def build_query_pipeline(p: beam.Pipeline, job: QueryJob, generation: str):
+def build_query_pipeline(p: beam.Pipeline, job: QueryJob, generation: str, table: IndexTable | None = None):
     from mocap_retrieval.schemas import ERROR_SCHEMA, RESULT_SCHEMA, schema_with_metadata
 
     # One read of _table.json: the files, their row count, the normalization and the metric all
     # come from the same generation (a commit in between cannot mix two); a worker that finds
     # that generation deleted (two commits during the query) ranks against the current one.
-    table = IndexTable(job.index)
+    table = table or IndexTable(job.index)
     config = load_weights(job.weights, job.config)
     if job.metric not in ("auto", "none"):
         raise ValueError(f"metric must be 'auto' or 'none', not {job.metric!r}")
@@ -104,14 +104,14 @@ def build_query_pipeline(p: beam.Pipeline, job: QueryJob, generation: str):
     return ranked
 
 
-def run_query(job: QueryJob, pipeline_options: PipelineOptions | None = None) -> dict:
+def run_query(job: QueryJob, pipeline_options: PipelineOptions | None = None, table: IndexTable | None = None) -> dict:
     if not FileSystems.exists(job.output):
         FileSystems.mkdirs(job.output)
     generation = tables.new_generation()
     options = pipeline_options or PipelineOptions()
     start = time.perf_counter()
     with beam.Pipeline(options=options) as p:
-        build_query_pipeline(p, job, generation)
+        build_query_pipeline(p, job, generation, table)
     manifest = tables.commit_tables(job.output, generation, extra={"index": job.index, "config": job.config}, table_names=QUERY_TABLES)
     results = tables.read_table(job.output, "results")
     errors = tables.read_table(job.output, "errors")
@@ -127,22 +127,6 @@ def run_query(job: QueryJob, pipeline_options: PipelineOptions | None = None) ->
     }
 
 
-def print_top(results_table, n: int = 5, out=None) -> None:
-    """A readable top-n per query (the sample job prints this)."""
-    import sys
-
-    out = out or sys.stdout
-    rows = sorted(results_table.to_pylist(), key=lambda r: (r["query_path"], r["rank"]))
-    current = None
-    for r in rows:
-        if r["rank"] > n:
-            continue
-        if r["query_path"] != current:
-            current = r["query_path"]
-            out.write(f"\nquery {current}" + (f"  [{r['query_label']}]" if r["query_label"] else "") + "\n")
-        out.write(f"  {r['rank']:2d}. {r['distance']:9.3f}  {r['clip_label'] or '-':<20s} {r['clip_path']}\n")
-
-
 def run_evaluate(job: QueryJob, pipeline_options: PipelineOptions | None = None) -> dict:
     """Rank the whole index for every labelled query, then metrics.json and report.html."""
     from mocap_retrieval.transforms.metrics import evaluate_rankings
@@ -151,9 +135,15 @@ def run_evaluate(job: QueryJob, pipeline_options: PipelineOptions | None = None)
     if not job.labels:
         raise ValueError("evaluate needs --labels")
     job = QueryJob(**{**job.__dict__, "top_k": None})  # AP needs the whole ranking
-    summary = run_query(job, pipeline_options)
+    # The clips' labels and sources come from the generation the queries are ranked against,
+    # read before the query runs (a commit during it cannot give them another generation's).
+    table = IndexTable(job.index)
+    from mocap_retrieval.transforms.store import read_tables
+
+    index = read_tables(table.signature_files, FileSystems.open, configs=()).select(
+        ["clip_id", "source_path", "label", "dataset"]).to_pylist()
+    summary = run_query(job, pipeline_options, table)
     results = tables.read_table(job.output, "results").to_pylist()
-    index = tables.read_table(job.index, "signatures").select(["clip_id", "source_path", "label", "dataset"]).to_pylist()
     labels = load_labels(job.labels) or {}
     by_query: dict[str, list[dict]] = {}
     for r in sorted(results, key=lambda r: (r["query_path"], r["rank"])):
@@ -182,7 +172,7 @@ def run_evaluate(job: QueryJob, pipeline_options: PipelineOptions | None = None)
     metrics["query_errors"] = summary["errors"]
     from mocap_retrieval.transforms.metric import leak_warning, leaky_queries
 
-    used_metric = job.metric == "auto" and tables.read_metric(job.index) is not None
+    used_metric = job.metric == "auto" and table.metric is not None
     leaky = leaky_queries(queries, [r["source_path"] for r in index if r["label"]]) if used_metric else []
     warning = leak_warning(len(leaky), len(queries))
     metrics["warnings"] = [warning] if warning else []
