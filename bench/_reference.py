@@ -1,4 +1,4 @@
-"""A faithful numpy implementation of the motion signature (METHOD.md section 2), the speed
+"""A faithful numpy implementation of the motion signature (README, The method 2), the speed
 reference of bench/signature_speed.py (not part of the package).
 
 It is the method as specified, vectorised the obvious way: float64 throughout, the seven curves

@@ -10,7 +10,7 @@ index only (`fit_normalization`). The queries are A's rendered videos
 were rendered from (manifest column ``source_clip``) as queries, so the modality gap is visible;
 for reference also every labelled clip of A (the P1 protocol).
 
-Score: METHOD.md section 4 AP over the complete ranking of the index, macro MAP = mean over
+Score: README, The method 4 AP over the complete ranking of the index, macro MAP = mean over
 classes of the class MAP, per fold, then averaged over the three folds (with one video per class,
 actor and view, that equals the macro MAP pooled over folds). A query without a usable
 signature counts as AP 0. Both retrieval configurations, "paper" and "default", with the

@@ -41,7 +41,7 @@ LAYOUTS = ("registered", "canonical")
 
 @dataclass(frozen=True)
 class SignatureConfig:
-    """How a motion becomes a signature (METHOD.md section 2; transforms/signature.py).
+    """How a motion becomes a signature (README, The method 2; transforms/signature.py).
 
     Args:
       name: the configuration's name (also the prefix of its table columns).

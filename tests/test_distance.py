@@ -28,7 +28,7 @@ from mocap_retrieval.transforms.retrieval import (
 from mocap_retrieval.transforms.signature import N_FEATURES, SIGNATURE_FORMAT_VERSION, Signature
 
 
-# ---------------------------------------------------------------- naive reference (METHOD.md 3)
+# ---------------------------------------------------------------- naive reference (README, The method 3)
 
 
 def naive_distance(q, k, weights, scale, window=7, histogram=True, registration=True):

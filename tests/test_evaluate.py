@@ -13,7 +13,7 @@ from mocap_retrieval.pipelines.cli import main as cli_main
 
 
 def hand_ap(labels_in_rank_order, label):
-    """METHOD.md section 4: AP = (1/R) sum_j I_j R_j / j over the whole ranking."""
+    """README, The method 4: AP = (1/R) sum_j I_j R_j / j over the whole ranking."""
     rel = [lab == label for lab in labels_in_rank_order]
     R = sum(rel)
     if R == 0:

@@ -1,4 +1,4 @@
-"""Retrieval metrics (METHOD.md section 4), with hand-computed examples."""
+"""Retrieval metrics (README, The method 4), with hand-computed examples."""
 
 import json
 

@@ -1,4 +1,4 @@
-"""Distance between motion signatures (METHOD.md section 3) and ranking (Beam-free, numpy only).
+"""Distance between motion signatures (README, The method 3) and ranking (Beam-free, numpy only).
 
     D(S, S') = sum_l W[l] * D_F(S, S', l),   l = 1..22 (index 0..21 here)
 
@@ -657,7 +657,7 @@ def signature_distance(
     registration: bool = True,
     mirror: bool = False,
 ) -> float:
-    """D(q, k) of METHOD.md section 3 (one pair; see `distances` for many)."""
+    """D(q, k) of README, The method 3 (one pair; see `distances` for many)."""
     packed = PackedSignatures.from_signatures([k])
     return float(
         distances(q, packed, weights=weights, scale=scale, window=window, histogram=histogram,

@@ -1,4 +1,4 @@
-"""Retrieval metrics as in the paper (METHOD.md section 4), Beam-free (numpy only).
+"""Retrieval metrics as in the paper (README, The method 4), Beam-free (numpy only).
 
 For one query with a ranking of index clips (best first):
 

@@ -308,7 +308,7 @@ def render_report(metrics: Mapping, title: str = "Retrieval report", *, worst: i
         if len(ex) > 200:
             parts.append(f'<p class="muted">… and {len(ex) - 200} more (see metrics.json)</p>')
     parts.append('<p class="muted" style="margin-top:28px">AP = (1/R) Σ I<sub>j</sub> R<sub>j</sub>/j over the whole '
-                 "ranking (METHOD.md section 4); macro MAP averages the class MAPs; PR curves are 11-point "
+                 "ranking (README, The method 4); macro MAP averages the class MAPs; PR curves are 11-point "
                  "interpolated.</p>")
     parts.append("</body></html>")
     return "\n".join(parts)

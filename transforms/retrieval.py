@@ -1,6 +1,6 @@
 """Retrieval configurations, the index they apply to, and ranking (Beam-free, numpy only).
 
-- Weights: `PAPER_WEIGHTS` (METHOD.md as written: all 1) and `DEFAULT_WEIGHTS` (FINDINGS.md's
+- Weights: `PAPER_WEIGHTS` (README, The method 5: all 1) and `DEFAULT_WEIGHTS` (FINDINGS.md's
   coordinate search, to be re-fitted by `fit-weights`, transforms/weights.py).
 - `RetrievalConfig`: how a query is scored (which signature configuration, weights, window,
   histogram, registration, mirror, and a fallback signature configuration with its calibration);
@@ -147,7 +147,7 @@ class RetrievalConfig:
 RETRIEVAL_CONFIGS: dict[str, RetrievalConfig] = {
     "paper": RetrievalConfig(
         "paper", signature="paper", weights=PAPER_WEIGHTS, window=7, histogram=True, registration=True,
-        notes="METHOD.md section 3 as written: D_H + 21 features, registration w = 7, all weights 1, std scale",
+        notes="README, The method 3 as written: D_H + 21 features, registration w = 7, all weights 1, std scale",
     ),
     "default": RetrievalConfig(
         "default", signature="canonical", weights=DEFAULT_WEIGHTS, window=0, histogram=False, registration=False,

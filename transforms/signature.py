@@ -1,4 +1,4 @@
-"""The motion signature of METHOD.md section 2 (Beam-free, numpy/scipy).
+"""The motion signature of README, The method 2 (Beam-free, numpy/scipy).
 
     compute_signature(motion, config="default")  -> Signature
     compute_signatures(motion, configs)          -> {config name: Signature | MotionError}
