@@ -34,7 +34,7 @@ import numpy as np
 from apache_beam.metrics import Metrics
 
 from ..schemas.signatures import config_names
-from .retrieval import RetrievalIndex, clip_distances, resolve_config
+from .retrieval import clip_distances, resolve_config
 from .index import ERROR, SIGNATURE, IndexMotionFiles
 from .motion import MotionError
 from .rows import Provenance, error_row, signature_from_row
