@@ -35,7 +35,7 @@ import numpy as np
 from apache_beam.metrics import Metrics
 
 from ..schemas.signatures import config_names
-from .retrieval import RetrievalIndex, clip_distances, resolve_config
+from .retrieval import clip_distances, resolve_config
 from .index import ERROR, SIGNATURE, IndexMotionFiles
 from .index_table import IndexTable, load_stored
 from .motion import MotionError
