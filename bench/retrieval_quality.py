@@ -283,7 +283,7 @@ def nested_fit(sigs, planes, data: Data, idx, cfg, grid, rounds):
 
 
 def run_final(data: Data, nested: bool, grid, rounds, log=print, full=False, mirror=False, paper=True,
-              use_metric=True, noise=None):
+              use_metric=True, noise=None, only=None):
     """mirror: also the default config with `mirror` toggled (RetrievalConfig.mirror), with
     DEFAULT_WEIGHTS and with the SAME nested weights per fold as the shipped setting (the weight
     fit itself scores without mirror); paper=False skips the paper config."""
@@ -319,9 +319,13 @@ def run_final(data: Data, nested: bool, grid, rounds, log=print, full=False, mir
     table = []
     for proto, folds_fn, pooled in (("(a) P1 HDM05 LOAO", folds_p1, False), ("(b) P2 cross-source LOPO", folds_p2, True)):
         for cname, wname, cfg in variants:
+            if cfg == "metric+noise" and noise is not None:
+                wname = f"nested, noise w {noise.weight:g}"
             if isinstance(cfg, str) and not cfg.startswith("metric") and (not nested or planes is None):
                 continue
             if cfg == "metric+noise" and (not use_metric or noise is None):
+                continue
+            if only is not None and cfg not in only:
                 continue
             if cfg == "metric" and not use_metric:
                 continue
@@ -519,7 +523,8 @@ def _noise(args):
     from mocap_retrieval.transforms.degrade import NoiseOptions
     from mocap_retrieval.transforms.metric import DEFAULT_NOISE
 
-    return DEFAULT_NOISE or NoiseOptions()
+    n = DEFAULT_NOISE or NoiseOptions()
+    return n if args.noise_weight is None else NoiseOptions(**{**n.__dict__, "weight": args.noise_weight})
 
 
 def main(argv=None):
@@ -536,6 +541,8 @@ def main(argv=None):
     ap.add_argument("--no-metric", action="store_true", help="skip the learned metric (transforms/metric.py)")
     ap.add_argument("--noise", action="store_true",
                     help="also the metric with the index job's degraded-view noise term (metric.DEFAULT_NOISE)")
+    ap.add_argument("--noise-weight", type=float, default=None, help="with --noise: that weight instead")
+    ap.add_argument("--noise-only", action="store_true", help="with --noise: only the noise-term rows")
     ap.add_argument("--metric-dev", action="store_true",
                     help="the development-half grid that fixed the metric's hyper-parameters (split A only)")
     args = ap.parse_args(argv)
@@ -560,7 +567,8 @@ def main(argv=None):
         print_experiments(rows)
     else:
         table = run_final(data, not args.no_nested, DEFAULT_GRID, args.rounds, full=args.full, mirror=args.mirror,
-                          paper=not args.no_paper, use_metric=not args.no_metric, noise=_noise(args))
+                          paper=not args.no_paper, use_metric=not args.no_metric, noise=_noise(args),
+                          only=("metric+noise",) if args.noise_only else None)
         print_table(table)
     print(f"\ntotal {time.perf_counter() - t:.0f} s")
 

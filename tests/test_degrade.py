@@ -81,7 +81,7 @@ def test_noise_fit_is_deterministic_recorded_and_changes_the_metric(table):
         np.testing.assert_array_equal(v, b.arrays()[k])
     assert a.checksum() == b.checksum() != plain.checksum()
     info = a.info["noise"]
-    assert info["clips"] == 8 and info["unreadable"] == 0 and info["pairs"] == 16 and info["weight"] == 1.0
+    assert info["clips"] == 8 and info["unreadable"] == 0 and info["pairs"] == 16 and info["weight"] == opts.weight
     assert a.info["n_noise_pairs"] == 16 and "noise" not in plain.info
     # stored and loaded with its noise record
     back = metric_from_bytes(metric_bytes(a, "g1"), expect_generation="g1")

@@ -40,13 +40,15 @@ SWAP = (0, 1, 2, 3, 7, 8, 9, 4, 5, 6, 13, 14, 15, 10, 11, 12)
 @dataclass(frozen=True)
 class NoiseOptions:
     """The degraded-view noise term of the metric fit. max_clips bounds the work (clips read
-    back from their source_path, n_views signatures each: about 20-60 ms per clip on one core);
-    weight: the noise covariance's weight next to the within-class one."""
+    back from their source_path, n_views signatures each: about 17 ms CPU per clip,
+    bench/noise_fit_time.py); weight: the noise covariance's weight next to the within-class one."""
 
     max_clips: int = 300
     n_views: int = 3
     seed: int = 0
-    weight: float = 1.0
+    # 0.3 / 1 / 3 on the development data (rendered fold bd vs the whole index 0.743 / 0.736 /
+    # 0.722, real half A hit@5 5 / 4 / 4 of 16; MoCap cross-source, half A: see README)
+    weight: float = 0.3
     depth_smoothing: float = 0.0  # share of views whose depth axis is smoothed as the video path does for
     #                               a small person (estimator.VideoOptions.depth_sigma_frames); 0: none
 
