@@ -25,6 +25,7 @@ from mocap_retrieval.transforms.rows import parse_labels
 
 from ..transforms import tables
 from ..transforms.staged import write_normalization  # noqa: F401 - the job calls it (tests patch it here)
+from .runner import make_pipeline
 
 __all__ = ["IndexJob", "run_index", "load_labels", "read_existing_rows", "commit_index_generation", "check_inputs",
            "deletion_check", "DEFAULT_MAX_DELETE_FRACTION"]
@@ -269,7 +270,7 @@ def run_index(job: IndexJob, pipeline_options: PipelineOptions | None = None) ->
                 tables.delete_tree(tables.staging_dir(job.output, generation))
                 tables.release_lock(job.output, lock)
 
-            with fail_fast_on_dead_worker(abort), beam.Pipeline(options=options) as p:
+            with fail_fast_on_dead_worker(abort), make_pipeline(options) as p:
                 build_index_pipeline(p, job, generation, existing)
             result = p.result if hasattr(p, "result") else None
             manifest = commit_index_generation(

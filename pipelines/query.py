@@ -20,6 +20,7 @@ from mocap_retrieval.transforms.weights import check_weights_file
 
 from ..transforms import tables
 from .index import _counters, load_labels
+from .runner import make_pipeline
 
 __all__ = ["QueryJob", "run_query", "run_evaluate", "load_weights"]
 
@@ -110,7 +111,7 @@ def run_query(job: QueryJob, pipeline_options: PipelineOptions | None = None, ta
     generation = tables.new_generation()
     options = pipeline_options or PipelineOptions()
     start = time.perf_counter()
-    with beam.Pipeline(options=options) as p:
+    with make_pipeline(options) as p:
         build_query_pipeline(p, job, generation, table)
     manifest = tables.commit_tables(job.output, generation, extra={"index": job.index, "config": job.config}, table_names=QUERY_TABLES)
     results = tables.read_table(job.output, "results")

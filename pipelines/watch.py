@@ -44,6 +44,7 @@ from mocap_retrieval.transforms.streaming import (
 
 from ..transforms import tables
 from .index import load_labels
+from .runner import make_pipeline
 
 __all__ = ["WatchOptions", "run_watch_index", "run_watch_query", "Stopper", "add_watch_options", "watch_options"]
 
@@ -159,7 +160,7 @@ def _index_pipeline_form(job, watch: WatchOptions, options: PipelineOptions) -> 
     start = time.time()
     stop = start + watch.max_duration if watch.max_duration else None
     labels = load_labels(job.labels)
-    p = beam.Pipeline(options=options)
+    p = make_pipeline(options)
     if watch.pubsub_subscription:
         events = p | "Notifications" >> GcsNotificationEvents(watch.pubsub_subscription, job.inputs)
     else:
@@ -208,7 +209,7 @@ def _index_pass(job, events, labels, options: PipelineOptions, commit_interval: 
         commit_window(job.output, [], metric=_metric(job))
         return
     options.view_as(StandardOptions).streaming = False
-    with beam.Pipeline(options=options) as p:
+    with make_pipeline(options) as p:
         (
             p
             | "Events" >> beam.Create([TimestampedValue(e, 0) for e in events])
@@ -292,7 +293,7 @@ def _query_pass(job, paths: list[str], options: PipelineOptions) -> dict:
     generation = tables.new_generation()
     index_generation = (tables.read_manifest(job.index) or {}).get("generation")
     options.view_as(StandardOptions).streaming = False
-    with beam.Pipeline(options=options) as p:
+    with make_pipeline(options) as p:
         build_query_pipeline(p, replace(job, queries=list(paths)), generation)
     stage = tables.staging_dir(job.output, generation)
     staged = sorted(m.path for m in FileSystems.match([FileSystems.join(stage, "*.parquet")])[0].metadata_list)
@@ -325,7 +326,7 @@ def _query_pipeline_form(job, watch: WatchOptions, options: PipelineOptions) -> 
     options.view_as(StandardOptions).streaming = True
     start = time.time()
     stop = start + watch.max_duration if watch.max_duration else None
-    p = beam.Pipeline(options=options)
+    p = make_pipeline(options)
     (
         p
         | "Poll" >> PollFileSnapshots(job.queries, watch.poll_interval, start=start, stop=stop)
