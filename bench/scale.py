@@ -309,6 +309,9 @@ def _table_chunk(base_table, start, stop, n0):
     cols["clip_id"] = pa.array([f"clip-{i:08d}" for i in ids])
     cols["source_path"] = pa.array([f"/archive/replica{r}/{p}" for r, p in zip(rep, t.column("source_path").to_pylist())])
     schema = schema_with_metadata(SIGNATURE_SCHEMA, "signatures")
+    for f in schema:  # an index cached before a nullable column was added (e.g. index_options): nulls
+        if f.name not in cols and f.nullable:
+            cols[f.name] = pa.nulls(len(ids), f.type)
     return pa.table([cols[f.name].cast(f.type) if not isinstance(cols[f.name], pa.ChunkedArray) else cols[f.name].cast(f.type)
                      for f in schema], schema=schema)
 

@@ -203,6 +203,7 @@ def test_bvh_motion_block_memory_is_proportional(tmp_path):
     out = run_measured(
         f"""
         from mocap_retrieval.transforms.readers import read_motion_bytes
+        from mocap_retrieval.transforms.readers import bvh  # module imports (numba: ~70 MB) are fixed costs, not measured
         data = open({str(p)!r}, "rb").read()
         #--measure--
         m = read_motion_bytes(data, "big.bvh")

@@ -331,3 +331,37 @@ def test_bvh_compiled_fk_bit_identical_real(mocap_dir):
         joints, _, _, values, _ = bvh.parse_bvh(open(f, "rb").read(), ReadContext(name=f))
         a, b = _fk_both(joints, values[:500])
         np.testing.assert_array_equal(a.view(np.int64), b.view(np.int64))
+
+
+@needs_numba
+def test_slp_switch_is_local_to_the_kernel_compile():
+    """The registered kernel is compiled with numba's SLP vectoriser on; the global setting is
+    restored (other numba code in the process compiles as configured)."""
+    from numba.core import config
+
+    from mocap_retrieval.transforms.distance import PackedSignatures, distances
+
+    before = config.SLP_VECTORIZE
+    rng = np.random.default_rng(9)
+    packed = PackedSignatures.from_signatures([_random_sig(rng, 30) for _ in range(5)])
+    distances(_random_sig(rng, 20), packed)
+    assert config.SLP_VECTORIZE == before
+    assert _kernels._registered_lanes_nb.signatures  # compiled (or loaded from the cache)
+
+
+def test_amc_skeleton_cache_same_positions(mocap_dir):
+    """The parsed ASF (and its constant axis rotations) is cached per ASF content: a clip read
+    with the cache cold and warm gives identical positions, and a second clip of the same
+    skeleton does not re-parse it."""
+    from mocap_retrieval.transforms import read_motion
+    from mocap_retrieval.transforms.readers import asf_amc
+
+    files = sorted(glob.glob(str(mocap_dir / "hdm05" / "bd" / "*.amc")))[:2]
+    assert len(files) == 2, "expected HDM05 AMC files in ../shared"
+    asf_amc._skeleton.cache_clear()
+    cold = read_motion(files[0]).positions
+    warm = read_motion(files[0]).positions
+    np.testing.assert_array_equal(cold, warm)
+    read_motion(files[1])
+    info = asf_amc._skeleton.cache_info()
+    assert info.hits == 2 and info.misses == 1

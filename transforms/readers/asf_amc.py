@@ -25,6 +25,7 @@ Choices (each documented where it is made):
 
 from __future__ import annotations
 
+import functools
 import itertools
 import math
 import posixpath
@@ -332,10 +333,22 @@ def _fps(ctx: ReadContext) -> tuple[float, str]:
     return DEFAULT_FPS, f"fps {DEFAULT_FPS:g} (AMC stores none; the CMU/HDM05 default)"
 
 
+@functools.lru_cache(maxsize=8)
+def _skeleton(asf_bytes: bytes, asf_name: str, limits) -> tuple[Skeleton, np.ndarray, tuple[np.ndarray, ...]]:
+    """parse_asf and the skeleton's constant axis rotations C (root, then per bone), once per
+    ASF: an archive's clips share a few skeletons (one per actor / subject), which each clip
+    used to re-parse. Read-only for the callers."""
+    sk = parse_asf(asf_bytes, asf_name, limits)
+    axis_to_rad = math.pi / 180.0 if sk.angle_deg else 1.0
+    c_root = euler_matrices((sk.root_orientation * axis_to_rad)[None, ::-1], sk.root_axis_order[::-1])[:, :, 0]
+    cs = tuple(euler_matrices((b.axis * axis_to_rad)[None, ::-1], b.axis_order[::-1])[:, :, 0] for b in sk.bones)
+    return sk, c_root, cs
+
+
 def read_amc(data: bytes, ctx: ReadContext) -> Motion:
     """Parse an AMC clip with its ASF skeleton into world-frame positions in metres."""
     asf_name, asf_bytes = find_asf(ctx)
-    sk = parse_asf(asf_bytes, asf_name, ctx.limits)
+    sk, c_root, c_bones = _skeleton(asf_bytes, asf_name, ctx.limits)
     ctx.limits.check_joints(len(sk.bones) + 1)
 
     first = _FRAME_LINE.search(data)
@@ -382,7 +395,6 @@ def read_amc(data: bytes, ctx: ReadContext) -> Motion:
         raise MotionError("parse_error", f"{ctx.name}: NaN or infinite AMC values")
     frames = values.shape[0]
     to_rad = math.pi / 180.0 if degrees else 1.0
-    axis_to_rad = math.pi / 180.0 if sk.angle_deg else 1.0
 
     def channel(bone: str, k: int) -> np.ndarray:
         if bone not in columns:
@@ -399,13 +411,12 @@ def read_amc(data: bytes, ctx: ReadContext) -> Motion:
             rot_axes += d[1]
             rot_vals.append(channel("root", k) * to_rad)
     m_root = euler_matrices(np.stack(rot_vals[::-1], axis=1) if rot_vals else np.zeros((frames, 0)), rot_axes[::-1])
-    c_root = euler_matrices((sk.root_orientation * axis_to_rad)[None, ::-1], sk.root_axis_order[::-1])[:, :, 0]
     world = [_conjugate(c_root, m_root)]
     positions = np.empty((3, len(sk.bones) + 1, frames))
     positions[:, 0] = root_t.T
     ignored = set()
     for i, b in enumerate(sk.bones, start=1):
-        c = euler_matrices((b.axis * axis_to_rad)[None, ::-1], b.axis_order[::-1])[:, :, 0]
+        c = c_bones[i - 1]
         axes, vals = "", []
         for k, d in enumerate(b.dof):
             if d in _ROT_DOFS:
