@@ -1,9 +1,11 @@
-"""Compiled kernels (numba) for the hot loops of the signature and the distance.
+"""Compiled kernels (numba) for the hot loops of the readers, the signature and the distance.
 
     enabled() -> bool          # the compiled path is used (numba importable and not switched off)
     pair_statistics(p, vel, acc, pairs) -> [P, 21]       (signature.py: _pair_statistics)
     registered_costs(qw, qs, q_rank, q_run, xw, s, offsets, x_rank, x_run, window) -> (m1, m2)
     canonical_l1(qw, xw3) -> [N]                          (distance.py: _canonical_core)
+    parse_decimals(data) -> [n] float64 or None           (readers/bvh.py: _parse_chunk)
+    bvh_forward_kinematics(values, parents, ...) -> [F, J, 3]   (readers/bvh.py: _fk_compiled)
 
 Selection: the environment variable MOCAP_RETRIEVAL_KERNELS = "auto" (default: numba when it
 imports, else numpy), "numba" (numba required: an ImportError if it is missing) or "numpy"
@@ -13,7 +15,8 @@ Same results as the numpy path: the signature kernel repeats the numpy path's fl
 arithmetic operation by operation (same operand order, no fused multiply-add, no fast-math) and
 accumulates the moments in float64, so the two paths differ only by float64 summation order
 (~1e-12 relative). The distance kernels compute the same per-row L1 costs in float64 (sums of
-21 terms in another order: ~1e-16 relative) with the same window, tie and clipping rules.
+21 terms in another order: ~1e-16 relative) with the same window, tie and clipping rules. The
+reader kernels are bit-identical to the numpy path (see parse_decimals, _bvh_fk_nb).
 
 Compile cache: numba's on-disk cache (`cache=True`), kept in the user cache
 ($XDG_CACHE_HOME or ~/.cache)/mocap-retrieval/numba, never beside the installed sources (a
@@ -539,15 +542,16 @@ def _slp_compile(dispatcher, args) -> None:
     cached signature is used as it is."""
     from numba.core.compiler_lock import global_compiler_lock
 
-    if dispatcher.signatures:
+    sig = tuple(_numba.typeof(a) for a in args)  # per signature: read-only arrays are another one
+    if sig in dispatcher.overloads:
         return
     with global_compiler_lock:
-        if dispatcher.signatures:
+        if sig in dispatcher.overloads:
             return
         old = _nconfig.SLP_VECTORIZE
         _nconfig.SLP_VECTORIZE = 1
         try:
-            dispatcher.compile(tuple(_numba.typeof(a) for a in args))
+            dispatcher.compile(sig)
         finally:
             _nconfig.SLP_VECTORIZE = old
 

@@ -24,7 +24,8 @@ import warnings
 
 import numpy as np
 
-from .. import _kernels
+from .._kernels import bvh_forward_kinematics, parse_decimals
+from .._kernels import enabled as _compiled
 from ..motion import Motion, MotionError
 from .base import ReadContext
 from .kinematics import euler_matrices, forward_kinematics
@@ -216,8 +217,8 @@ def _parse_chunk(chunk: bytes, need: int, ctx: ReadContext) -> np.ndarray:
     after the last declared value is allowed; garbage before it is a parse_error). With the
     compiled kernels, plain decimals are read first by _kernels.parse_decimals (the same
     correctly rounded values, ~1.6x faster than loadtxt); anything else takes this path."""
-    if _kernels.enabled():
-        vals = _kernels.parse_decimals(chunk)
+    if _compiled():
+        vals = parse_decimals(chunk)
         if vals is not None:
             return vals
     try:
@@ -365,7 +366,7 @@ def _fk_compiled(joints: list[_Joint], values: np.ndarray) -> np.ndarray:
             n_axes[slot + g] = len(axes)
             codes[slot + g, : len(axes)] = ["xyz".index(x) for x in axes]
         slot += len(members)
-    return _kernels.bvh_forward_kinematics(values, [j.parent for j in joints], offsets, pos_cols, rot_slot, n_axes,
+    return bvh_forward_kinematics(values, [j.parent for j in joints], offsets, pos_cols, rot_slot, n_axes,
                                            codes, cos, sin)
 
 
@@ -402,7 +403,7 @@ def read_bvh(data: bytes, ctx: ReadContext) -> Motion:
     with np.errstate(over="ignore", invalid="ignore"):  # overflow (1e308 offsets) is reported by Limits.check_motion
         for a in range(0, frames, _FK_FRAMES):
             block = values[a : a + _FK_FRAMES]
-            if len(block) > 1 and _kernels.enabled():
+            if len(block) > 1 and _compiled():
                 # compiled, the same numbers (einsum sums a 1-frame block in another order)
                 positions[a : a + len(block)] = _fk_compiled(joints, block)
                 continue
