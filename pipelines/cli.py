@@ -253,18 +253,27 @@ def check_labels(option: str, path: str | None) -> None:
     from mocap_retrieval.transforms.rows import parse_labels
 
     try:
-        with FileSystems.open(path) as f:
-            text = f.read().decode("utf-8-sig")
+        f = FileSystems.open(path)
     except Exception:
         raise UsageError(f"{option} {path}: no such file; give a labels CSV with the columns path,label[,performer][,source]") from None
+    ambiguous: list = []
     try:
-        parse_labels(text)
-    except ValueError:
+        with f:
+            parse_labels(f, ambiguous)  # streamed and line-bounded, as the job reads it
+    except ValueError as exc:
+        if "needs at least the columns" not in str(exc):
+            raise UsageError(f"{option} {path}: {exc}") from None
         import csv
         import io
 
-        header = next(csv.reader(io.StringIO(text)), [])
+        with FileSystems.open(path) as f:
+            first = f.read(65536).decode("utf-8-sig", "replace").splitlines()[:1]
+        header = next(csv.reader(io.StringIO(first[0] if first else "")), [])
         raise UsageError(f"{option} {path} has the columns {','.join(header) or '(none)'}; a labels CSV needs at least the columns path,label") from None
+    if ambiguous:
+        shown = "; ".join(f"{name}: {' / '.join(labels)}" for name, labels in ambiguous[:3])
+        print(f"warning: {option} {path}: {len(ambiguous)} file name(s) listed with different labels ({shown}"
+              f"{' ...' if len(ambiguous) > 3 else ''}); those files get no label", file=sys.stderr)
 
 
 def check_index(option: str, path: str) -> None:

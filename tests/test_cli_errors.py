@@ -36,6 +36,8 @@ def world(tmp_path_factory):
         rows.append(f"c{i}.npy,{'slow' if i % 2 == 0 else 'fast'}")
     (d / "labels.csv").write_text("\n".join(rows) + "\n")
     (d / "nolabel.csv").write_text("file,class\nc0.npy,slow\n")
+    (d / "badquote.csv").write_text('path,label\nc0.npy,"slow\nc1.npy,fast\n')
+    (d / "twice.csv").write_text("path,label\nc0.npy,slow\nc0.npy,fast\nc1.npy,fast\n")
     (d / "weights.json").write_text("this is not json\n")
     (d / "a_file").write_text("x")
     (d / "empty_index").mkdir()
@@ -73,6 +75,8 @@ CASES = {
                                     lambda w: {"MOCAP_RETRIEVAL_MODEL_DIR": str(w / "models")}, 2,
                                     ["--queries", "walk.mp4", "pose model", "mocap-retrieval models fetch"]),
     "missing required option": (lambda w: ["query", "--index", w / "idx", "--output", w / "o7"], None, 2, ["--queries", "required"]),
+    "labels CSV with an unterminated quote": (lambda w: ["index", "--input", w / "clips" / "*.npy", "--output", w / "o4", "--labels", w / "badquote.csv"], None, 2,
+                                              ["--labels", "badquote.csv", "line 2", "quote"]),
     "beam option on a job without a pipeline": (lambda w: ["fit-weights", "--index", w / "idx", "--labels", w / "labels.csv", "--output", w / "w.json", "--runner=DirectRunner"], None, 2,
                                                 ["--runner", "runs no pipeline"]),
     "bad --indexed-at": (lambda w: ["index", "--input", w / "clips" / "*.npy", "--output", w / "o8", "--indexed-at", "yesterday"], None, 2,
@@ -94,6 +98,18 @@ def test_mistake_gives_one_line_and_exit_status(world, case):
     # checked before any work: nothing written
     for name in ("o1", "o2", "o3", "o4", "o5", "o6", "o7", "o8"):
         assert not (world / name).exists()
+
+
+def test_labels_listed_twice_with_different_labels_are_named(world, tmp_path):
+    """A file name with two labels is indexed without one, and the run says which (was silent)."""
+    out = tmp_path / "idx2"
+    rc, _, err = cli("index", "--input", world / "clips" / "*.npy", "--output", out, "--labels", world / "twice.csv")
+    assert rc == 0, err
+    warning = [ln for ln in err.splitlines() if ln.startswith("warning:")]
+    assert warning == [f"warning: --labels {world / 'twice.csv'}: 1 file name(s) listed with different labels "
+                       "(c0.npy: fast / slow); those files get no label"], err
+    labels = {r["source_path"].rsplit("/", 1)[-1]: r["label"] for r in tables.read_table(str(out)).to_pylist()}
+    assert labels["c0.npy"] is None and labels["c1.npy"] == "fast"
 
 
 def test_top_k_with_underscore_and_a_space(world):

@@ -112,7 +112,7 @@ def _decode_label_line(line, number: int, first: bool, max_line: int) -> str:
     return line
 
 
-def parse_labels(source) -> dict[str, LabelInfo]:
+def parse_labels(source, ambiguous: list | None = None) -> dict[str, LabelInfo]:
     """Labels CSV (columns path,label[,performer][,source]) -> {file name: LabelInfo}.
 
     `source`: the text, its bytes, or a file object (read line by line, at most
@@ -121,9 +121,11 @@ def parse_labels(source) -> dict[str, LabelInfo]:
     with different labels is ambiguous and dropped. Odd input is a ValueError naming the line,
     never a silent skip: a quoted field that does not end on its line (an unterminated quote
     would swallow the rows after it), a row without a path, more fields than columns.
+    `ambiguous`: a list that receives (file name, sorted labels) of each dropped name, so that
+    the caller can say so.
     """
     out: dict[str, LabelInfo] = {}
-    ambiguous: set[str] = set()
+    conflicts: dict[str, set] = {}
     header = None
     for number, line in _label_lines(source, LABELS_MAX_LINE_BYTES):
         if not line.strip():
@@ -151,12 +153,14 @@ def parse_labels(source) -> dict[str, LabelInfo]:
             dataset=(row.get("source") or None),
         )
         if name in out and out[name] != info:
-            ambiguous.add(name)
+            conflicts.setdefault(name, {out[name].label}).add(info.label)
         out[name] = info
     if header is None:
         raise ValueError("labels CSV needs at least the columns 'path' and 'label'")
-    for name in ambiguous:
+    for name in conflicts:
         del out[name]
+    if ambiguous is not None:
+        ambiguous.extend((name, sorted(str(v) for v in conflicts[name])) for name in sorted(conflicts))
     return out
 
 
