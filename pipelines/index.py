@@ -52,7 +52,7 @@ class IndexJob:
     reader_options: dict = field(default_factory=dict)
     indexed_at: datetime.datetime | None = None
     num_shards: int = 0
-    metric: str = "auto"  # "auto": fit the learned metric when --labels cover enough classes; "none"
+    metric: str = "auto"  # "auto" | "labels-only" | "none": the learned metric (transforms/staged.py)
     allow_empty: bool = False  # a pattern that matches nothing is an error unless this is set
     max_delete_fraction: float = DEFAULT_MAX_DELETE_FRACTION  # a run refuses to drop more of the table's rows than this share
     prune: bool = False  # confirms a larger drop

@@ -130,7 +130,9 @@ class IndexOptions(JobOptions):
         parser.add_argument("--amc-fps", type=float, default=None, help="frame rate of AMC files (default: from a _<fps>.amc suffix, else 120)")
         parser.add_argument("--indexed-at", default=None, help="ISO time to write as time_indexed (default: now)")
         parser.add_argument("--num-shards", type=int, default=0, help="output shards (0 = runner decides)")
-        parser.add_argument("--metric", default="auto", choices=["auto", "none"], help="learned metric from --labels (auto: when they cover enough classes; see README)")
+        parser.add_argument("--metric", default="auto", choices=["auto", "labels-only", "none"],
+                            help="learned metric from --labels, fitted when they cover enough classes (auto: also robust to "
+                                 "video queries; labels-only: without the degraded-video noise term, for MoCap-only queries; see README)")
         g = parser.add_argument_group("nightly job safety (README: Nightly job safety)")
         g.add_argument("--allow-empty", action="store_true", help="an --input pattern that matches nothing is not an error")
         g.add_argument("--max-delete-fraction", type=float, default=0.2, metavar="F", help="a run onto an existing table (--incremental or not) refuses to drop more than this share of its rows (default %(default)s)")

@@ -112,3 +112,20 @@ def test_index_job_fits_the_shipped_noise_term(table, tmp_path):
     else:
         assert m.info["noise"]["clips"] == min(12, DEFAULT_NOISE.max_clips) and m.info["noise"]["unreadable"] == 0
         assert m.info["n_noise_pairs"] > 0
+
+
+def test_index_metric_labels_only_fits_without_the_noise_term(table, tmp_path):
+    """`index --metric labels-only`: the learned metric from the labels alone (no degraded views
+    read back); the same labels give the same metric as the fit without noise."""
+    root = table.root
+    out = str(tmp_path / "labels_only")
+    run_index(IndexJob(inputs=[str(root / "clips" / "*")], output=out, labels=str(root / "labels.csv"), metric="labels-only"))
+    m = tables.read_metric(out)
+    assert m is not None and "noise" not in m.info and not m.info.get("n_noise_pairs")
+    plain, _ = fit_metric_from_tables(tables.current_files(out, "signatures"), normalization=tables.read_normalization(out),
+                                      noise=None)
+    for name, arr in plain.arrays().items():
+        np.testing.assert_array_equal(m.arrays()[name], arr, err_msg=name)
+    with pytest.raises(ValueError, match="labels-only"):
+        run_index(IndexJob(inputs=[str(root / "clips" / "*")], output=str(tmp_path / "bad"), labels=str(root / "labels.csv"),
+                           metric="typo"))
