@@ -287,12 +287,11 @@ def parse_bvh(data: bytes, ctx: ReadContext):
     return joints, roots, 1.0 / frame_time, values, notes
 
 
-def _local_transforms(joints: list[_Joint], values: np.ndarray):
-    """Per joint: local rotation [3,3,F] (None without rotation channels) and offset ([3] or [F,3])."""
-    frames = values.shape[0]
-    rotations: list = [None] * len(joints)
-    offsets: list = []
-    groups: dict[str, list[tuple[int, list[int]]]] = {}  # rotation order -> (joint, columns)
+def _channel_layout(joints: list[_Joint]):
+    """The motion block's columns per joint: ([{axis: column}] of the position channels,
+    {rotation order: [(joint, [columns])]} of the rotation channels)."""
+    positions: list[dict[int, int]] = []
+    groups: dict[str, list[tuple[int, list[int]]]] = {}
     col = 0
     for index, j in enumerate(joints):
         rot_axes, rot_cols, pos = "", [], {}
@@ -306,6 +305,17 @@ def _local_transforms(joints: list[_Joint], values: np.ndarray):
             col += 1
         if rot_axes:
             groups.setdefault(rot_axes, []).append((index, rot_cols))
+        positions.append(pos)
+    return positions, groups
+
+
+def _local_transforms(joints: list[_Joint], values: np.ndarray):
+    """Per joint: local rotation [3,3,F] (None without rotation channels) and offset ([3] or [F,3])."""
+    frames = values.shape[0]
+    rotations: list = [None] * len(joints)
+    offsets: list = []
+    positions, groups = _channel_layout(joints)  # rotation order -> (joint, columns)
+    for j, pos in zip(joints, positions):
         if pos:
             off = np.empty((frames, 3))
             off[:] = j.offset
@@ -336,20 +346,10 @@ def _fk_compiled(joints: list[_Joint], values: np.ndarray) -> np.ndarray:
     pos_cols = np.full((J, 3), -1, dtype=np.int64)
     offsets = np.array([j.offset for j in joints], dtype=np.float64).reshape(J, 3)
     rot_slot = np.full(J, -1, dtype=np.int64)
-    groups: dict[str, list[tuple[int, list[int]]]] = {}
-    col = 0
-    for index, j in enumerate(joints):
-        rot_axes, rot_cols = "", []
-        for name in j.channels:
-            kind, what = _CHANNELS[name]
-            if kind == "r":
-                rot_axes += what
-                rot_cols.append(col)
-            else:
-                pos_cols[index, what] = col
-            col += 1
-        if rot_axes:
-            groups.setdefault(rot_axes, []).append((index, rot_cols))
+    positions, groups = _channel_layout(joints)
+    for index, pos in enumerate(positions):
+        for axis, c in pos.items():
+            pos_cols[index, axis] = c
     n_rot = sum(len(m) for m in groups.values())
     cos = np.empty((n_rot, 3, frames))
     sin = np.empty((n_rot, 3, frames))
