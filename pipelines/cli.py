@@ -442,7 +442,7 @@ def _run(args, options: PipelineOptions) -> int:
             run_watch_index(job, watch_options(args), options)
             return 0
         _progress(f"index: {len(found['inputs'])} files matched by --input; reading and indexing them ...")
-        from mocap_retrieval.transforms.index import InputMatchError
+        from mocap_retrieval.transforms.matching import InputMatchError
 
         from ..transforms.tables import TableError
 

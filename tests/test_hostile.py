@@ -461,7 +461,8 @@ def test_urdf_sibling_fifo_and_pipeline_sibling_fifo(tmp_path):
         _with_timeout(lambda: read_motion(tmp_path / "run.txt"))
     assert ei.value.kind == "io_error" and "FIFO" in ei.value.message
     # the Beam pipeline's own sibling opener (FileSystems) too
-    from mocap_retrieval.transforms.index import ClipTask, FileInfo, _RecordingOpener
+    from mocap_retrieval.transforms.index import ClipTask, _RecordingOpener
+    from mocap_retrieval.transforms.matching import FileInfo
 
     amc = tmp_path / "walk.amc"
     amc.write_bytes(_mini_amc())

@@ -16,7 +16,7 @@ from apache_beam.transforms.window import TimestampedValue
 from conftest import KINECT, random_walk_clip, write_trc
 from mocap_retrieval.transforms import tables
 from mocap_retrieval.pipelines.index import IndexJob, run_index
-from mocap_retrieval.transforms.index import FileInfo
+from mocap_retrieval.transforms.matching import FileInfo
 from mocap_retrieval.transforms.streaming import (
     DELETE, EVENT, UPSERT, FileEvent, SnapshotsToEvents, WatchIndex, gcs_notification_event, list_files, merge_window,
     snapshot_events,

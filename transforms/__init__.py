@@ -19,7 +19,7 @@ _LAZY = {
     "IndexFiles": "index",
     "IndexMotionFiles": "index",
     "IncrementalIndex": "incremental",
-    "MatchInputFiles": "index",
+    "MatchInputFiles": "matching",
     "WriteIndexTables": "index",
     "FileInfo": "matching",
     # Beam transforms: queries and ranking

@@ -26,10 +26,7 @@ from apache_beam.io.filesystems import FileSystems
 from apache_beam.metrics import Metrics
 
 from ..schemas import ERROR_SCHEMA, schema_with_metadata, signature_schema
-# InputMatchError and match_pattern are re-exported: callers imported them from here before matching.py.
-from .matching import (  # noqa: F401
-    FileInfo, InputMatchError, MatchInputFiles, file_info_from, glob_escape, match_literal, match_pattern, stat_literal,
-)
+from .matching import FileInfo, MatchInputFiles, file_info_from, glob_escape, match_literal, stat_literal
 from .motion import Limits, MotionError
 from .readers import format_for_name, is_archive_name, read_motion_bytes
 from .readers.formats import SIBLING_SUFFIXES, needs_siblings
@@ -40,15 +37,12 @@ if TYPE_CHECKING:
     from .readers.archives import MemberRef
 
 __all__ = [
-    "FileInfo",
     "ClipTask",
-    "MatchInputFiles",
     "ExpandClips",
     "IndexClips",
     "IndexMotionFiles",
     "WriteIndexTables",
     "IndexFiles",
-    "file_info_from",
     "SIGNATURE",
     "ERROR",
 ]
