@@ -198,26 +198,21 @@ def _is_local(path: str) -> bool:
     return "://" not in path
 
 
-def _matched_files(pattern: str) -> list[str]:
-    from apache_beam.io.filesystems import FileSystems
-
-    try:
-        found = FileSystems.match([pattern])[0].metadata_list
-    except Exception:
-        return []
-    return [m.path for m in found if not m.path.endswith("/")]
-
-
 def check_patterns(option: str, patterns: list[str]) -> list[str]:
     """The patterns together must match at least one file (a pattern that matches nothing while
     others do gets a warning line); returns the matched files."""
     import os
 
+    from mocap_retrieval.transforms.matching import InputMatchError, find_matches
+
     files, empty = [], []
     for pattern in patterns:
         if _is_local(pattern) and os.path.isdir(pattern):
             raise UsageError(f"{option} {pattern} is a directory; give a file pattern such as '{os.path.join(pattern, '**')}'")
-        got = _matched_files(pattern)
+        try:  # the job's own matching (odd entries count: they become error rows)
+            got = [f.path for f in find_matches(pattern)]
+        except InputMatchError as exc:
+            raise UsageError(f"{option}: {exc}") from None
         if not got:
             empty.append(pattern)
         files += got

@@ -750,3 +750,20 @@ def test_no_native_pool_thread_outlives_the_index_command(tmp_path):
         got = json.loads(r.stdout.strip().splitlines()[-1])
         assert got["rc"] == 0 and len(_paths(out)) == 6, (what, got)  # committed; --metric auto read the staged table to fit
         assert got["new"] == 0, f"{what}: {got['new']} native threads started by the run are alive when main returns: {got}"
+
+
+def test_relative_patterns_match_as_the_job_does(tmp_path, monkeypatch):
+    """`--input '*.npy'` (no folder) was refused by the CLI's check ("matches no file") and
+    `./*.npy` passed the check but the job matched nothing: both spellings match, and the
+    check uses the job's own matching."""
+    from mocap_retrieval.pipelines.cli import UsageError, check_patterns
+    from mocap_retrieval.transforms.matching import match_pattern
+
+    d = _clips(tmp_path / "mocap", 2)
+    monkeypatch.chdir(d)
+    assert [f.path for f in match_pattern("*.npy")] == ["walk_0.npy", "walk_1.npy"]
+    assert [f.path for f in match_pattern("./*.npy")] == ["./walk_0.npy", "./walk_1.npy"]
+    assert check_patterns("--input", ["*.npy"]) == ["walk_0.npy", "walk_1.npy"]
+    assert check_patterns("--input", ["./*.npy"]) == ["./walk_0.npy", "./walk_1.npy"]
+    with pytest.raises(UsageError, match="matches no file"):
+        check_patterns("--input", ["*.bvh"])

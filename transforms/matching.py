@@ -26,6 +26,7 @@ __all__ = [
     "FileInfo",
     "InputMatchError",
     "MatchInputFiles",
+    "find_matches",
     "match_pattern",
     "iter_matches",
     "match_local",
@@ -84,6 +85,7 @@ def match_local(pattern: str) -> list[FileInfo]:
         first = min(i for i in (pattern.find(c) for c in "*?[") if i >= 0)
         root = pattern[: pattern.rfind("/", 0, first) + 1] or "."
         roots, regex = [root], re.compile(FileSystem.translate_pattern(pattern))
+    bare = roots == ["."]  # "*.bvh": names in the working folder are matched as "a.bvh", "./*.bvh" as "./a.bvh"
     out: list[FileInfo] = []
 
     def visit(path: str, real_seen: frozenset):
@@ -115,7 +117,7 @@ def match_local(pattern: str) -> list[FileInfo]:
             except OSError as exc:
                 raise InputMatchError(f"cannot list {path} (pattern {pattern}): {exc}") from exc
             for name in names:
-                child = name if path == "." else path.rstrip("/") + "/" + name
+                child = name if path == "." and bare else path.rstrip("/") + "/" + name
                 if regex is not None and not could_match(pattern, child):
                     continue
                 visit(child, real_seen | {real})
@@ -157,18 +159,23 @@ def could_match(pattern: str, path: str) -> bool:
     return True
 
 
-def match_pattern(pattern: str, allow_empty: bool = False) -> list[FileInfo]:
-    """One input pattern -> FileInfo per entry (odd entries carry a `problem`). Nothing matched
-    is an InputMatchError unless allow_empty; a listing failure is always one."""
+def find_matches(pattern: str) -> list[FileInfo]:
+    """One input pattern -> FileInfo per entry (odd entries carry a `problem`), possibly none;
+    a listing failure is an InputMatchError."""
     if "://" not in pattern:
-        found = match_local(pattern)
-    else:
-        try:
-            results = FileSystems.match([pattern])
-        except Exception as exc:
-            raise InputMatchError(f"cannot list input pattern {pattern}: {exc}") from exc
-        found = [FileInfo(path=m.path, size=int(m.size_in_bytes), mtime=float(m.last_updated_in_seconds or 0.0))
-                 for m in results[0].metadata_list if not m.path.endswith("/")]
+        return match_local(pattern)
+    try:
+        results = FileSystems.match([pattern])
+    except Exception as exc:
+        raise InputMatchError(f"cannot list input pattern {pattern}: {exc}") from exc
+    return [FileInfo(path=m.path, size=int(m.size_in_bytes), mtime=float(m.last_updated_in_seconds or 0.0))
+            for m in results[0].metadata_list if not m.path.endswith("/")]
+
+
+def match_pattern(pattern: str, allow_empty: bool = False) -> list[FileInfo]:
+    """`find_matches`, where nothing matched is an InputMatchError unless allow_empty; a listing
+    failure is always one."""
+    found = find_matches(pattern)
     if not found and not allow_empty:
         import os
 
