@@ -256,22 +256,22 @@ def test_zip_symlink_member():
 def test_zip_bomb_declared_ratio(zip_bomb):
     stream, crc, size = zip_bomb
     data = raw_zip("bomb.bvh", stream, crc, size)
-    t = time.perf_counter()
+    t = time.process_time()
     result = entries(data, "bomb.zip", Limits(max_file_bytes=2**31))
     assert kinds(result) == {"bomb.zip/bomb.bvh": "unsafe_archive"}
     # With the default limits it is also too big by declaration.
     assert kinds(entries(data, "bomb.zip")) == {"bomb.zip/bomb.bvh": "limit_exceeded"}
-    assert time.perf_counter() - t < 3.0  # caught early (a loaded 2-core machine is slow)
+    assert time.process_time() - t < 3.0  # caught early (CPU s: load does not change it)
 
 
 def test_zip_bomb_lying_size_is_caught(zip_bomb):
     stream, crc, _ = zip_bomb
     data = raw_zip("bomb.bvh", stream, crc, 1000)  # declares 1000 bytes, inflates to 1 GiB
-    t = time.perf_counter()
+    t = time.process_time()
     result = entries(data, "liar.zip")
     err = dict(result)["liar.zip/bomb.bvh"]
     assert isinstance(err, MotionError) and err.kind in ("parse_error", "unsafe_archive")
-    assert time.perf_counter() - t < 3.0  # caught early (a loaded 2-core machine is slow)
+    assert time.process_time() - t < 3.0  # caught early (CPU s: load does not change it)
 
 
 def test_zip_bomb_cap_enforced_while_inflating(zip_bomb):
@@ -281,7 +281,7 @@ def test_zip_bomb_cap_enforced_while_inflating(zip_bomb):
     arch = archives._open_bytes(raw_zip("bomb.bvh", stream, crc, size), "b.zip", lim)
     entry = arch.entries()[0]
     entry.size = 100  # the declared size lies; zipfile still inflates to its own (1 GiB) size
-    t = time.perf_counter()
+    t = time.process_time()
     with pytest.raises(MotionError) as ei:
         arch.read(entry, archives._Budget(lim.max_decompressed_bytes))
     assert ei.value.kind == "limit_exceeded" and "inflates past" in ei.value.message
@@ -292,7 +292,7 @@ def test_zip_bomb_cap_enforced_while_inflating(zip_bomb):
     with pytest.raises(MotionError) as ei:
         arch.read(entry)
     assert ei.value.kind == "unsafe_archive"
-    assert time.perf_counter() - t < 3.0  # caught early (a loaded 2-core machine is slow)
+    assert time.process_time() - t < 3.0  # caught early (CPU s: load does not change it)
 
 
 def test_tgz_bomb_stream_cap():
@@ -321,11 +321,11 @@ def test_tgz_bomb_stream_cap():
         t.addfile(after, io.BytesIO(BVH))
     data = b.getvalue()
     assert len(data) < 1_000_000
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     k = kinds(entries(data, "bomb.tgz"))
     assert k["bomb.tgz/big.bvh"] in ("unsafe_archive", "limit_exceeded")
     assert "unsafe_archive" in k.values()
-    assert time.perf_counter() - t0 < 2.0
+    assert time.process_time() - t0 < 2.0  # CPU s
 
 
 def test_member_count_limit_and_total_budget():

@@ -36,9 +36,10 @@ BVH = _arch.BVH
 
 @pytest.fixture(autouse=True)
 def fast():
-    t = time.perf_counter()
+    # CPU time of this process: the bound is about work done, which a loaded machine does not change.
+    t = time.process_time()
     yield
-    assert time.perf_counter() - t < 1.0, "bad input must be rejected in under a second"
+    assert time.process_time() - t < 1.0, "bad input must be rejected in under a CPU second"
 
 
 def expect(kind: str | tuple[str, ...], data: bytes, name: str, **kw) -> MotionError:

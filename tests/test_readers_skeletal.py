@@ -220,9 +220,9 @@ def test_bvh_bad_input():
     assert _kind(good.replace("Frame Time: 0.01", "Frame Time: 0").encode(), "z.bvh") == "parse_error"
     # A header declaring 10^9 frames must fail before allocating anything for them.
     huge = (header + "MOTION\nFrames: 1000000000\nFrame Time: 0.01\n0 0 0\n").encode()
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     assert _kind(huge, "h.bvh") == "limit_exceeded"
-    assert time.perf_counter() - t0 < 1.0
+    assert time.process_time() - t0 < 1.0  # CPU s: load does not change it
     # Within the frame limit but far more than the bytes hold: truncated, also without allocating.
     assert _kind(huge.replace(b"1000000000", b"150000"), "h.bvh") == "truncated"
     # Absurd joint counts: a chain of 2,000 joints against the default 512.
