@@ -74,7 +74,7 @@ def mp_worker(argv) -> int:
         pose.process(blank)  # graph start + model load outside the timing (no person: tracking resets)
         cap = cv2.VideoCapture(path)
         frames, found, lms = 0, 0, []
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         while True:
             ok, bgr = cap.read()
             if not ok:
@@ -88,10 +88,10 @@ def mp_worker(argv) -> int:
                     lms.append([[p.x * w, p.y * h] for p in res.pose_landmarks.landmark])
             elif a.landmarks:
                 lms.append(None)
-        dt = time.perf_counter() - t0
+        dt, cpu = time.perf_counter() - t0, time.process_time() - c0
         cap.release()
         pose.close()
-        out["results"].append({"video": path, "frames": frames, "found": found, "seconds": dt,
+        out["results"].append({"video": path, "frames": frames, "found": found, "seconds": dt, "cpu_s": cpu,
                                "fps": frames / dt if dt > 0 else None, "landmarks": lms if a.landmarks else None})  # fmt: skip
     print(json.dumps(out))
     return 0
@@ -136,21 +136,28 @@ def run_mp(py: Path, videos, cpu: int, *, landmarks=False, no_smooth=False):
 
 
 class Ours:
-    def __init__(self):
+    def __init__(self, target_fps: float = 0.0, model=None):
         import numpy as np
 
-        from mocap_retrieval.transforms.video import VideoOptions, VideoPoseEstimator
+        from mocap_retrieval.transforms.motion import Motion
+        from mocap_retrieval.transforms.signature import compute_signatures
+        from mocap_retrieval.transforms.video import BLAZEPOSE_NAMES, VideoOptions, VideoPoseEstimator
 
-        # target_fps 0: every source frame (the same frames MediaPipe sees)
-        self.est = VideoPoseEstimator(options=VideoOptions(target_fps=0.0))
+        # target_fps 0: every source frame (the same frames MediaPipe sees); 30: the product's
+        # setting (VideoOptions' default), which drops frames of sources faster than 30 fps
+        self.est = VideoPoseEstimator(options=VideoOptions(target_fps=target_fps), model=model)
         self.est.model.infer(np.zeros((256, 256, 3), np.float32))  # session warm-up
+        # the signature kernels' first call (numba cache load or compile) outside the timing, as
+        # MediaPipe's graph start is
+        walk = np.random.default_rng(0).normal(size=(90, 33, 3)).cumsum(axis=0).astype(np.float32) * 0.01
+        compute_signatures(Motion(walk, 30.0, tuple(BLAZEPOSE_NAMES), root=None))
         self.version = getattr(self.est.model, "model_path", "")
 
     def run(self, path):
         from mocap_retrieval.transforms.motion import MotionError
         from mocap_retrieval.transforms.signature import compute_signatures
 
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         vp = self.est.poses_from_video(path)
         t1 = time.perf_counter()
         note = ""
@@ -161,9 +168,9 @@ class Ours:
             note = f"no {','.join(bad)} signature" if bad else ""
         except MotionError as exc:
             note = f"no motion: {exc.kind}"
-        dt = time.perf_counter() - t0
+        dt, cpu = time.perf_counter() - t0, time.process_time() - c0
         n = len(vp.valid)
-        return {"frames": n, "found": int(vp.valid.sum()), "seconds": dt, "fps": n / dt, "pose_s": t1 - t0,
+        return {"frames": n, "found": int(vp.valid.sum()), "seconds": dt, "cpu_s": cpu, "fps": n / dt, "pose_s": t1 - t0,
                 "decode_s": vp.timings.get("decode_s"), "hog_runs": vp.detections, "note": note, "poses": vp}  # fmt: skip
 
 
@@ -217,22 +224,26 @@ def main(argv=None) -> int:
 
         cv2.setNumThreads(1)
         ours = Ours()
+        product = Ours(target_fps=30.0, model=ours.est.model)  # the product's sampling, same session
         results = []
         for r in rows:
             p = real / r["path"]
-            best_o, best_m = None, None
+            # ours at the product's setting differs only for sources faster than 30 fps
+            sides = ("o", "m") + (("p",) if float(r.get("fps") or 0) > 30.3 else ())
+            best = {}
             for k in range(max(1, args.repeat)):
-                order = ("o", "m") if k % 2 == 0 else ("m", "o")
-                for side in order:
-                    if side == "o":
-                        o = ours.run(p)
-                        if best_o is None or o["seconds"] < best_o["seconds"]:
-                            best_o = o
-                    elif py is not None:
-                        m = run_mp(py, [p], cpu)["results"][0]
-                        if best_m is None or m["seconds"] < best_m["seconds"]:
-                            best_m = m
-            results.append((r, best_o, best_m))
+                for side in (sides if k % 2 == 0 else sides[::-1]):
+                    if side == "m" and py is None:
+                        continue
+                    x = ours.run(p) if side == "o" else product.run(p) if side == "p" else run_mp(py, [p], cpu)["results"][0]
+                    b = best.get(side)
+                    if b is None or x["seconds"] < b["seconds"]:
+                        x["cpu_best"] = min(x["cpu_s"], b["cpu_best"]) if b else x["cpu_s"]
+                        best[side] = x
+                    else:
+                        b["cpu_best"] = min(b["cpu_best"], x["cpu_s"])
+            best_o, best_m = best["o"], best.get("m")
+            results.append((r, best_o, best_m, best.get("p", best_o)))
             print(f"  {r['path']}: ours {best_o['fps']:.1f} fps" + (f", mediapipe {best_m['fps']:.1f} fps" if best_m else ""),
                   flush=True)  # fmt: skip
 
@@ -253,15 +264,18 @@ def main(argv=None) -> int:
     finally:
         os.sched_setaffinity(0, saved)
 
-    print("\nThroughput, frames per second on one core (decode + detect/track + pose [+ motion + signatures for ours])")
-    head = f"{'video':<42} {'frames':>6} {'size':>10} {'ours fps':>9} {'mediapipe fps':>14} {'ratio':>6}  notes"
+    print("\nThroughput on one core, the SAME frames on both sides (every source frame): decode + detect/track +"
+          " pose [+ motion + signatures for ours]; fps by wall time of the best run, ratios by wall and by CPU time")
+    head = (f"{'video':<42} {'frames':>6} {'size':>10} {'ours fps':>9} {'mediapipe fps':>14} {'ratio':>6} {'CPU ratio':>9}"
+            "  notes")  # fmt: skip
     print(head)
     print("-" * len(head))
-    tot_f, tot_o, tot_m = 0, 0.0, 0.0
-    for r, o, m in results:
+    tot = {"f": 0, "o": 0.0, "m": 0.0, "oc": 0.0, "mc": 0.0}
+    for r, o, m, _ in results:
         size = f"{r['width']}x{r['height']}"
         mfps = f"{m['fps']:.1f}" if m else "-"
         ratio = f"{o['fps'] / m['fps']:.2f}" if m else "-"
+        cratio = f"{m['cpu_best'] / o['cpu_best']:.2f}" if m else "-"
         notes = []
         if o["found"] < o["frames"]:
             notes.append(f"ours person in {o['found']}/{o['frames']}")
@@ -272,17 +286,37 @@ def main(argv=None) -> int:
         if o["note"]:
             notes.append(o["note"])
         notes.append(f"HOG runs {o['hog_runs']}")
-        print(f"{r['path']:<42} {o['frames']:>6} {size:>10} {o['fps']:>9.1f} {mfps:>14} {ratio:>6}  {'; '.join(notes)}")
-        tot_f += o["frames"]
-        tot_o += o["seconds"]
-        tot_m += m["seconds"] if m else 0.0
+        print(f"{r['path']:<42} {o['frames']:>6} {size:>10} {o['fps']:>9.1f} {mfps:>14} {ratio:>6} {cratio:>9}  {'; '.join(notes)}")
+        tot["f"] += o["frames"]
+        tot["o"] += o["seconds"]
+        tot["oc"] += o["cpu_best"]
+        tot["m"] += m["seconds"] if m else 0.0
+        tot["mc"] += m["cpu_best"] if m else 0.0
     if results:
-        mp_all = f"{tot_f / tot_m:.1f}" if py is not None and tot_m > 0 else "-"
-        ratio = f"{(tot_f / tot_o) / (tot_f / tot_m):.2f}" if py is not None and tot_m > 0 else "-"
-        print(f"{'ALL (frames / total seconds)':<42} {tot_f:>6} {'':>10} {tot_f / tot_o:>9.1f} {mp_all:>14} {ratio:>6}")
-        ratios = [o["fps"] / m["fps"] for _, o, m in results if m]
+        have_mp = py is not None and tot["m"] > 0
+        mp_all = f"{tot['f'] / tot['m']:.1f}" if have_mp else "-"
+        ratio = f"{tot['m'] / tot['o']:.2f}" if have_mp else "-"
+        cratio = f"{tot['mc'] / tot['oc']:.2f}" if have_mp else "-"
+        print(f"{'ALL (frames / total seconds)':<42} {tot['f']:>6} {'':>10} {tot['f'] / tot['o']:>9.1f} {mp_all:>14} {ratio:>6} {cratio:>9}")
+        ratios = [o["fps"] / m["fps"] for _, o, m, _ in results if m]
+        cratios = [m["cpu_best"] / o["cpu_best"] for _, o, m, _ in results if m]
         if ratios:
-            print(f"median per-video ratio ours/mediapipe: {np.median(ratios):.2f}")
+            print(f"median per-video ratio ours/mediapipe: {np.median(ratios):.2f} (wall), {np.median(cratios):.2f} (CPU); "
+                  f"slower than mediapipe on {sum(x < 1 for x in ratios)} (wall) / {sum(x < 1 for x in cratios)} (CPU) "
+                  f"of {len(ratios)} videos")  # fmt: skip
+        prod = [(r, p, m) for r, o, m, p in results if m and p is not o]
+        if prod:
+            print("\nThe product's setting (VideoOptions default target_fps 30) on sources faster than 30 fps: ours then runs"
+                  " the model on FEWER frames than MediaPipe (which sees every frame); ratio = MediaPipe's seconds / ours for"
+                  " the whole video")  # fmt: skip
+            for r, p, m in prod:
+                print(f"  {r['path']:<42} ours {p['frames']} frames in {p['seconds']:.2f} s, mediapipe {m['frames']} frames"
+                      f" in {m['seconds']:.2f} s: {m['seconds'] / p['seconds']:.2f} (wall), "
+                      f"{m['cpu_best'] / p['cpu_best']:.2f} (CPU)")  # fmt: skip
+            pr = [m["seconds"] / p["seconds"] for _, o, m, p in results if m]
+            prc = [m["cpu_best"] / p["cpu_best"] for _, o, m, p in results if m]
+            print(f"median per-video ratio at the product's setting (same frames where the source is <= 30 fps): "
+                  f"{np.median(pr):.2f} (wall), {np.median(prc):.2f} (CPU)")
     if acc:
         print(f"\nLandmark difference to the official landmarks ({ACCURACY_VIDEO}, {REFERENCE}), "
               "median over frames x 33 keypoints, fraction of person height")  # fmt: skip

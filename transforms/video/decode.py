@@ -99,12 +99,14 @@ def _check_declared_size(path: str, limits: VideoLimits) -> None:
         _check(f"pixels per frame (GIF screen {w} x {h})", w * h, limits.max_pixels)
 
 
-def _capture_frames(path: str, limits: VideoLimits | None = None) -> tuple[Iterator[np.ndarray], float, str | None]:
+def _capture_frames(path: str, limits: VideoLimits | None = None) -> tuple[Iterator[np.ndarray], float, str | None, float]:
+    """(frames, fps, error or None, the frame count the container declares or 0)."""
     cap = cv2.VideoCapture(path)
     if not cap.isOpened():
         cap.release()
-        return iter(()), 0.0, "VideoCapture could not open it"
+        return iter(()), 0.0, "VideoCapture could not open it", 0.0
     fps = float(cap.get(cv2.CAP_PROP_FPS) or 0.0)
+    declared = float(cap.get(cv2.CAP_PROP_FRAME_COUNT) or 0.0)
     if limits is not None:
         # The container's declared size and length, checked before the first frame is decoded:
         # the decoder allocates frame buffers of the declared size on the first read.
@@ -128,7 +130,7 @@ def _capture_frames(path: str, limits: VideoLimits | None = None) -> tuple[Itera
         finally:
             cap.release()
 
-    return gen(), fps, None
+    return gen(), fps, None, declared
 
 
 def _gif_frames(path: str) -> tuple[list[np.ndarray], float] | None:
@@ -178,7 +180,9 @@ class VideoStream:
         _check("file bytes", size, limits.max_file_bytes)
         _check_declared_size(name, limits)  # before any decoder allocates a frame
         notes = []
-        frames_iter, src_fps, err = _capture_frames(name, limits)
+        frames_iter, src_fps, err, declared = _capture_frames(name, limits)
+        # the container's frame count (0 when it declares none), for callers' early stops
+        self.declared_frames = declared if math.isfinite(declared) and declared > 0 else 0.0
         first = next(frames_iter, None) if err is None else None
         if first is None and name.lower().endswith(".gif"):
             got = _gif_frames(name)

@@ -214,14 +214,7 @@ class VideoPoseEstimator:
     def _give_up_after(self, path, vs) -> int | None:
         """Frames without a person after which the clip cannot reach min_valid_fraction (None if
         the container declares no frame count)."""
-        import cv2
-
-        try:
-            cap = cv2.VideoCapture(str(path))
-            count = float(cap.get(cv2.CAP_PROP_FRAME_COUNT) or 0.0)
-            cap.release()
-        except Exception:  # pragma: no cover - OpenCV backends vary
-            return None
+        count = vs.declared_frames  # read when the stream was opened (no second open of the file)
         if not count > 0 or not vs.step or count > self.limits.max_source_frames \
                 or count / float(vs.step) > self.limits.max_frames:
             return None  # no count, or over a limit: decoding goes on and the limit decides
