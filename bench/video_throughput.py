@@ -14,9 +14,18 @@ For every real video in ``shared/data/video/real/manifest.csv``:
 
 Both sides are pinned to the same single CPU (sched_setaffinity) with OMP/MKL/OpenBLAS/TF
 thread variables set to 1; the time is wall-clock for the whole video after the model/graph is
-built and warmed up on one blank frame. fps = frames processed / seconds. With ``--repeat R``
+built and warmed up on one blank frame (ours: also the signature kernels, on a synthetic clip). fps = frames processed / seconds. With ``--repeat R``
 (default 2) the two sides alternate per video and the best of R runs is kept (the machine is
 shared; the best run is the least disturbed one).
+
+Ratios: by wall time (fps of the best run) and by CPU time (time.process_time of the best run,
+the MediaPipe worker's own process; less sensitive to other jobs on a shared machine). Ours at the
+product's setting (``VideoOptions`` default ``target_fps`` 30: a 60 fps source is sampled to 30,
+so ours then runs the model on FEWER frames than MediaPipe) is reported apart, for the videos
+faster than 30 fps, as MediaPipe's seconds / ours for the whole video.
+
+Same output: ours is re-run (untimed) with the landmark model's whole graph (the segmentation
+head that the shipped session cuts away, `runtime.prune_onnx`) and the landmarks compared.
 
 Accuracy: on ``tfjs_pose_squats.mp4`` the median (over frames and the 33 keypoints) image
 distance to the official landmarks in ``reference_landmarks/pose_squats.full.json``, as a
@@ -25,6 +34,7 @@ in tests/test_video.py), for ours and for MediaPipe's Python (default smoothing,
 smooth_landmarks=False).
 
     python bench/video_throughput.py [--cache DIR] [--repeat 2] [--videos a.mp4,b.avi] [--cpu N]
+                                     [--skip-mediapipe] [--no-whole-graph-check]
 """
 
 from __future__ import annotations
@@ -196,6 +206,8 @@ def main(argv=None) -> int:
     ap.add_argument("--videos", default=None, help="comma-separated manifest paths (default: all)")
     ap.add_argument("--cpu", type=int, default=None, help="the CPU both sides are pinned to (default: the last one)")
     ap.add_argument("--skip-mediapipe", action="store_true")
+    ap.add_argument("--no-whole-graph-check", action="store_true",
+                    help="skip re-running ours with the model's whole graph (segmentation head kept) to compare landmarks")
     args = ap.parse_args(argv)
     import numpy as np
 
@@ -246,6 +258,23 @@ def main(argv=None) -> int:
             results.append((r, best_o, best_m, best.get("p", best_o)))
             print(f"  {r['path']}: ours {best_o['fps']:.1f} fps" + (f", mediapipe {best_m['fps']:.1f} fps" if best_m else ""),
                   flush=True)  # fmt: skip
+
+        # the cut graph (runtime.prune_onnx) against the whole one, on the same frames (untimed)
+        whole_graph = {}
+        if not args.no_whole_graph_check:
+            from mocap_retrieval.transforms.video import VideoOptions, VideoPoseEstimator
+            from mocap_retrieval.transforms.video.pose import LandmarkModel
+            from mocap_retrieval.transforms.video.runtime import onnx_session
+
+            whole = LandmarkModel(ours.est.model_path)
+            whole.session = onnx_session(ours.est.model_path)  # every output, segmentation head included
+            west = VideoPoseEstimator(model=whole, options=VideoOptions(target_fps=0.0))
+            for r, o, _, _ in results:
+                a, b = o["poses"], west.poses_from_video(real / r["path"])
+                both = a.valid & b.valid
+                d = max(float(np.abs(a.image[both] - b.image[both]).max(initial=0.0)),
+                        float(np.abs(a.world[both] - b.world[both]).max(initial=0.0)))
+                whole_graph[r["path"]] = (d, int((a.valid != b.valid).sum()), len(a.valid))
 
         # accuracy on the squats video
         acc = {}
@@ -317,6 +346,11 @@ def main(argv=None) -> int:
             prc = [m["cpu_best"] / p["cpu_best"] for _, o, m, p in results if m]
             print(f"median per-video ratio at the product's setting (same frames where the source is <= 30 fps): "
                   f"{np.median(pr):.2f} (wall), {np.median(prc):.2f} (CPU)")
+    if whole_graph:
+        worst = max(v[0] for v in whole_graph.values())
+        differ = sum(v[1] for v in whole_graph.values())
+        print(f"\nOurs with the cut graph vs the whole graph (segmentation head kept), every frame of the {len(whole_graph)} "
+              f"videos: max |difference| of image / world landmarks {worst:.3g}, frames whose validity differs: {differ}")  # fmt: skip
     if acc:
         print(f"\nLandmark difference to the official landmarks ({ACCURACY_VIDEO}, {REFERENCE}), "
               "median over frames x 33 keypoints, fraction of person height")  # fmt: skip
