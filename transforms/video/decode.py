@@ -7,7 +7,9 @@ Animated GIF: cv2.VideoCapture reads it with OpenCV 5's FFmpeg build; if it yiel
 Sampling: frames are kept on a time grid of 1 / target_fps from the first frame (nearest
 earlier source frame); a source slower than the target keeps every frame at its own rate. The
 returned fps is the effective sampled rate (source_fps / step when the step is integral, else
-target_fps).
+target_fps). Frames off the grid are only grabbed (FFmpeg decodes them, OpenCV does not convert
+them to BGR), and so is a frame on the grid that the caller will not look at
+(`VideoStream.skip_next`, used by the pose path's detection schedule): it is yielded as None.
 
 Limits (`VideoLimits`): file bytes, sampled frames, pixels per frame, source frames read
 (so a hostile stream cannot make a worker decode forever). The pixel limit is checked from the
@@ -66,6 +68,9 @@ class VideoFrames:
     notes: tuple = ()
 
 
+_SKIPPED = object()  # a frame grabbed but not decoded to pixels (VideoStream.skip_next, off-grid frames)
+
+
 def _check(what, value, limit):
     if value > limit:
         raise MotionError("limit_exceeded", f"{what} = {value} exceeds the limit {limit}")
@@ -121,16 +126,30 @@ def _capture_frames(path: str, limits: VideoLimits | None = None) -> tuple[Itera
                                                 f"{limits.max_source_frames} source frames (max_source_frames)")
 
     def gen():
+        # send(False): the next frame is only grabbed (demuxed and decoded by FFmpeg, but not
+        # converted to BGR): _SKIPPED is yielded in its place
         try:
+            decode = True
             while True:
-                ok, frame = cap.read()
-                if not ok or frame is None:
+                if decode:
+                    ok, frame = cap.read()
+                    if not ok or frame is None:
+                        break
+                elif cap.grab():
+                    frame = _SKIPPED
+                else:
                     break
-                yield frame
+                decode = (yield frame) is not False
         finally:
             cap.release()
 
     return gen(), fps, None, declared
+
+
+def _listed(frames):
+    """A list of frames as a generator that accepts (and ignores) send(decode)."""
+    for f in frames:
+        yield f
 
 
 def _gif_frames(path: str) -> tuple[list[np.ndarray], float] | None:
@@ -187,7 +206,7 @@ class VideoStream:
         if first is None and name.lower().endswith(".gif"):
             got = _gif_frames(name)
             if got:
-                frames_iter, src_fps = iter(got[0]), got[1]
+                frames_iter, src_fps = _listed(got[0]), got[1]
                 first = next(frames_iter, None)
                 notes.append("decoded with cv2.imreadanimation")
         if first is None:
@@ -216,6 +235,12 @@ class VideoStream:
         self.notes = notes
         self.source_frames = 0
         self._first, self._rest = first, frames_iter
+        self._skip = False
+
+    def skip_next(self) -> None:
+        """The next frame on the sampling grid is yielded as (time_s, None): grabbed, not converted
+        (a caller that will not look at it saves the colour conversions)."""
+        self._skip = True
 
     def __iter__(self):
         if self._first is None:
@@ -225,18 +250,30 @@ class VideoStream:
         next_t, i, kept = 0.0, 0, 0
         while frame is not None:
             _check("source frames", i + 1, lim.max_source_frames)
-            if frame.shape[:2] != (h, w):
+            skipped = frame is _SKIPPED
+            if not skipped and frame.shape[:2] != (h, w):
                 raise MotionError("parse_error", f"{self.name}: frame {i} changes size {frame.shape[:2]} != {(h, w)}")
             if i + 1e-6 >= next_t:
                 kept += 1
                 _check("frames", kept, lim.max_frames)
-                if frame.ndim == 2:
-                    frame = cv2.cvtColor(frame, cv2.COLOR_GRAY2BGR)
-                yield i / self.source_fps, cv2.cvtColor(frame, cv2.COLOR_BGR2RGB)
+                if skipped:
+                    yield i / self.source_fps, None
+                else:
+                    if frame.ndim == 2:
+                        frame = cv2.cvtColor(frame, cv2.COLOR_GRAY2BGR)
+                    yield i / self.source_fps, cv2.cvtColor(frame, cv2.COLOR_BGR2RGB)
                 next_t += self.step
             i += 1
             self.source_frames = i
-            frame = next(self._rest, None)
+            # a frame off the sampling grid is only grabbed; one on it too when skip_next() asked
+            on_grid = i + 1e-6 >= next_t
+            decode = on_grid and not self._skip
+            if on_grid:
+                self._skip = False
+            try:
+                frame = self._rest.send(decode)
+            except StopIteration:
+                frame = None
 
 
 def iter_frames(path, *, target_fps: float | None = 30.0, limits: VideoLimits | None = None):

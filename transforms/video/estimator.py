@@ -178,6 +178,8 @@ class VideoPoseEstimator:
         t_decode = 0.0
         it = iter(vs)
         while True:
+            if not tracker.looks_at_next():
+                vs.skip_next()  # the schedule waits: the frame need not be converted to pixels
             td = time.perf_counter()
             nxt = next(it, None)
             t_decode += time.perf_counter() - td

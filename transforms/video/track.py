@@ -16,7 +16,8 @@ acquisition finds nobody, the next acquisitions wait 1, 2, 4, 8, then `miss_skip
 (those frames are gaps, as a failed acquisition's would be); any found person resets it. A
 video with nobody in it then costs one HOG + full-frame model run per ~half second instead of
 per frame; frames with a tracked person are untouched (tracking never waits). 0 = acquire on
-every frame (the former behaviour).
+every frame (the former behaviour). The frames the schedule waits on are not even converted to
+pixels (`looks_at_next`; the estimator then asks the stream to only grab them).
 
 Several people: one is followed. Tracking sticks to the person it has (its crop follows that
 person); on re-acquisition the HOG box overlapping the last tracked person's box most is
@@ -68,6 +69,11 @@ class PoseTracker:
         self.wait = 0  # frames left before the next acquisition (detection schedule)
         self.skipped = 0  # frames not searched because of the schedule
 
+    def looks_at_next(self) -> bool:
+        """Whether `step` will look at the next frame's pixels (False while the detection
+        schedule waits with nobody tracked: `step(None)` is then all it needs)."""
+        return self.roi is not None or self.wait == 0
+
     def _ok(self, r: PoseResult) -> bool:
         return r.presence >= self.presence_threshold
 
@@ -99,7 +105,8 @@ class PoseTracker:
             return r, box
         return None, box
 
-    def step(self, image_rgb: np.ndarray) -> FramePose | None:
+    def step(self, image_rgb: np.ndarray | None) -> FramePose | None:
+        """The pose in this frame, or None. `image_rgb` may be None when `looks_at_next()` was False."""
         self.frames += 1
         r, acquired, box = None, False, None
         if self.roi is not None:
