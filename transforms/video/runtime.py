@@ -99,12 +99,15 @@ def prune_onnx(model: bytes, outputs) -> bytes:
     nodes = [(raw, p) for num, raw, p in fields if num == 1]
     needed, keep = set(want), set()
     for k in range(len(nodes) - 1, -1, -1):  # ONNX nodes are topologically sorted
-        p = nodes[k][1]
-        if _strings(p, 4) and _strings(p, 4)[0] in _CONTROL_FLOW:
+        parts = {1: [], 2: [], 4: []}  # inputs, outputs, op_type
+        for num, _, q in _fields(nodes[k][1]):
+            if num in parts and q is not None:
+                parts[num].append(q)
+        if set(parts[4]) & _CONTROL_FLOW:
             return model
-        if needed.intersection(_strings(p, 2)):
+        if needed.intersection(parts[2]):
             keep.add(k)
-            needed.update(_strings(p, 1))
+            needed.update(parts[1])
     node_index = {id(raw): k for k, (raw, _) in enumerate(nodes)}
     kept = []
     for num, raw, p in fields:
