@@ -189,32 +189,24 @@ def roi_from_box(box) -> Roi:
 
 def refine_from_heatmap(landmarks: np.ndarray, heatmap: np.ndarray, kernel: int = 7, min_conf: float = 0.5):
     """MediaPipe's RefineLandmarksFromHeatmapCalculator (kernel 7, min confidence 0.5): replace
-    x, y by the sigmoid-heat-weighted mean position in a window around the regressed point.
-    All points at once: the sigmoid only over the windows (39 x 7 x 7 values, not the whole map)."""
+    x, y by the sigmoid-heat-weighted mean position in a window around the regressed point."""
     out = landmarks.copy()
     hm_h, hm_w, ch = heatmap.shape
-    n = min(ch, out.shape[0])
     off = (kernel - 1) // 2
-    xy = out[:n, :2].astype(np.float64)
-    inside = np.isfinite(xy).all(axis=1)
-    col = np.where(inside, xy[:, 0], -1.0) / INPUT * hm_w
-    row = np.where(inside, xy[:, 1], -1.0) / INPUT * hm_h
-    col, row = np.trunc(col).astype(np.int64), np.trunc(row).astype(np.int64)  # int(): towards zero
-    inside &= (col >= 0) & (col < hm_w) & (row >= 0) & (row < hm_h)
-    d = np.arange(-off, off + 1)
-    rows, cols = row[:, None] + d, col[:, None] + d  # [n, kernel]
-    in_r, in_c = (rows >= 0) & (rows < hm_h), (cols >= 0) & (cols < hm_w)
-    idx = np.arange(n)[:, None, None]
-    conf = _sigmoid(heatmap[np.clip(rows, 0, hm_h - 1)[:, :, None], np.clip(cols, 0, hm_w - 1)[:, None, :], idx])
-    conf = np.where(in_r[:, :, None] & in_c[:, None, :], conf, 0).astype(np.float32)  # [n, k, k]
-    total = conf.sum(axis=(1, 2), dtype=np.float32).astype(np.float64)
-    ok = inside & (conf.max(axis=(1, 2)) >= min_conf) & (total > 0)
-    if ok.any():
-        safe = np.where(ok, total, 1.0)
-        x = (conf.sum(axis=1) * cols).sum(axis=1) / safe / hm_w * INPUT
-        y = (conf.sum(axis=2) * rows).sum(axis=1) / safe / hm_h * INPUT
-        out[:n, 0] = np.where(ok, x, out[:n, 0])
-        out[:n, 1] = np.where(ok, y, out[:n, 1])
+    conf_all = _sigmoid(heatmap)
+    for i in range(min(ch, out.shape[0])):
+        col = int(out[i, 0] / INPUT * hm_w)
+        row = int(out[i, 1] / INPUT * hm_h)
+        if col < 0 or col >= hm_w or row < 0 or row >= hm_h:
+            continue
+        r0, r1 = max(0, row - off), min(hm_h, row + off + 1)
+        c0, c1 = max(0, col - off), min(hm_w, col + off + 1)
+        conf = conf_all[r0:r1, c0:c1, i]
+        total = float(conf.sum())
+        if conf.max() >= min_conf and total > 0:
+            rows, cols = np.mgrid[r0:r1, c0:c1]
+            out[i, 0] = float((cols * conf).sum()) / total / hm_w * INPUT
+            out[i, 1] = float((rows * conf).sum()) / total / hm_h * INPUT
     return out
 
 

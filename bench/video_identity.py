@@ -1,0 +1,89 @@
+"""Video pose output of this checkout against another git revision's, on the real videos.
+
+The other revision's tree is extracted (``git archive``) into a temporary directory and imported
+as ``mocap_retrieval`` in a child process (PYTHONPATH first, ahead of the editable install); both
+sides run `VideoPoseEstimator.poses_from_video` with the same options on every video of
+``shared/data/video/real/manifest.csv`` and the per-frame image / world landmarks, presence and
+validity are compared: speed work must leave them bit for bit as they were.
+
+    python bench/video_identity.py [--ref main] [--target-fps 0] [--videos a.mp4,b.avi]
+"""
+
+from __future__ import annotations
+
+import os
+
+for _v in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+    os.environ.setdefault(_v, "1")
+
+import argparse  # noqa: E402
+import csv  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+import tempfile  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+FIELDS = ("image", "world", "presence", "valid")
+
+
+def dump(videos, target_fps: float, out: str) -> None:
+    """Child side (and this side): poses of each video into one .npz."""
+    from mocap_retrieval.transforms.video import VideoOptions, VideoPoseEstimator
+
+    est = VideoPoseEstimator(options=VideoOptions(target_fps=target_fps))
+    arrays = {}
+    for k, v in enumerate(videos):
+        vp = est.poses_from_video(v)
+        for f in FIELDS:
+            arrays[f"{k}_{f}"] = getattr(vp, f)
+    np.savez(out, **arrays)
+
+
+def main(argv=None) -> int:
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from _common import default_shared
+
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--shared", default=str(default_shared()))
+    ap.add_argument("--ref", default="main", help="the git revision to compare with (default main)")
+    ap.add_argument("--target-fps", type=float, default=0.0, help="sampling (0: every source frame; 30: the product's)")
+    ap.add_argument("--videos", default=None, help="comma-separated manifest paths (default: all)")
+    args = ap.parse_args(argv)
+    real = Path(args.shared) / "data/video/real"
+    with open(real / "manifest.csv", newline="") as f:
+        rows = [r["path"] for r in csv.DictReader(f)]
+    if args.videos:
+        want = {v.strip() for v in args.videos.split(",")}
+        rows = [r for r in rows if r in want]
+    videos = [str(real / r) for r in rows]
+    with tempfile.TemporaryDirectory(prefix="mocap-video-identity-") as tmp:
+        tree = Path(tmp) / "pkg" / "mocap_retrieval"
+        tree.mkdir(parents=True)
+        archive = subprocess.run(["git", "-C", str(REPO), "archive", args.ref], capture_output=True, check=True).stdout
+        subprocess.run(["tar", "-x", "-C", str(tree)], input=archive, check=True)
+        # the extracted tree has no ../shared beside it: both sides get the model dir explicitly
+        env = dict(os.environ, PYTHONPATH=str(tree.parent), MOCAP_RETRIEVAL_MODEL_DIR=str(Path(args.shared) / "models"))
+        os.environ["MOCAP_RETRIEVAL_MODEL_DIR"] = env["MOCAP_RETRIEVAL_MODEL_DIR"]
+        code = (f"import sys; sys.path.insert(0, {str(Path(__file__).resolve().parent)!r}); import video_identity as m; "
+                f"import mocap_retrieval.transforms as t; assert t.__file__.startswith({str(tree)!r}), t.__file__; "
+                f"m.dump({videos!r}, {args.target_fps!r}, {str(Path(tmp) / 'ref.npz')!r})")  # fmt: skip
+        subprocess.run([sys.executable, "-c", code], env=env, check=True, cwd=tmp)
+        dump(videos, args.target_fps, str(Path(tmp) / "here.npz"))
+        ref, here = np.load(Path(tmp) / "ref.npz"), np.load(Path(tmp) / "here.npz")
+        same_all = True
+        print(f"poses of this checkout vs {args.ref} (target_fps {args.target_fps:g}):")
+        for k, name in enumerate(rows):
+            same = all(np.array_equal(ref[f"{k}_{f}"], here[f"{k}_{f}"], equal_nan=True) for f in FIELDS)
+            same_all &= same
+            a, b = ref[f"{k}_image"], here[f"{k}_image"]
+            diff = float(np.nanmax(np.abs(a - b))) if a.shape == b.shape and np.isfinite(a - b).any() else float("nan")
+            print(f"  {name:<42} {len(here[f'{k}_valid']):>4} frames: {'identical' if same else f'DIFFERENT (max {diff:.3g} px)'}")
+        print(f"all identical: {same_all}")
+    return 0 if same_all else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
