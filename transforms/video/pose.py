@@ -71,11 +71,12 @@ class LandmarkModel:
         from .runtime import onnx_session
 
         self.model_path = str(model_path)
-        self.session = onnx_session(self.model_path, intra_op_threads)
+        # Outputs as the contract names them (Identity, Identity_1, Identity_3, Identity_4); the
+        # segmentation head (Identity_2) is cut from the graph (runtime.prune_onnx).
+        self._outputs = ["Identity", "Identity_1", "Identity_3", "Identity_4"]
+        self.session = onnx_session(self.model_path, intra_op_threads, outputs=self._outputs)
         self.input_name = self.session.get_inputs()[0].name
         names = [o.name for o in self.session.get_outputs()]
-        # Outputs as the contract names them (Identity, Identity_1, Identity_3, Identity_4).
-        self._outputs = ["Identity", "Identity_1", "Identity_3", "Identity_4"]
         if not all(n in names for n in self._outputs):
             raise ValueError(f"{model_path}: unexpected outputs {names}")
 
