@@ -75,11 +75,11 @@ def product_noise_pairs(shared: Path, rels: list[str], x: np.ndarray, cache: Pat
     noise = noise or NoiseOptions()
 
     def views(rel):
-        key = (rel, noise.n_views, noise.seed, noise.depth_smoothing)
+        key = (rel, noise.n_views, noise.seed, noise.depth_smoothing, noise.small_person)
         if key not in _VIEWS:
             try:
                 _VIEWS[key] = noise_signatures(cached_motion(shared, rel, cache), rel, noise.n_views, noise.seed,
-                                               noise.depth_smoothing)
+                                               noise.depth_smoothing, noise.small_person)
             except Exception as exc:  # noqa: BLE001 - remembered, re-raised for the product's accounting
                 _VIEWS[key] = exc
         if isinstance(_VIEWS[key], Exception):

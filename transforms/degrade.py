@@ -15,7 +15,13 @@ One view of a clip (its 16 canonical points, resampled to 30 fps), each ingredie
 - frame rate U(10, 30) fps (linear resampling; the signature resamples back to 30);
 - duration: a random window of 50-100 % of the clip, at least 1.5 s where the clip has it;
 - missing joints: 0-2 joints missing for a stretch of up to 0.5 s (NaN: the signature interpolates);
-- body size: positions scaled by U(0.85, 1.15).
+- body size: positions scaled by U(0.85, 1.15);
+- small person (`small_person`, the share of views; 0 draws nothing more): the view is made the
+  way the video path sees a person under 128 px (estimator.VideoOptions.depth_smoothing_below_px,
+  measured on the KTH clips: 100-240 mm depth jitter, 65-86 % of wrist motion along the camera
+  axis), replacing the depth ingredient above: depth offsets scaled by U(0, 1), white depth noise of
+  sigma U(0.10, 0.24) m, the depth axis then smoothed over DEPTH_SIGMA_FRAMES as the video path
+  does, and a slow image-plane wander (white noise of sigma U(0.01, 0.02) m smoothed over 4 frames).
 
 Deterministic: view i of a clip depends only on (seed, the clip's key), through a generator seeded
 with a stable hash of the key (`view_rng`).
@@ -46,11 +52,13 @@ class NoiseOptions:
     max_clips: int = 300
     n_views: int = 3
     seed: int = 0
-    # 0.3 / 1 / 3 on the development data (rendered fold bd vs the whole index 0.743 / 0.736 /
-    # 0.722, real half A hit@5 5 / 4 / 4 of 16; MoCap cross-source, half A: see README)
-    weight: float = 0.3
+    # Chosen on the development data only (rendered fold bd vs the whole index, real half A):
+    # small_person 0 / 0.5 / 1 at weight 1: 0.740 / 0.762 / 0.752 (weights 0.3 / 1 / 3 at 0.5:
+    # 0.752 / 0.762 / 0.749); real half A hit@5 5-6 of 16 whatever the choice (see README)
+    weight: float = 1.0
     depth_smoothing: float = 0.0  # share of views whose depth axis is smoothed as the video path does for
     #                               a small person (estimator.VideoOptions.depth_sigma_frames); 0: none
+    small_person: float = 0.5  # share of views made as the video path sees a small person (module doc)
 
 
 def _to_y_up(x: np.ndarray, up_axis: str) -> np.ndarray:
@@ -68,11 +76,14 @@ def view_rng(key: str, seed: int = 0) -> np.random.Generator:
 DEPTH_SIGMA_FRAMES = 8.0  # at 30 fps: the video path's depth smoothing (estimator.VideoOptions)
 
 
-def degraded_views(motion, n_views: int, rng: np.random.Generator, depth_smoothing: float = 0.0):
+def degraded_views(motion, n_views: int, rng: np.random.Generator, depth_smoothing: float = 0.0,
+                   small_person: float = 0.0):
     """Up to n_views degraded Motions (human36m names, y up, hip-centred) of `motion` (none when
     its joint names have no canonical mapping). depth_smoothing: the probability that a view's
     depth axis is also Gaussian-smoothed over time (DEPTH_SIGMA_FRAMES), as the video path does
-    for a person seen small; 0 draws nothing more (the views are those of DEGRADE_VERSION 1)."""
+    for a person seen small; small_person: the probability that a view is made as the video path
+    sees a small person (module doc). With both 0 nothing more is drawn (the views are those of
+    DEGRADE_VERSION 1 without these options)."""
     from scipy.ndimage import gaussian_filter1d
 
     from .canonical import canonical_points
@@ -92,8 +103,16 @@ def degraded_views(motion, n_views: int, rng: np.random.Generator, depth_smoothi
         rot = np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
         v = x @ rot.T  # camera frame: x right, y up, z depth
         mean_z = v[..., 2].mean(axis=1, keepdims=True)
-        v[..., 2] = mean_z + rng.uniform(0.4, 1.0) * (v[..., 2] - mean_z)
-        v[..., 2] += rng.normal(size=v.shape[:2]) * rng.uniform(0.02, 0.06)
+        if small_person > 0 and rng.random() < small_person:
+            # depth mostly noise, then smoothed as the video path does; a slow wander in the image plane
+            v[..., 2] = mean_z + rng.uniform(0.0, 1.0) * (v[..., 2] - mean_z)
+            v[..., 2] += rng.normal(size=v.shape[:2]) * rng.uniform(0.10, 0.24)
+            v[..., 2] = gaussian_filter1d(v[..., 2], DEPTH_SIGMA_FRAMES, axis=0, mode="nearest")
+            v[..., :2] += gaussian_filter1d(rng.normal(size=v.shape[:2] + (2,)) * rng.uniform(0.01, 0.02), 4.0,
+                                            axis=0, mode="nearest")
+        else:
+            v[..., 2] = mean_z + rng.uniform(0.4, 1.0) * (v[..., 2] - mean_z)
+            v[..., 2] += rng.normal(size=v.shape[:2]) * rng.uniform(0.02, 0.06)
         v += rng.normal(size=v.shape) * rng.uniform(0.005, 0.03)
         if depth_smoothing > 0 and rng.random() < depth_smoothing:
             v[..., 2] = gaussian_filter1d(v[..., 2], DEPTH_SIGMA_FRAMES, axis=0, mode="nearest")
@@ -130,13 +149,14 @@ def noise_sample(keys: Iterable[str], max_clips: int, seed: int = 0) -> list[str
     return sorted(rank[: max(0, int(max_clips))])
 
 
-def noise_signatures(motion, key: str, n_views: int = 3, seed: int = 0, depth_smoothing: float = 0.0) -> list:
+def noise_signatures(motion, key: str, n_views: int = 3, seed: int = 0, depth_smoothing: float = 0.0,
+                     small_person: float = 0.0) -> list:
     """The canonical Signatures of a clip's degraded views (None where a view has none)."""
     from .motion import MotionError
     from .signature import compute_signature
 
     out = []
-    for v in degraded_views(motion, n_views, view_rng(key, seed), depth_smoothing):
+    for v in degraded_views(motion, n_views, view_rng(key, seed), depth_smoothing, small_person):
         try:
             out.append(compute_signature(v, "canonical"))
         except (MotionError, ValueError):

@@ -607,7 +607,7 @@ def degraded_noise_pairs(x: np.ndarray, paths: Sequence[str | None], noise, read
     chosen = noise_sample(row_of, noise.max_clips, noise.seed)
     clean, deg, unread = [], [], 0
     views = view_signatures or (lambda p: noise_signatures(read_clip(p), p, noise.n_views, noise.seed,
-                                                           noise.depth_smoothing))
+                                                           noise.depth_smoothing, noise.small_person))
     for p in chosen:
         try:
             sigs = views(p)
@@ -620,7 +620,8 @@ def degraded_noise_pairs(x: np.ndarray, paths: Sequence[str | None], noise, read
                 deg.append(feature_matrix([sig])[0])
     info = {"version": DEGRADE_VERSION,
             "clips": len(chosen) - unread, "unreadable": unread, "pairs": len(deg), "n_views": noise.n_views,
-            "seed": noise.seed, "weight": noise.weight, "depth_smoothing": noise.depth_smoothing, "seconds": round(time.perf_counter() - t0, 2)}
+            "seed": noise.seed, "weight": noise.weight, "depth_smoothing": noise.depth_smoothing,
+            "small_person": noise.small_person, "seconds": round(time.perf_counter() - t0, 2)}
     if len(deg) < 2:
         return None, info
     return (np.stack(clean), np.stack(deg)), info
