@@ -129,3 +129,19 @@ def test_index_metric_labels_only_fits_without_the_noise_term(table, tmp_path):
     with pytest.raises(ValueError, match="labels-only"):
         run_index(IndexJob(inputs=[str(root / "clips" / "*")], output=str(tmp_path / "bad"), labels=str(root / "labels.csv"),
                            metric="typo"))
+
+
+def test_small_person_views_are_an_option_that_leaves_the_other_views_alone():
+    m = _motion(frames=120)
+    base = degraded_views(m, 3, view_rng("a.trc", 0))
+    zero = degraded_views(m, 3, view_rng("a.trc", 0), small_person=0.0)
+    for u, v in zip(base, zero):
+        np.testing.assert_array_equal(u.positions, v.positions)
+    small = degraded_views(m, 3, view_rng("a.trc", 0), small_person=1.0)
+    again = degraded_views(m, 3, view_rng("a.trc", 0), small_person=1.0)
+    assert len(small) == 3
+    for u, v in zip(small, again):
+        np.testing.assert_array_equal(u.positions, v.positions)
+    assert any(u.positions.shape != v.positions.shape or not np.allclose(u.positions, v.positions, equal_nan=True)
+               for u, v in zip(base, small))
+    assert NoiseOptions().small_person > 0

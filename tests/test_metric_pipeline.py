@@ -205,3 +205,50 @@ def test_leaky_queries_match_normalised_paths(tmp_path):
         [str(tmp_path / "x" / ".." / "a.bvh")]
     assert leaky_queries(["gs://b/a.bvh"], ["gs://b/a.bvh"]) == ["gs://b/a.bvh"]
     assert leak_warning(0, 5) is None and leak_warning(2, 5).startswith("warning: 2 of 5")
+
+
+def test_small_person_video_queries_fuse_the_default_distance(dirs):
+    from mocap_retrieval.transforms.metric import VIDEO_FUSION_WEIGHT
+    from mocap_retrieval.transforms.retrieval import clip_distances
+
+    d = dirs["auto"]
+    stored = StoredIndex(read_tables(tables.current_files(d, "signatures")), tables.read_normalization(d))
+    metric = tables.read_metric(d)
+    scorer = MetricScorer(metric, stored.index, "default")
+    rows = tables.read_table(d, "signatures").to_pylist()
+    row = next(r for r in rows if r["source_path"].endswith(".trc"))
+    plain = query_from_row(row)
+    video = query_from_row(dict(row, format="video", reader_notes=["depth axis smoothed, sigma 8 frames"]))
+    assert video.depth_smoothed and not plain.depth_smoothed
+    assert VIDEO_FUSION_WEIGHT > 0
+    dl, dd = scorer.distances(plain.signatures), clip_distances(plain.signatures, stored.index, "default")
+    want = dl.copy()
+    want[scorer.members] += VIDEO_FUSION_WEIGHT * scorer.factor * dd[scorer.members]
+    want[scorer.others] *= 1.0 + VIDEO_FUSION_WEIGHT
+    got = {p: x for x, _, p, _ in rank_candidates(stored, video, "default", None, False, False, None, metric)}
+    assert got == pytest.approx({p: want[i] for i, p in enumerate(stored.paths)}, rel=1e-12, abs=1e-12)
+    assert got != {p: x for x, _, p, _ in rank_candidates(stored, plain, "default", None, False, False, None, metric)}
+    # without a metric (--metric none) the flag changes nothing
+    assert rank_candidates(stored, video, "default", None, False, False, None, None) == \
+        rank_candidates(stored, plain, "default", None, False, False, None, None)
+    # a shortlist covering every clip gives the exact fused ranking; a short one keeps every clip
+    # scored (embedded clips outside the default's shortlist get its worst distance), sorted
+    full = rank_candidates(stored, video, "default", None, False, False, len(rows) + 5, metric)
+    assert [p for _, _, p, _ in full] == [p for _, _, p, _ in
+                                           rank_candidates(stored, video, "default", None, False, False, None, metric)]
+    short = rank_candidates(stored, video, "default", 5, False, False, 3, metric)
+    assert len(short) == 5 and [x[0] for x in short] == sorted(x[0] for x in short)
+    assert short[0][2] == row["source_path"]
+
+
+def test_the_video_paths_depth_note_is_recognised():
+    from mocap_retrieval.transforms.motion import Motion
+    from mocap_retrieval.transforms.query import depth_smoothed
+    from mocap_retrieval.transforms.video.estimator import smooth_depth
+
+    m = Motion(positions=random_walk_clip(frames=40, joints=20, seed=3, scale=0.004), fps=30.0,
+               joint_names=tuple(KINECT), up_axis="y", format="video")
+    notes = list(smooth_depth(m, 8.0).notes)
+    assert depth_smoothed({"format": "video", "reader_notes": notes})
+    assert not depth_smoothed({"format": "video", "reader_notes": list(m.notes)})
+    assert not depth_smoothed({"format": "trc", "reader_notes": notes})

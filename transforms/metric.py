@@ -69,6 +69,7 @@ __all__ = [
     "metric_from_bytes",
     "metric_path",
     "degraded_noise_pairs",
+    "VIDEO_FUSION_WEIGHT",
     "leaky_queries",
     "leak_warning",
 ]
@@ -87,6 +88,14 @@ MIN_CLASSES = 3
 DEFAULT_NOISE: NoiseOptions | None = NoiseOptions()
 MIN_PER_CLASS = 2
 STD_FLOOR = 1e-9
+# A video query whose person was seen small (the video path smoothed its depth: Query.depth_smoothed)
+# is ranked by the metric distance plus this weight times the default configuration's distance (on
+# the metric's scale: the stored calibration factor). Why: there the estimator's depth is mostly
+# noise and the metric's nearest class takes the whole top 5 (real KTH clips: learned 5/16 vs
+# default 9/16 hit@5 on the development half); the default distance keeps the ranking diverse.
+# Fixed on the development data only (real half A hit@5 8 / 9 / 10 of 16 at 0.5 / 1 / 2, rendered
+# fold bd vs the whole index 0.762 / 0.760 / 0.759); 0 turns it off.
+VIDEO_FUSION_WEIGHT = 2.0
 
 
 class MetricError(ValueError):
@@ -448,11 +457,19 @@ class MetricScorer:
         return self.metric.embed([q])[0]
 
     def distances(self, query_signatures: Mapping, keep: np.ndarray | None = None, shortlist: int | None = None,
-                  coarse=None, min_per_group: int = 10) -> np.ndarray:
+                  coarse=None, min_per_group: int = 10, fuse: float = 0.0) -> np.ndarray:
         """float64 [n]; +inf where incomparable. keep/shortlist/coarse: with a shortlist K, the
         clips scored by the fallback distance are first narrowed to their coarse shortlist
         (transforms/coarse.py) among `keep`; embedded clips are always scored exactly (one dot
-        product each: cheaper than the coarse stage)."""
+        product each: cheaper than the coarse stage).
+
+        fuse: w > 0 ranks by the metric distance + w x factor x the configuration's own distance
+        (VIDEO_FUSION_WEIGHT, for video queries of a person seen small); the clips without the
+        metric's signature are then scored (1 + w) x factor x their fallback distance, so both
+        stay on one scale. With a shortlist the configuration's distances are computed for its
+        coarse shortlist only; an embedded clip outside it gets the largest of them (it is ranked
+        by its metric distance on top of a shared worst case). A query the metric cannot embed
+        is ranked as without a metric whatever fuse is."""
         from .retrieval import clip_distances
 
         e = self.embed_query(query_signatures) if self.active else None
@@ -460,6 +477,16 @@ class MetricScorer:
             return _config_distances(query_signatures, self.index, self.config, keep, shortlist, coarse, min_per_group)
         out = np.full(self.index.n, np.inf)
         out[self.members] = Metric.distances(e, self.embedded)
+        fuse = float(fuse or 0.0)
+        if fuse > 0 and self.members.size:
+            dd = _config_distances(query_signatures, self.index, self.config, keep, shortlist, coarse,
+                                   min_per_group)[self.members]
+            fin = np.isfinite(dd)
+            if fin.any():
+                dd = np.where(fin, dd, dd[fin].max())
+                out[self.members] += fuse * self.factor * dd
+            else:  # nothing comparable by the configuration's distance: the metric alone
+                fuse = 0.0
         if self.others.size:
             allowed = np.zeros(self.index.n, dtype=bool)
             allowed[self.others] = True
@@ -471,7 +498,7 @@ class MetricScorer:
                                           min_per_group)[self.others]
                 else:  # only the clips without the metric's signature: a cached sub-index of them
                     d = clip_distances(query_signatures, self._others_index(), self.config)
-                out[self.others] = d * self.factor
+                out[self.others] = d * self.factor * (1.0 + fuse)
         return out
 
     def _others_index(self):

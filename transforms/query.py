@@ -56,6 +56,19 @@ class Query:
     performer: str | None
     signatures: dict = field(default_factory=dict)  # config -> Signature | None
     provenance: dict = field(default_factory=dict)  # container path/size/mtime, for error rows
+    # a video whose person was seen small: the video path smoothed its depth (mostly noise there);
+    # a learned metric then fuses in the default distance (metric.VIDEO_FUSION_WEIGHT)
+    depth_smoothed: bool = False
+
+
+# The reader note of transforms/video/estimator.smooth_depth (tests/test_metric_video.py checks it).
+DEPTH_SMOOTHED_NOTE = "depth axis smoothed"
+
+
+def depth_smoothed(row: dict) -> bool:
+    """Whether a signature row is a video query whose depth the video path smoothed."""
+    return row.get("format") == "video" and any(str(n).startswith(DEPTH_SMOOTHED_NOTE)
+                                                for n in (row.get("reader_notes") or ()))
 
 
 def query_from_row(row: dict) -> Query:
@@ -67,6 +80,7 @@ def query_from_row(row: dict) -> Query:
         performer=row.get("performer"),
         signatures={c: signature_from_row(row, c) for c in config_names()},
         provenance={k: row[k] for k in ("container_path", "container_size", "container_mtime", "container_hash") if k in row},
+        depth_smoothed=depth_smoothed(row),
     )
 
 
@@ -124,10 +138,13 @@ def rank_candidates(stored, q: Query, config, k: int | None, exclude_self: bool,
     if exclude_same_performer and q.performer:
         keep &= stored.performers != q.performer
     if metric is not None:  # learned metric (transforms/metric.py); exact on embedded clips
+        from .metric import VIDEO_FUSION_WEIGHT
+
         d = _metric_scorer(stored, metric, config).distances(
             q.signatures, keep, shortlist if shortlist and shortlist > 0 else None,
             stored.coarse if shortlist and shortlist > 0 else None,
-            min_per_group=k if k is not None else int(shortlist or 10))
+            min_per_group=k if k is not None else int(shortlist or 10),
+            fuse=VIDEO_FUSION_WEIGHT if getattr(q, "depth_smoothed", False) else 0.0)
     elif shortlist is not None and shortlist > 0:
         from .shortlist import shortlist as coarse_shortlist
         from .shortlist import subset_index
