@@ -42,6 +42,7 @@ from mocap_retrieval.schemas.signatures import config_names  # noqa: E402
 
 SIG_CONFIGS = config_names()  # every registered signature configuration (schemas/signatures.py)
 CONFIGS = ["paper", "default", "learned"]
+FUSE = [0.0]  # --fuse (default metric.VIDEO_FUSION_WEIGHT): the product's small-person video rule
 
 
 def real_queries(shared: Path, index_classes) -> tuple[list[dict], list[dict]]:
@@ -99,7 +100,15 @@ class WholeIndex:
     def distances(self, q, config):
         from mocap_retrieval.transforms.retrieval import clip_distances
 
-        return self.scorers[config].distances(q) if config in self.scorers else clip_distances(q, self.index, config)
+        if config in self.scorers:  # a small-person video fuses in the default distance, as the query path does
+            return self.scorers[config].distances(q, fuse=FUSE[0] if getattr(q, "depth_smoothed", False) else 0.0)
+        return clip_distances(q, self.index, config)
+
+
+class _VideoSigs(dict):
+    """A query's signatures and whether the video path smoothed its depth (query.depth_smoothed)."""
+
+    depth_smoothed = False
 
 
 def video_signatures(est, path, cache):
@@ -111,8 +120,11 @@ def video_signatures(est, path, cache):
         m = est.motion_from_poses(vp)
     except MotionError as exc:
         return None, f"{exc.kind}: {exc.message}", vp
-    s = compute_signatures(m, SIG_CONFIGS)
-    return {c: v for c, v in s.items() if isinstance(v, Signature)}, None, vp
+    from mocap_retrieval.transforms.query import depth_smoothed
+
+    s = _VideoSigs({c: v for c, v in compute_signatures(m, SIG_CONFIGS).items() if isinstance(v, Signature)})
+    s.depth_smoothed = depth_smoothed({"format": m.format, "reader_notes": m.notes})
+    return s, None, vp
 
 
 def score(index: WholeIndex, queries, sigs, config):
@@ -194,7 +206,14 @@ def main(argv=None) -> int:
     ap.add_argument("--skeleton", default=None, help="VideoOptions.skeleton of the main table (default: as shipped)")
     ap.add_argument("--depth-sigma", type=float, default=None,
                     help="VideoOptions.depth_sigma_frames of the main table (default: as shipped)")
+    ap.add_argument("--fuse", type=float, default=None,
+                    help="weight of the default distance fused into the learned columns for videos of a person "
+                         "seen small (the product's rule; default metric.VIDEO_FUSION_WEIGHT; 0: off)")
     args = ap.parse_args(argv)
+    from mocap_retrieval.transforms.metric import VIDEO_FUSION_WEIGHT
+
+    FUSE[0] = VIDEO_FUSION_WEIGHT if args.fuse is None else args.fuse
+    print(f"small-person video rule: fuse weight {FUSE[0]:g}")
     shared, cache = Path(args.shared), cache_dir(args.cache)
     t0 = time.perf_counter()
     from mocap_retrieval.transforms.degrade import NoiseOptions

@@ -49,6 +49,7 @@ METRIC = "learned"  # the default config with the index's learned metric (transf
 CONFIGS = ["paper", "default", METRIC]  # --mirror appends the default config with RetrievalConfig.mirror toggled
 SIG_CONFIGS = config_names()  # every registered signature configuration (schemas/signatures.py)
 _EXTRA_CONFIGS: dict = {}  # name -> RetrievalConfig for bench-only variants (--mirror)
+FUSE = [None]  # --fuse: the weight of the product's small-person video rule (default metric.VIDEO_FUSION_WEIGHT)
 
 
 def noise_column(w) -> str:
@@ -103,6 +104,7 @@ def load_whole_index(shared: Path, cache: Path):
 
 def load_videos(shared: Path, cache: Path, views, limit, log=print, options=None):
     from mocap_retrieval.transforms.motion import MotionError
+    from mocap_retrieval.transforms.query import depth_smoothed
     from mocap_retrieval.transforms.signature import compute_signatures
     from mocap_retrieval.transforms.video import VideoPoseEstimator
 
@@ -136,7 +138,9 @@ def load_videos(shared: Path, cache: Path, views, limit, log=print, options=None
         except MotionError as exc:
             motion, sigs = None, {c: exc for c in SIG_CONFIGS}
         out.append(dict(path=r["path"], label=r["label"], actor=actor, view=r["view"], poses=vp, motion=motion,
-                        sigs=sigs, source=str((root / r["source_clip"]).resolve())))  # fmt: skip
+                        sigs=sigs, source=str((root / r["source_clip"]).resolve()),
+                        depth_smoothed=motion is not None and depth_smoothed(
+                            {"format": motion.format, "reader_notes": motion.notes})))  # fmt: skip
         if not hit and (i + 1) % 10 == 0:
             log(f"  videos {i + 1}/{len(chosen)}: {fresh_frames} frames decoded+posed, "
                 f"{1000 * fresh_s / max(fresh_frames, 1):.1f} ms/frame")  # fmt: skip
@@ -181,26 +185,28 @@ class Fold:
                 m.info["calibration"] = calibration_factor(m, self.index, "default")
                 self.scorers[noise_column(w)] = MetricScorer(m, self.index, "default")
 
-    def distances(self, sigs, config):
+    def distances(self, sigs, config, depth_smoothed=False):
+        """depth_smoothed: a video query of a person seen small; learned columns then fuse in the
+        default distance as the product's query path does (metric.VIDEO_FUSION_WEIGHT, FUSE)."""
         from mocap_retrieval.transforms.retrieval import clip_distances
 
         q = {k: v for k, v in sigs.items() if not isinstance(v, Exception)}
         if config in self.scorers:
-            return self.scorers[config].distances(q)
+            return self.scorers[config].distances(q, fuse=FUSE[0] if depth_smoothed else 0.0)
         return clip_distances(q, self.index, _cfg(config))
 
-    def ranked(self, sigs, config, k=None):
+    def ranked(self, sigs, config, k=None, depth_smoothed=False):
         """Labels of the index clips best first (None for incomparable ones); ValueError if the
         query has no comparable signature."""
         from mocap_retrieval.transforms.distance import ranking_order
 
-        d = self.distances(sigs, config)
+        d = self.distances(sigs, config, depth_smoothed)
         order = ranking_order(d, k)
         return [self.labels[i] if np.isfinite(d[i]) else None for i in order]
 
-    def ap(self, sigs, label, config) -> float:
+    def ap(self, sigs, label, config, depth_smoothed=False) -> float:
         try:
-            ranked = self.ranked(sigs, config)
+            ranked = self.ranked(sigs, config, depth_smoothed=depth_smoothed)
         except ValueError:  # no comparable signature: the query retrieves nothing
             return 0.0
         from mocap_retrieval.transforms.metrics import average_precision
@@ -228,7 +234,8 @@ def evaluate(folds, queries_by_set, configs=None):
     out = {}
     for name, qs in queries_by_set.items():
         for cfg in configs:
-            res = [(q["actor"], q["label"], folds[q["actor"]].ap(q["sigs"], q["label"], cfg)) for q in qs]
+            res = [(q["actor"], q["label"], folds[q["actor"]].ap(q["sigs"], q["label"], cfg, q.get("depth_smoothed", False)))
+                   for q in qs]
             out[(name, cfg)] = fold_macro(res) + (len(qs),)
     return out
 
@@ -457,7 +464,14 @@ def main(argv=None) -> int:
     ap.add_argument("--noise-weights", default="",
                     help="comma-separated weights of the degraded-view noise covariance in the metric (the "
                          "product's pairs, transforms/degrade.py); one extra column each (choose on fold bd only)")
+    ap.add_argument("--fuse", type=float, default=None,
+                    help="weight of the default distance fused into learned columns for video queries of a person "
+                         "seen small (the product's rule; default metric.VIDEO_FUSION_WEIGHT; 0: off)")
     args = ap.parse_args(argv)
+    from mocap_retrieval.transforms.metric import VIDEO_FUSION_WEIGHT
+
+    FUSE[0] = VIDEO_FUSION_WEIGHT if args.fuse is None else args.fuse
+    print(f"small-person video rule: fuse weight {FUSE[0]:g}")
     if args.actors:  # before the videos are loaded: only these actors' videos are queries
         QUERY_ACTORS[:] = [a for a in ACTORS if a in args.actors.split(",")]
     if args.mirror:
