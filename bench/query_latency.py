@@ -175,17 +175,31 @@ def main(argv=None):
                 from mocap_retrieval.transforms.metric import MetricScorer
 
                 scorer = MetricScorer(metric, index, cfg)
-                scorer.distances(queries[0])
+                scorer.distances(queries[0], fuse=1.0)  # warm-up, and the calibration factor computed once
                 lm = []
                 for q in queries:
-                    t = time.perf_counter()
+                    t = clock()
                     d = scorer.distances(q)
                     np.lexsort((np.arange(d.size), d))
-                    lm.append(time.perf_counter() - t)
+                    lm.append(clock() - t)
                 r = dict(n=n, config="default + learned metric", fast_ms=1e3 * float(np.median(lm)),
                          naive_ms=r["naive_ms"], extrapolated=r["extrapolated"], naive_sub=sub, build_s=build_s)
                 results.append(r)
                 print(f"  N={n:>6d} default + learned metric {r['fast_ms']:9.2f} ms/query", flush=True)
+                # a video query of a person seen small: the metric plus the default distance
+                # (metric.VIDEO_FUSION_WEIGHT, the query job's rule for such queries)
+                from mocap_retrieval.transforms.metric import VIDEO_FUSION_WEIGHT
+
+                lf = []
+                for q in queries:
+                    t = clock()
+                    d = scorer.distances(q, fuse=VIDEO_FUSION_WEIGHT)
+                    np.lexsort((np.arange(d.size), d))
+                    lf.append(clock() - t)
+                r = dict(r, config="default + learned metric, small-person video rule", fast_ms=1e3 * float(np.median(lf)))
+                results.append(r)
+                print(f"  N={n:>6d} default + learned metric, small-person video rule {r['fast_ms']:9.2f} ms/query",
+                      flush=True)
         del index, clips
     print("\n| N clips | config | compiled (RetrievalIndex + rank) ms/query | numpy path ms/query | compiled vs numpy | naive loop (signature_distance per clip) ms/query |")
     print("|---|---|---|---|---|---|")
