@@ -52,10 +52,11 @@ class NoiseOptions:
     max_clips: int = 300
     n_views: int = 3
     seed: int = 0
-    # Chosen on the development data only (rendered fold bd vs the whole index, real half A, MoCap
-    # cross-source half A): small_person 0 / 0.5 / 1 at weight 1: rendered 0.740 / 0.762 / 0.752;
-    # at 0.5 with the video rule (metric.VIDEO_FUSION_WEIGHT), weight 0.3 / 1: rendered 0.753 /
-    # 0.759, real 10 / 10 of 16 (MAP 0.252 / 0.239), MoCap 0.830 / 0.812: 0.3 (see README)
+    # Chosen on the development data only (bench/video_metric_dev.py: rendered fold bd vs the whole
+    # index, real half A; bench/retrieval_quality.py: MoCap cross-source half A): small_person
+    # 0 / 0.5 / 1 at weight 1: rendered 0.736 / 0.762 / 0.752; at 0.5 with the video rule
+    # (metric.VIDEO_FUSION_WEIGHT), weight 0.3 / 1: rendered 0.753 / 0.759, real 10 / 10 of 16
+    # (MAP 0.252 / 0.239), MoCap 0.830 / 0.812: 0.3 (see README)
     weight: float = 0.3
     depth_smoothing: float = 0.0  # share of views whose depth axis is smoothed as the video path does for
     #                               a small person (estimator.VideoOptions.depth_sigma_frames); 0: none

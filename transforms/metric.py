@@ -93,8 +93,9 @@ STD_FLOOR = 1e-9
 # the metric's scale: the stored calibration factor). Why: there the estimator's depth is mostly
 # noise and the metric's nearest class takes the whole top 5 (real KTH clips: learned 5/16 vs
 # default 9/16 hit@5 on the development half); the default distance keeps the ranking diverse.
-# Fixed on the development data only (real half A hit@5 8 / 9 / 10 of 16 at 0.5 / 1 / 2, rendered
-# fold bd vs the whole index 0.762 / 0.760 / 0.759); 0 turns it off.
+# Fixed on the development data only (bench/video_metric_dev.py, shipped noise term: real half A
+# hit@5 5 / 7 / 7 / 10 of 16 at 0 / 0.5 / 1 / 2, rendered fold bd vs the whole index 0.752-0.756);
+# 0 turns it off.
 VIDEO_FUSION_WEIGHT = 2.0
 
 
