@@ -69,6 +69,7 @@ __all__ = [
     "metric_from_bytes",
     "metric_path",
     "degraded_noise_pairs",
+    "VIDEO_FUSION_WEIGHT",
     "leaky_queries",
     "leak_warning",
 ]
@@ -87,6 +88,15 @@ MIN_CLASSES = 3
 DEFAULT_NOISE: NoiseOptions | None = NoiseOptions()
 MIN_PER_CLASS = 2
 STD_FLOOR = 1e-9
+# A video query whose person was seen small (the video path smoothed its depth: Query.depth_smoothed)
+# is ranked by the metric distance plus this weight times the default configuration's distance (on
+# the metric's scale: the stored calibration factor). Why: there the estimator's depth is mostly
+# noise and the metric's nearest class takes the whole top 5 (real KTH clips: learned 5/16 vs
+# default 9/16 hit@5 on the development half); the default distance keeps the ranking diverse.
+# Fixed on the development data only (bench/video_metric_dev.py, shipped noise term: real half A
+# hit@5 5 / 7 / 7 / 10 of 16 at 0 / 0.5 / 1 / 2, rendered fold bd vs the whole index 0.752-0.756);
+# 0 turns it off.
+VIDEO_FUSION_WEIGHT = 2.0
 
 
 class MetricError(ValueError):
@@ -448,11 +458,19 @@ class MetricScorer:
         return self.metric.embed([q])[0]
 
     def distances(self, query_signatures: Mapping, keep: np.ndarray | None = None, shortlist: int | None = None,
-                  coarse=None, min_per_group: int = 10) -> np.ndarray:
+                  coarse=None, min_per_group: int = 10, fuse: float = 0.0) -> np.ndarray:
         """float64 [n]; +inf where incomparable. keep/shortlist/coarse: with a shortlist K, the
         clips scored by the fallback distance are first narrowed to their coarse shortlist
         (transforms/coarse.py) among `keep`; embedded clips are always scored exactly (one dot
-        product each: cheaper than the coarse stage)."""
+        product each: cheaper than the coarse stage).
+
+        fuse: w > 0 ranks by the metric distance + w x factor x the configuration's own distance
+        (VIDEO_FUSION_WEIGHT, for video queries of a person seen small); the clips without the
+        metric's signature are then scored (1 + w) x factor x their fallback distance, so both
+        stay on one scale. With a shortlist the configuration's distances are computed for its
+        coarse shortlist only; an embedded clip outside it gets the largest of them (it is ranked
+        by its metric distance on top of a shared worst case). A query the metric cannot embed
+        is ranked as without a metric whatever fuse is."""
         from .retrieval import clip_distances
 
         e = self.embed_query(query_signatures) if self.active else None
@@ -460,6 +478,16 @@ class MetricScorer:
             return _config_distances(query_signatures, self.index, self.config, keep, shortlist, coarse, min_per_group)
         out = np.full(self.index.n, np.inf)
         out[self.members] = Metric.distances(e, self.embedded)
+        fuse = float(fuse or 0.0)
+        if fuse > 0 and self.members.size:
+            dd = _config_distances(query_signatures, self.index, self.config, keep, shortlist, coarse,
+                                   min_per_group)[self.members]
+            fin = np.isfinite(dd)
+            if fin.any():
+                dd = np.where(fin, dd, dd[fin].max())
+                out[self.members] += fuse * self.factor * dd
+            else:  # nothing comparable by the configuration's distance: the metric alone
+                fuse = 0.0
         if self.others.size:
             allowed = np.zeros(self.index.n, dtype=bool)
             allowed[self.others] = True
@@ -471,7 +499,7 @@ class MetricScorer:
                                           min_per_group)[self.others]
                 else:  # only the clips without the metric's signature: a cached sub-index of them
                     d = clip_distances(query_signatures, self._others_index(), self.config)
-                out[self.others] = d * self.factor
+                out[self.others] = d * self.factor * (1.0 + fuse)
         return out
 
     def _others_index(self):
@@ -607,7 +635,7 @@ def degraded_noise_pairs(x: np.ndarray, paths: Sequence[str | None], noise, read
     chosen = noise_sample(row_of, noise.max_clips, noise.seed)
     clean, deg, unread = [], [], 0
     views = view_signatures or (lambda p: noise_signatures(read_clip(p), p, noise.n_views, noise.seed,
-                                                           noise.depth_smoothing))
+                                                           noise.depth_smoothing, noise.small_person))
     for p in chosen:
         try:
             sigs = views(p)
@@ -620,7 +648,8 @@ def degraded_noise_pairs(x: np.ndarray, paths: Sequence[str | None], noise, read
                 deg.append(feature_matrix([sig])[0])
     info = {"version": DEGRADE_VERSION,
             "clips": len(chosen) - unread, "unreadable": unread, "pairs": len(deg), "n_views": noise.n_views,
-            "seed": noise.seed, "weight": noise.weight, "depth_smoothing": noise.depth_smoothing, "seconds": round(time.perf_counter() - t0, 2)}
+            "seed": noise.seed, "weight": noise.weight, "depth_smoothing": noise.depth_smoothing,
+            "small_person": noise.small_person, "seconds": round(time.perf_counter() - t0, 2)}
     if len(deg) < 2:
         return None, info
     return (np.stack(clean), np.stack(deg)), info
