@@ -62,6 +62,8 @@ def cached_video_poses(est, path, cache: Path):
     o = est.options
     opts = {k: v for k, v in o.__dict__.items() if k in ("target_fps", "presence_threshold", "refine_heatmap",
                                                           "hog_max_side", "first_frames", "miss_skip_max", "early_stop")}
+    if o.mirror_below_px:  # only when on: the keys of existing caches stay valid
+        opts["mirror_below_px"] = o.mirror_below_px
     model = _file_key(est.model_path) if est.model_path and os.path.exists(est.model_path) else est.model_path
     key = _digest(_file_key(path), model, json.dumps(opts, sort_keys=True), "poses/1")
     d = cache / "video_poses"
@@ -76,7 +78,7 @@ def cached_video_poses(est, path, cache: Path):
     vp = est.poses_from_video(path)
     meta = dict(fps=vp.fps, width=vp.width, height=vp.height, source=vp.source, notes=list(vp.notes),
                 timings=vp.timings, detections=vp.detections)  # fmt: skip
-    tmp = f.with_suffix(".tmp.npz")
+    tmp = f.with_suffix(f".{os.getpid()}.tmp.npz")  # per process: benches share caches
     np.savez_compressed(tmp, image=vp.image, world=vp.world, presence=vp.presence, valid=vp.valid,
                         meta=np.asarray(json.dumps(meta)))  # fmt: skip
     os.replace(tmp, f)
@@ -114,7 +116,7 @@ def motion_cached_as(cache: Path, stem: str, key: str, read):
     meta = dict(fps=m.fps, joint_names=list(m.joint_names), root=m.root,
                 parents=None if m.parents is None else list(m.parents), source=m.source, format=m.format,
                 up_axis=m.up_axis, unit_scale=m.unit_scale, notes=list(m.notes))  # fmt: skip
-    tmp = f.with_suffix(".tmp.npz")
+    tmp = f.with_suffix(f".{os.getpid()}.tmp.npz")  # per process: benches share caches
     np.savez_compressed(tmp, positions=m.positions, meta=np.asarray(json.dumps(meta)))
     os.replace(tmp, f)
     return m

@@ -152,14 +152,16 @@ def compare_variants(index, queries, est, cache, spec, over):
     """Side by side: hit@5 and macro MAP per half for each skeleton:depth_sigma variant."""
     from mocap_retrieval.transforms.video import VideoOptions, VideoPoseEstimator
 
-    print("\nVideo-path variants (VideoOptions skeleton : depth_sigma_frames : depth_smoothing_below_px), "
+    print("\nVideo-path variants (VideoOptions skeleton : depth_sigma_frames : depth_smoothing_below_px : "
+          "mirror_below_px), "
           "hit@5 (share) | macro MAP:")
     print("| variant | half | " + " | ".join(CONFIGS) + " | rejected |")
     print("|---|---|" + "---|" * len(CONFIGS) + "---|")
     for item in spec.split(","):
-        sk, ds, below = (item.split(":") + ["", ""])[:3]
+        sk, ds, below, mirror = (item.split(":") + ["", "", ""])[:4]
         o = VideoOptions(**{**over, "skeleton": sk, "depth_sigma_frames": float(ds or 0),
-                            **({"depth_smoothing_below_px": float(below)} if below else {})})
+                            **({"depth_smoothing_below_px": float(below)} if below else {}),
+                            **({"mirror_below_px": float(mirror)} if mirror else {})})
         e = VideoPoseEstimator(model=est.model, options=o, lifter=est.lifter if sk != "world" else None)
         sigs = {q["name"]: video_signatures(e, q["path"], cache)[0] for q in queries}
         res = {c: score(index, queries, sigs, c) for c in CONFIGS}
@@ -169,7 +171,7 @@ def compare_variants(index, queries, est, cache, spec, over):
             for c in CONFIGS:
                 s = summary([r for r in res[c] if sel is None or r["half"] == sel])
                 cells.append(f"{s['hit5']}/{s['n']} ({s['hit5_share']:.2f}) | {s['macro_map']:.3f}")
-            print(f"| {sk}:{float(ds or 0):g}:{o.depth_smoothing_below_px:g} | {name} | " + " | ".join(c.replace(' | ', ', ') for c in cells) +
+            print(f"| {sk}:{float(ds or 0):g}:{o.depth_smoothing_below_px:g}:{o.mirror_below_px:g} | {name} | " + " | ".join(c.replace(' | ', ', ') for c in cells) +
                   f" | {n_rej} |", flush=True)
     print()
 
@@ -189,11 +191,15 @@ def main(argv=None) -> int:
     ap.add_argument("--no-paper", action="store_true")
     ap.add_argument("--variants", default="",
                     help="video-path variants compared side by side before the main table, as "
-                         "skeleton:depth_sigma[:below_px], e.g. world:0,world:8:inf,lifted:8,fusion:8 (VideoOptions "
-                         "skeleton / depth_sigma_frames / depth_smoothing_below_px)")
+                         "skeleton:depth_sigma[:below_px[:mirror_px]], e.g. world:0,world:8:inf,lifted:8,world:8:128:160 "
+                         "(VideoOptions skeleton / depth_sigma_frames / depth_smoothing_below_px / mirror_below_px)")
     ap.add_argument("--skeleton", default=None, help="VideoOptions.skeleton of the main table (default: as shipped)")
     ap.add_argument("--depth-sigma", type=float, default=None,
                     help="VideoOptions.depth_sigma_frames of the main table (default: as shipped)")
+    ap.add_argument("--mirror-below-px", type=float, default=None,
+                    help="VideoOptions.mirror_below_px of the main table (default: as shipped)")
+    ap.add_argument("--miss-skip-max", type=int, default=None,
+                    help="VideoOptions.miss_skip_max (the detection back-off) of every table (default: as shipped)")
     args = ap.parse_args(argv)
     shared, cache = Path(args.shared), cache_dir(args.cache)
     t0 = time.perf_counter()
@@ -212,7 +218,8 @@ def main(argv=None) -> int:
     index = WholeIndex(shared, cache, noise=noise)
     queries, unscored = real_queries(shared, set(index.labels.tolist()))
     over = {k: v for k, v in (("min_valid_s", args.min_valid_s), ("skeleton", args.skeleton),
-                              ("depth_sigma_frames", args.depth_sigma)) if v is not None}
+                              ("depth_sigma_frames", args.depth_sigma), ("mirror_below_px", args.mirror_below_px),
+                              ("miss_skip_max", args.miss_skip_max)) if v is not None}
     opts = VideoOptions(**over)
     est = VideoPoseEstimator(options=opts)
     if args.variants:

@@ -113,6 +113,14 @@ class VideoOptions:
     # a threshold of 0, disables it; a threshold of inf applies it to every clip.
     depth_sigma_frames: float = 8.0
     depth_smoothing_below_px: float = 128.0
+    # A crop (the tracking ROI, ~1.25 x the person's height) smaller than this many image pixels
+    # goes through the landmark model twice, as is and mirrored, and the two answers are
+    # averaged (pose.infer_mirror_averaged): 0 = never. Off by default: on the 24 KTH clips
+    # (crops of ~75-100 px) 160 took the wrists' world jitter from a median 95 to 74 mm
+    # (bench/real_video_diagnosis.py), but hit@5 of the development half stayed 9/16 (default)
+    # and 5/16 (learned metric), for twice the model time on those frames
+    # (bench/real_video_quality.py --variants world:8:128:0,world:8:128:160).
+    mirror_below_px: float = 0.0
 
 
 @dataclass
@@ -169,7 +177,7 @@ class VideoPoseEstimator:
         src = source or str(path)
         vs = VideoStream(path, target_fps=o.target_fps, limits=self.limits)
         tracker = PoseTracker(self.model, self.detector, presence_threshold=o.presence_threshold, refine=o.refine_heatmap,
-                              miss_skip_max=o.miss_skip_max)
+                              miss_skip_max=o.miss_skip_max, mirror_below_px=o.mirror_below_px)
         img, wld, pres, val = [], [], [], []
         give_up = self._give_up_after(path, vs) if o.early_stop else None
         missing = 0

@@ -30,6 +30,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from .smoothing import BLAZEPOSE_NAMES, left_right_permutation
+
 __all__ = [
     "Roi",
     "LandmarkModel",
@@ -41,6 +43,7 @@ __all__ = [
     "refine_from_heatmap",
     "PoseResult",
     "run_pose",
+    "infer_mirror_averaged",
 ]
 
 INPUT = 256
@@ -220,11 +223,51 @@ class PoseResult:
     roi: Roi
 
 
-def run_pose(model, image_rgb: np.ndarray, roi: Roi, *, refine: bool = True) -> PoseResult:
-    out = model.infer(crop_roi(image_rgb, roi))
-    lm = out["landmarks"]
+def _mirror_partners() -> np.ndarray:
+    """perm [39]: each landmark's left/right partner (BlazePose's 33 points in pairs after the
+    nose: eyes, ears, mouth, then shoulders ... foot index; the 6 auxiliary points 33-38
+    (alignment and ROI points on the body's midline) keep their index)."""
+    return np.concatenate([left_right_permutation(BLAZEPOSE_NAMES), np.arange(33, N_POINTS)])
+
+
+_MIRROR = None
+
+
+def infer_mirror_averaged(model, crop: np.ndarray, refine: bool = True) -> dict:
+    """The model's outputs on `crop` averaged with those on its mirror image (crop pixels /
+    metres as `model.infer`; landmarks already heat-map refined when `refine`). The mirrored
+    pass is mapped back (x -> 256 - x, world x -> -x, left/right labels exchanged) before the
+    mean: the two passes see different pixels of the same person, so their errors are partly
+    independent, and the mean halves the part that is (used for people smaller than the crop,
+    whose landmarks are regressed from upsampled pixels; estimator.VideoOptions)."""
+    global _MIRROR
+    if _MIRROR is None:
+        _MIRROR = _mirror_partners()
+    a = model.infer(crop)
+    b = model.infer(np.ascontiguousarray(crop[:, ::-1]))
+    la, lb = a["landmarks"], b["landmarks"]
     if refine:
-        lm = refine_from_heatmap(lm, out["heatmap"])
+        la, lb = refine_from_heatmap(la, a["heatmap"]), refine_from_heatmap(lb, b["heatmap"])
+    lb = lb[_MIRROR].copy()
+    lb[:, 0] = INPUT - lb[:, 0]
+    wb = np.asarray(b["world"])[_MIRROR].copy()
+    wb[:, 0] = -wb[:, 0]
+    return dict(landmarks=0.5 * (la + lb), world=0.5 * (np.asarray(a["world"]) + wb),
+                presence=0.5 * (float(a["presence"]) + float(b["presence"])), heatmap=None)
+
+
+def run_pose(model, image_rgb: np.ndarray, roi: Roi, *, refine: bool = True, mirror_below_px: float = 0.0) -> PoseResult:
+    """One crop through the model. mirror_below_px: a crop of fewer image pixels than this
+    (an upsampled small person) is averaged with its mirror image (`infer_mirror_averaged`)."""
+    crop = crop_roi(image_rgb, roi)
+    if roi.size < mirror_below_px:
+        out = infer_mirror_averaged(model, crop, refine)
+        lm = out["landmarks"]
+    else:
+        out = model.infer(crop)
+        lm = out["landmarks"]
+        if refine:
+            lm = refine_from_heatmap(lm, out["heatmap"])
     img = lm.copy()
     img[:, :2] = roi.to_image(lm[:, :2])
     img[:, 2] = lm[:, 2] * (roi.size / INPUT)

@@ -49,7 +49,7 @@ class FramePose:
 class PoseTracker:
     def __init__(self, model, detector: HogPersonDetector | None = None, *, presence_threshold: float = 0.5,
                  refine: bool = True, full_frame_fallback: bool = True, min_roi_px: float = 24.0,
-                 miss_skip_max: int = 15):  # fmt: skip
+                 miss_skip_max: int = 15, mirror_below_px: float = 0.0):  # fmt: skip
         self.model = model
         self.detector = detector or HogPersonDetector()
         self.presence_threshold = float(presence_threshold)
@@ -57,6 +57,7 @@ class PoseTracker:
         self.full_frame_fallback = bool(full_frame_fallback)
         self.min_roi_px = float(min_roi_px)
         self.miss_skip_max = max(0, int(miss_skip_max))
+        self.mirror_below_px = float(mirror_below_px)  # pose.run_pose
         self.reset()
 
     def reset(self) -> None:
@@ -88,12 +89,12 @@ class PoseTracker:
             h, w = image.shape[:2]
             candidates.append(Roi(w / 2.0, h / 2.0, float(max(h, w)), 0.0))
         for roi in candidates:
-            r = run_pose(self.model, image, roi, refine=self.refine)
+            r = run_pose(self.model, image, roi, refine=self.refine, mirror_below_px=self.mirror_below_px)
             if not self._ok(r):
                 continue
             nxt = self._next_roi(r, image.shape)
             if nxt is not None:
-                r2 = run_pose(self.model, image, nxt, refine=self.refine)
+                r2 = run_pose(self.model, image, nxt, refine=self.refine, mirror_below_px=self.mirror_below_px)
                 if self._ok(r2):
                     r = r2
             return r, box
@@ -103,7 +104,7 @@ class PoseTracker:
         self.frames += 1
         r, acquired, box = None, False, None
         if self.roi is not None:
-            r = run_pose(self.model, image_rgb, self.roi, refine=self.refine)
+            r = run_pose(self.model, image_rgb, self.roi, refine=self.refine, mirror_below_px=self.mirror_below_px)
             if not self._ok(r):
                 r = None
         if r is None:
