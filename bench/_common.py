@@ -62,8 +62,9 @@ def cached_video_poses(est, path, cache: Path):
     o = est.options
     opts = {k: v for k, v in o.__dict__.items() if k in ("target_fps", "presence_threshold", "refine_heatmap",
                                                           "hog_max_side", "first_frames", "miss_skip_max", "early_stop")}
-    if o.mirror_below_px:  # only when on: the keys of existing caches stay valid
-        opts["mirror_below_px"] = o.mirror_below_px
+    for k in ("mirror_below_px", "track_back_frames"):  # only when on: caches made before them stay valid
+        if getattr(o, k):
+            opts[k] = getattr(o, k)
     model = _file_key(est.model_path) if est.model_path and os.path.exists(est.model_path) else est.model_path
     key = _digest(_file_key(path), model, json.dumps(opts, sort_keys=True), "poses/1")
     d = cache / "video_poses"

@@ -16,10 +16,18 @@ prints, from the BlazePose outputs (cached as in the quality bench, so nothing i
   a punch seen from the front moves mostly along z, which monocular BlazePose estimates least;
 - facing: the median angle of the shoulder line to the image plane (0 = facing the camera).
 
+With ``--ranks`` (builds the whole shared index of bench/real_video_quality.py, ~1-2 min) it
+adds, per query and for the default configuration and the learned metric with the noise term
+(what `query` uses on an index built with labels): the rank of the first clip of the query's
+class and the best rank of the nearest classes; and for the default configuration, the three
+signature statistics (canonical pairs, weighted L1 terms of transforms/distance.py) that most
+separate the best clip of the right class from the best clip of another class, with the
+query's median value beside both clips' (why the right class is not in the top 5).
+
 It changes no parameter; it is a diagnosis of the development videos (both halves are printed,
 choices are made on half A).
 
-    python bench/real_video_diagnosis.py [--cache DIR] [--classes punch,clap,jog] [--min-valid-s 0.5]
+    python bench/real_video_diagnosis.py [--cache DIR] [--classes punch,clap,jog] [--min-valid-s 0.5] [--ranks]
 """
 
 from __future__ import annotations
@@ -77,6 +85,55 @@ def diagnose(vp, opts) -> dict:
     return out
 
 
+STAT_NAMES = ["s"] + [f"{c}.{st}" for c in ("v1", "a1", "d", "v2", "a2", "v3", "a3") for st in ("mean", "sd", "skew")]
+
+
+def ranks(queries, est, cache, shared) -> None:
+    """The --ranks table (see the module docstring)."""
+    from real_video_quality import SIG_CONFIGS, WholeIndex, video_signatures
+
+    from mocap_retrieval.transforms.degrade import NoiseOptions
+    from mocap_retrieval.transforms.distance import _split_weights
+    from mocap_retrieval.transforms.metric import DEFAULT_NOISE
+    from mocap_retrieval.transforms.retrieval import resolve_config
+
+    index = WholeIndex(shared, cache, noise={"learned+noise": DEFAULT_NOISE or NoiseOptions()})
+    packed, members = index.index.packed["canonical"], index.index.members["canonical"]
+    _, _, active, mult, _ = _split_weights(resolve_config("default").weights, index.index.scales["canonical"], False)
+    x = packed.features.reshape(packed.n, -1, packed.features.shape[1]).astype(np.float64)[:, :, active]
+    labels = index.labels[members]
+    print(f"\nRanks against the whole index ({index.index.n} clips; {len(SIG_CONFIGS)} signature configurations)")
+    print("| h | video | class | config | first right | nearest classes (best rank) | default: statistics that separate "
+          "the best right clip from the best other (query / right / other, median over pairs) |")
+    print("|---|---|---|---|---|---|---|")
+    for q in queries:
+        sig = video_signatures(est, q["path"], cache)[0]
+        if sig is None:
+            print(f"| {q['half']} | {Path(q['name']).stem[:40]} | {q['label']} | - | rejected | | |")
+            continue
+        for config in ("default", "learned+noise"):
+            d = index.distances(sig, config)
+            order = np.lexsort((np.arange(d.size), np.where(np.isfinite(d), d, np.inf)))
+            best: dict = {}
+            for r, i in enumerate(order):
+                best.setdefault(index.labels[i], r)
+            near = " ".join(f"{c}:{best[c]}" for c in sorted(best, key=best.get)[:4])
+            why = ""
+            if config == "default" and "canonical" in sig:
+                qf = np.asarray(sig["canonical"].features, np.float64)[:, active]
+                terms = np.abs(x - qf[None]) * mult  # [clips, pairs, statistics]
+                tot = terms.sum(axis=(1, 2))
+                own = labels == q["label"]
+                g = np.flatnonzero(own)[np.argmin(tot[own])]
+                o = np.flatnonzero(~own)[np.argmin(tot[~own])]
+                gap = terms[g].sum(axis=0) - terms[o].sum(axis=0)
+                why = "; ".join(f"{STAT_NAMES[active[k]]} {np.median(qf[:, k] / mult[k]):.3g} / "
+                                f"{np.median(x[g, :, k] / mult[k]):.3g} / {np.median(x[o, :, k] / mult[k]):.3g}"
+                                for k in np.argsort(-gap)[:3])
+            print(f"| {q['half']} | {Path(q['name']).stem[:40]} | {q['label']} | {config} | {best.get(q['label'], '-')} "
+                  f"| {near} | {why} |", flush=True)
+
+
 def main(argv=None) -> int:
     from real_video_quality import real_queries
 
@@ -88,6 +145,7 @@ def main(argv=None) -> int:
     ap.add_argument("--cache", default=None)
     ap.add_argument("--classes", default="", help="only these query classes (default all scored ones)")
     ap.add_argument("--min-valid-s", type=float, default=0.5, help="the candidate minimum to compare with")
+    ap.add_argument("--ranks", action="store_true", help="also the ranks against the whole shared index (slow)")
     args = ap.parse_args(argv)
     shared, cache = Path(args.shared), cache_dir(args.cache)
     index_classes = {"punch", "clap", "wave", "walk", "jog", "jump", "squat", "dance"}
@@ -118,6 +176,8 @@ def main(argv=None) -> int:
               f"| {d['run_s']:.2f} | {d.get('switches', '-')} | {d.get('lr_flips', '-')} | {d.get('jitter_w_mm', np.nan):.0f} "
               f"| {d.get('jitter_i_pct', np.nan):.1f} | {w[0]:.2f}/{w[1]:.2f}/{w[2]:.2f} | {i[0]:.2f}/{i[1]:.2f} "
               f"| {d.get('z_share', np.nan):.2f} | {d.get('facing_deg', np.nan):.0f} | {verdict[0]} | {verdict[1]} |")
+    if args.ranks:
+        ranks(queries, est, cache, shared)
     return 0
 
 

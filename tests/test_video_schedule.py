@@ -77,3 +77,36 @@ def test_person_video_landmarks_unchanged(model, shared_dir):
     b = VideoPoseEstimator(model=model, options=VideoOptions(**opts)).poses_from_video(path)
     np.testing.assert_array_equal(a.valid, b.valid)
     np.testing.assert_array_equal(a.image[a.valid], b.image[b.valid])
+
+
+def test_a_runner_entering_the_frame_is_tracked_back_to_where_it_came_in(model, shared_dir):
+    """KTH jogging: the runner enters during the detection back-off; tracking back from the
+    first acquisition recovers the frames before it, and the clip passes the 50 % rule that it
+    failed without (44 % of its frames)."""
+    path = shared_dir / "data" / "video" / "real_labelled" / "kth_person01_jogging_d1_seq4.avi"
+    if not path.is_file():
+        pytest.skip(f"{path} not found")
+    off = VideoPoseEstimator(model=model, options=VideoOptions(track_back_frames=0))
+    on = VideoPoseEstimator(model=model)
+    assert on.options.track_back_frames > 0
+    a, b = off.poses_from_video(path), on.poses_from_video(path)
+    assert len(a.valid) == len(b.valid)
+    first_a, first_b = int(np.argmax(a.valid)), int(np.argmax(b.valid))
+    assert first_b < first_a - 3  # earlier frames found
+    assert b.valid[first_b:first_a].all() and b.detections == a.detections  # no extra detector runs
+    # the forward pass is untouched: frames found without tracking back are bit-identical
+    np.testing.assert_array_equal(a.image[a.valid], b.image[a.valid])
+    np.testing.assert_array_equal(a.world[a.valid], b.world[a.valid])
+    assert any("tracked backwards" in n for n in b.notes)
+    with pytest.raises(MotionError) as e:
+        off.motion_from_poses(a)
+    assert e.value.kind == "no_motion"
+    m = on.motion_from_poses(b)
+    assert m.positions.shape[0] >= 0.5 * len(b.valid)  # (the first frames, half inside the image, are dropped)
+
+
+def test_track_back_without_a_tracked_person_finds_nothing(model):
+    tr = PoseTracker(model, _Nobody(), full_frame_fallback=False)
+    img = np.full((64, 64, 3), 128, np.uint8)
+    assert tr.step(img) is None
+    assert tr.track_back([img, img]) == [None, None]

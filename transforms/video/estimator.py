@@ -14,7 +14,8 @@ from __future__ import annotations
 
 import os
 import time
-from dataclasses import dataclass, field
+from collections import deque
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -30,6 +31,7 @@ from .smoothing import BLAZEPOSE_NAMES, MEDIAPIPE_TO_Y_UP, MIN_VALID_S, poses_to
 from .track import PoseTracker
 
 SKELETONS = ("world", "lifted", "fusion")
+TRACK_BACK_BYTES = 64 << 20  # decoded frames kept for VideoOptions.track_back_frames
 
 
 def world_to_h36m16(world: np.ndarray) -> np.ndarray:
@@ -73,6 +75,36 @@ def smooth_depth(m: Motion, sigma_frames: float) -> Motion:
     p[..., 2] = smooth(p[..., 2], sigma_frames)
     return m.replace(positions=p.astype(np.float32),
                      notes=tuple(m.notes) + (f"depth axis smoothed, sigma {sigma_frames:g} frames",))
+
+def inside_fraction(vp: "VideoPoses") -> np.ndarray:
+    """[F]: the share of the 33 image landmarks inside the frame (NaN landmarks count as outside)."""
+    x, y = np.asarray(vp.image[..., 0], np.float64), np.asarray(vp.image[..., 1], np.float64)
+    with np.errstate(invalid="ignore"):
+        ok = (x >= 0) & (x <= vp.width) & (y >= 0) & (y <= vp.height)
+    return ok.mean(axis=1)
+
+
+def trim_partly_outside(vp: "VideoPoses", ratio: float) -> tuple[np.ndarray, int]:
+    """(valid, frames dropped): the valid frames at the START and END of the tracked span whose
+    landmarks are less inside the image than `ratio` x the clip's median share (someone
+    entering or leaving the frame: the model guesses the part outside) are no longer valid;
+    frames inside the span are kept, so a clip framed tighter throughout (a webcam's upper
+    body) keeps all of its frames."""
+    valid = np.asarray(vp.valid, bool).copy()
+    idx = np.flatnonzero(valid)
+    if idx.size == 0:
+        return valid, 0
+    frac = inside_fraction(vp)
+    low = frac < ratio * float(np.median(frac[idx]))
+    cut = 0
+    for order in (idx, idx[::-1]):
+        for t in order:
+            if not low[t]:
+                break
+            valid[t] = False
+            cut += 1
+    return valid, cut
+
 
 __all__ = ["VideoPoses", "VideoPoseEstimator", "video_to_motion", "VideoOptions"]
 
@@ -121,6 +153,22 @@ class VideoOptions:
     # and 5/16 (learned metric), for twice the model time on those frames
     # (bench/real_video_quality.py --variants world:8:128:0,world:8:128:160).
     mirror_below_px: float = 0.0
+    # When a person is found after frames without one, up to this many of those frames (kept
+    # decoded, at most TRACK_BACK_BYTES of them) are tracked backwards from that person
+    # (track.PoseTracker.track_back): the detection back-off (miss_skip_max) and HOG's misses
+    # of a person half inside the frame otherwise lose the first 0.3-0.5 s of someone entering
+    # it. In the KTH jogging clips (a runner crossing the frame in ~1.5 s) the runner was found
+    # at frame 19 of 51 and two of four clips failed the 50 % rule (44-49 % of the frames);
+    # acquiring on every frame found them at frames 11-14 (52-66 %). 0 = off.
+    track_back_frames: int = 15
+    # Frames at the start / end of the tracked span in which less of the body is inside the
+    # image than this x the clip's median share (estimator.trim_partly_outside: someone entering
+    # or leaving the frame, their outside part guessed by the model) are dropped; 0 = keep all.
+    # Development half A (bench/real_video_quality.py --noise), macro MAP default / learned
+    # metric with the noise term: neither 0.154 / 0.222, tracking back alone 0.154 / 0.188 (the
+    # frames it adds are mostly of a person half inside the image), both 0.160 / 0.237; hit@5
+    # 9/16 and 5/16 in all three. Rendered videos: no frame of the 132 is dropped.
+    edge_inside_ratio: float = 0.9
 
 
 @dataclass
@@ -181,14 +229,19 @@ class VideoPoseEstimator:
         img, wld, pres, val = [], [], [], []
         give_up = self._give_up_after(path, vs) if o.early_stop else None
         missing = 0
+        pending: deque = deque()  # (position, frame) of the latest frames without a person
         stopped = False
         t0 = time.perf_counter()
         t_decode = 0.0
         it = iter(vs)
+        keep_back, back = max(0, int(o.track_back_frames)), 0
         while True:
             td = time.perf_counter()
             nxt = next(it, None)
             t_decode += time.perf_counter() - td
+            if keep_back and nxt is not None and len(val) == 0:
+                # frames kept for tracking back: bounded in bytes as well as in number
+                keep_back = max(1, min(keep_back, TRACK_BACK_BYTES // max(1, nxt[1].nbytes)))
             if nxt is None or (o.first_frames is not None and len(val) >= o.first_frames):
                 break
             fp = tracker.step(nxt[1])
@@ -198,10 +251,21 @@ class VideoPoseEstimator:
                 pres.append(0.0)
                 val.append(False)
                 missing += 1
+                if keep_back:
+                    pending.append((len(val) - 1, np.array(nxt[1], copy=True)))  # the decoder may reuse buffers
+                    if len(pending) > keep_back:
+                        pending.popleft()
                 if give_up is not None and missing > give_up:
                     stopped = True
                     break
             else:
+                if pending:  # a person found after frames without one: track them backwards
+                    for (pos, _), bp in zip(pending, tracker.track_back([f for _, f in pending])):
+                        if bp is not None:
+                            img[pos], wld[pos], pres[pos], val[pos] = bp.image, bp.world, bp.presence, True
+                            missing -= 1
+                            back += 1
+                    pending.clear()
                 img.append(fp.image)
                 wld.append(fp.world)
                 pres.append(fp.presence)
@@ -211,7 +275,8 @@ class VideoPoseEstimator:
         if n == 0:
             raise MotionError("empty", f"{src}: no frames")
         notes = tuple(vs.notes) + ((f"stopped after {n} frames: {missing} without a person, more than "
-                                    f"{1 - o.min_valid_fraction:.0%} of the declared length",) if stopped else ())
+                                    f"{1 - o.min_valid_fraction:.0%} of the declared length",) if stopped else ()) \
+            + ((f"{back} frames before a (re)acquisition tracked backwards",) if back else ())
         return VideoPoses(
             np.stack(img), np.stack(wld), np.asarray(pres, np.float32), np.asarray(val, bool), vs.fps, vs.width,
             vs.height, src, notes,
@@ -241,6 +306,11 @@ class VideoPoseEstimator:
         notes = list(vp.notes) + [
             f"person found in {int(vp.valid.sum())} of {len(vp.valid)} frames; HOG ran {vp.detections} times",
         ]
+        if o.edge_inside_ratio > 0:
+            valid, cut = trim_partly_outside(vp, o.edge_inside_ratio)
+            if cut:
+                notes.append(f"{cut} frames at the start/end with the person partly outside the image dropped")
+                vp = replace(vp, valid=valid)
         common = dict(source=vp.source, sigma_frames=o.sigma_frames, max_gap_s=o.max_gap_s, min_valid_s=o.min_valid_s,
                       min_valid_fraction=o.min_valid_fraction, fmt="video", lr_flip_ratio=o.lr_flip_ratio)  # fmt: skip
         if o.skeleton == "world":

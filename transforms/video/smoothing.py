@@ -9,9 +9,11 @@ frames, or fewer than `min_valid_fraction` (50 %) of the sampled frames, have a 
 the valid frames span less than `min_valid_s` (MIN_VALID_S, 0.5 s) of a clip that is itself longer
 than that. 0.5 s, not 1 s: a runner crossing the frame, a single punch or a jump is over in
 0.5-1 s, and a user who films one wants it matched; under 0.5 s (15 frames at 30 fps) the
-signature's smoothing leaves too little. The 50 % rule is what rejects two of the four KTH jogging
-clips (the runner is in 44-49 % of their frames, for 0.96-1.0 s; bench/real_video_diagnosis.py);
-it is left as it is because the no-person early stop (estimator.py) is derived from it.
+signature's smoothing leaves too little. The 50 % rule once rejected two of the four KTH jogging
+clips (the runner found in 44-49 % of their frames): not because the runner was out of view, but
+because the detection back-off (track.py) found them late; tracking back from the first
+acquisition (VideoOptions.track_back_frames) finds them in 67-75 % of the frames, and the rule
+is left as it is (the no-person early stop, estimator.py, is derived from it).
 A short clip tracked throughout is kept: "too little left" is judged against what the clip has
 (rendered HDM05 jumps last 0.7-0.9 s, and their MoCap originals have signatures).
 

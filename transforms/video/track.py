@@ -100,6 +100,29 @@ class PoseTracker:
             return r, box
         return None, box
 
+    def track_back(self, frames) -> list[FramePose | None]:
+        """Frames that came just before the one `step` has just found a person in (time order,
+        no person found in them) -> their poses, tracked backwards from that person: each
+        earlier frame is cropped from the later one's alignment points until the presence score
+        fails; None from there on (and for every frame when no person is tracked now). Neither
+        the tracking state nor the detection schedule changes; no detector runs."""
+        out: list[FramePose | None] = [None] * len(frames)
+        roi = self.roi
+        for k in range(len(frames) - 1, -1, -1):
+            if roi is None:
+                break
+            r = run_pose(self.model, frames[k], roi, refine=self.refine, mirror_below_px=self.mirror_below_px)
+            if not self._ok(r):
+                break
+            out[k] = self._frame_pose(r, False, None)
+            roi = self._next_roi(r, frames[k].shape)
+        return out
+
+    @staticmethod
+    def _frame_pose(r: PoseResult, acquired: bool, box) -> FramePose:
+        img = r.image[:33][:, [0, 1, 3, 4]].astype(np.float32)
+        return FramePose(img, r.world[:33].astype(np.float32), float(r.presence), r.roi, acquired, box)
+
     def step(self, image_rgb: np.ndarray) -> FramePose | None:
         self.frames += 1
         r, acquired, box = None, False, None
@@ -128,5 +151,4 @@ class PoseTracker:
         x0, y0 = pts.min(axis=0)
         x1, y1 = pts.max(axis=0)
         self.last_box = (float(x0), float(y0), float(x1 - x0), float(y1 - y0))
-        img = r.image[:33][:, [0, 1, 3, 4]].astype(np.float32)
-        return FramePose(img, r.world[:33].astype(np.float32), float(r.presence), r.roi, acquired, box)
+        return self._frame_pose(r, acquired, box)
