@@ -18,7 +18,8 @@ the product rejects (no person, too short: VideoOptions.min_valid_s, 0.5 s, or t
 as a miss with AP 0, and is listed. ``--min-valid-s S`` evaluates the video path with another
 minimum (a diagnosis of that choice; the shipped value is VideoOptions().min_valid_s).
 
-    python bench/real_video_quality.py [--cache DIR] [--shared DIR] [--min-valid-s S] [--json FILE]
+    python bench/real_video_quality.py [--cache DIR] [--shared DIR] [--min-valid-s S] [--json FILE] [--noise]
+        [--variants ...] [--track-back-frames N] [--edge-inside-ratio R] [--mirror-below-px PX]
 
 BlazePose outputs are cached per video under --cache (default ~/.cache/mocap-retrieval/bench).
 """
@@ -200,6 +201,10 @@ def main(argv=None) -> int:
                     help="VideoOptions.mirror_below_px of the main table (default: as shipped)")
     ap.add_argument("--miss-skip-max", type=int, default=None,
                     help="VideoOptions.miss_skip_max (the detection back-off) of every table (default: as shipped)")
+    ap.add_argument("--track-back-frames", type=int, default=None,
+                    help="VideoOptions.track_back_frames of every table (0: off; default: as shipped)")
+    ap.add_argument("--edge-inside-ratio", type=float, default=None,
+                    help="VideoOptions.edge_inside_ratio of every table (0: off; default: as shipped)")
     args = ap.parse_args(argv)
     shared, cache = Path(args.shared), cache_dir(args.cache)
     t0 = time.perf_counter()
@@ -219,7 +224,8 @@ def main(argv=None) -> int:
     queries, unscored = real_queries(shared, set(index.labels.tolist()))
     over = {k: v for k, v in (("min_valid_s", args.min_valid_s), ("skeleton", args.skeleton),
                               ("depth_sigma_frames", args.depth_sigma), ("mirror_below_px", args.mirror_below_px),
-                              ("miss_skip_max", args.miss_skip_max)) if v is not None}
+                              ("miss_skip_max", args.miss_skip_max), ("track_back_frames", args.track_back_frames),
+                              ("edge_inside_ratio", args.edge_inside_ratio)) if v is not None}
     opts = VideoOptions(**over)
     est = VideoPoseEstimator(options=opts)
     if args.variants:
