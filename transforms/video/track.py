@@ -50,7 +50,7 @@ class FramePose:
 class PoseTracker:
     def __init__(self, model, detector: HogPersonDetector | None = None, *, presence_threshold: float = 0.5,
                  refine: bool = True, full_frame_fallback: bool = True, min_roi_px: float = 24.0,
-                 miss_skip_max: int = 15):  # fmt: skip
+                 miss_skip_max: int = 15, mirror_below_px: float = 0.0):  # fmt: skip
         self.model = model
         self.detector = detector or HogPersonDetector()
         self.presence_threshold = float(presence_threshold)
@@ -58,6 +58,7 @@ class PoseTracker:
         self.full_frame_fallback = bool(full_frame_fallback)
         self.min_roi_px = float(min_roi_px)
         self.miss_skip_max = max(0, int(miss_skip_max))
+        self.mirror_below_px = float(mirror_below_px)  # pose.run_pose
         self.reset()
 
     def reset(self) -> None:
@@ -94,23 +95,46 @@ class PoseTracker:
             h, w = image.shape[:2]
             candidates.append(Roi(w / 2.0, h / 2.0, float(max(h, w)), 0.0))
         for roi in candidates:
-            r = run_pose(self.model, image, roi, refine=self.refine)
+            r = run_pose(self.model, image, roi, refine=self.refine, mirror_below_px=self.mirror_below_px)
             if not self._ok(r):
                 continue
             nxt = self._next_roi(r, image.shape)
             if nxt is not None:
-                r2 = run_pose(self.model, image, nxt, refine=self.refine)
+                r2 = run_pose(self.model, image, nxt, refine=self.refine, mirror_below_px=self.mirror_below_px)
                 if self._ok(r2):
                     r = r2
             return r, box
         return None, box
+
+    def track_back(self, frames) -> list[FramePose | None]:
+        """Frames that came just before the one `step` has just found a person in (time order,
+        no person found in them) -> their poses, tracked backwards from that person: each
+        earlier frame is cropped from the later one's alignment points until the presence score
+        fails; None from there on (and for every frame when no person is tracked now). Neither
+        the tracking state nor the detection schedule changes; no detector runs."""
+        out: list[FramePose | None] = [None] * len(frames)
+        roi = self.roi
+        for k in range(len(frames) - 1, -1, -1):
+            if roi is None:
+                break
+            r = run_pose(self.model, frames[k], roi, refine=self.refine, mirror_below_px=self.mirror_below_px)
+            if not self._ok(r):
+                break
+            out[k] = self._frame_pose(r, False, None)
+            roi = self._next_roi(r, frames[k].shape)
+        return out
+
+    @staticmethod
+    def _frame_pose(r: PoseResult, acquired: bool, box) -> FramePose:
+        img = r.image[:33][:, [0, 1, 3, 4]].astype(np.float32)
+        return FramePose(img, r.world[:33].astype(np.float32), float(r.presence), r.roi, acquired, box)
 
     def step(self, image_rgb: np.ndarray | None) -> FramePose | None:
         """The pose in this frame, or None. `image_rgb` may be None when `looks_at_next()` was False."""
         self.frames += 1
         r, acquired, box = None, False, None
         if self.roi is not None:
-            r = run_pose(self.model, image_rgb, self.roi, refine=self.refine)
+            r = run_pose(self.model, image_rgb, self.roi, refine=self.refine, mirror_below_px=self.mirror_below_px)
             if not self._ok(r):
                 r = None
         if r is None:
@@ -134,5 +158,4 @@ class PoseTracker:
         x0, y0 = pts.min(axis=0)
         x1, y1 = pts.max(axis=0)
         self.last_box = (float(x0), float(y0), float(x1 - x0), float(y1 - y0))
-        img = r.image[:33][:, [0, 1, 3, 4]].astype(np.float32)
-        return FramePose(img, r.world[:33].astype(np.float32), float(r.presence), r.roi, acquired, box)
+        return self._frame_pose(r, acquired, box)
