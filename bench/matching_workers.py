@@ -1,20 +1,31 @@
-"""Matching on 1 vs 2 workers (DirectRunner multi_processing): work units of whole shards (one
-query batch, what main shipped) against (shard x query batch) units (`auto_query_batches`), side
-by side in one run, on the same replicated index and queries.
+"""Sharded matching on 1 vs 2 workers (DirectRunner multi_processing), side by side in one run,
+on the same replicated index and queries; the rankings of the two runs are compared row by row.
 
 The index: the real signatures of ../shared/data/mocap (indexed once into the bench cache, as
 bench/scale.py does), replicated to --clips N with 1 % feature noise (bench/scale.py
 `write_replicated`), one Parquet file; shards of --shard-size clips (default max(1000, N // 8),
 as scale.py section 4). Queries: --queries real clips with their own 1 % noise, "default"
-configuration, coarse shortlist K (transforms/coarse.py DEFAULT_SHORTLIST), top 10.
+configuration, coarse shortlist K (transforms/coarse.py DEFAULT_SHORTLIST), top 10. Work units
+as RankQueries picks them for the run's worker count (`auto_query_batches`); `--batches B`
+adds runs with B query batches per shard forced, for comparison.
 
-    python bench/matching_workers.py [--clips 20000] [--queries 400] [--cache DIR]
+The queries enter each pipeline from a pickle file read by the first stage (`queries_from_file`):
+a `beam.Create` of 200 Query objects (8.7 MB) costs 20-30 s of pipeline start by itself (the
+list travels pickled inside the pipeline description), which is not matching. Printed besides
+each wall time: the CPU seconds of the worker processes (user + sys; 2 busy workers use about
+twice the wall time), the shard reads and work units (the DoFn's counters), and the wall time
+of an empty pipeline (worker start-up) at each worker count. The load (`uptime`) is printed at
+start and end: on a busy machine the 2-worker ratio is not the machine's.
+
+    python bench/matching_workers.py [--clips 10000] [--queries 200] [--batches 4] [--cache DIR]
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import pickle
+import resource
 import sys
 import tempfile
 import time
@@ -25,21 +36,75 @@ from _common import cache_dir, default_shared  # noqa: E402
 from scale import load_real, noisy_queries, real_index, write_replicated  # noqa: E402
 
 
-def run(path, n_clips, queries, norm, shard_size, K, workers, batches):
+def load_average() -> str:
+    try:
+        with open("/proc/loadavg") as f:
+            return " ".join(f.read().split()[:3])
+    except OSError:
+        return "unknown"
+
+
+def queries_from_file(p, path: str, n: int):
+    """A PCollection of the n Query objects pickled at `path`, read by the worker that runs the
+    first stage (the DoFn class is made here so that it is pickled by value: workers cannot
+    import bench/)."""
+    import apache_beam as beam
+
+    class _Load(beam.DoFn):
+        def setup(self):
+            with open(path, "rb") as f:
+                self.queries = pickle.load(f)
+
+        def process(self, i):
+            yield self.queries[i]
+
+    return p | "QueryIds" >> beam.Create(list(range(n)), reshuffle=False) | "LoadQueries" >> beam.ParDo(_Load())
+
+
+def _children_cpu() -> float:
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
+
+
+def empty_pipeline(workers: int) -> float:
     import apache_beam as beam
     from apache_beam.options.pipeline_options import PipelineOptions
-
-    from mocap_retrieval.transforms.index_table import IndexTable
-    from mocap_retrieval.transforms.query import RankQueries
 
     opts = PipelineOptions(["--direct_running_mode=multi_processing", f"--direct_num_workers={workers}"])
     t = time.perf_counter()
     with beam.Pipeline(options=opts) as p:
-        (p | beam.Create(queries, reshuffle=False)
-         | RankQueries(IndexTable.from_files([path], normalization=norm), config="default", top_k=10, shard_size=shard_size,
-                       shortlist=K, force_mode="sharded", query_batches=batches)
-         | beam.combiners.Count.Globally() | beam.Map(lambda c: None))  # fmt: skip
+        p | beam.Create(list(range(10)), reshuffle=False) | beam.combiners.Count.Globally() | beam.Map(lambda c: None)
     return time.perf_counter() - t
+
+
+def run(path, qpath, n_queries, norm, shard_size, K, workers, batches, out):
+    """(wall s, worker CPU s, {counter: value}); the result rows go to `out` as a sorted list."""
+    import apache_beam as beam
+    from apache_beam.options.pipeline_options import PipelineOptions
+
+    from mocap_retrieval.transforms.index_table import IndexTable
+    from mocap_retrieval.transforms.query import NAMESPACE, RESULT, RankQueries
+
+    def dump(rows):
+        with open(out, "wb") as f:
+            pickle.dump(sorted(rows), f)
+
+    opts = PipelineOptions(["--direct_running_mode=multi_processing", f"--direct_num_workers={workers}"])
+    cpu, t = _children_cpu(), time.perf_counter()
+    p = beam.Pipeline(options=opts)
+    (queries_from_file(p, qpath, n_queries)
+     | RankQueries(IndexTable.from_files([path], normalization=norm), config="default", top_k=10, shard_size=shard_size,
+                   shortlist=K, force_mode="sharded", query_batches=batches)
+     | beam.Filter(lambda kr: kr[0] == RESULT)
+     | beam.Map(lambda kr: (kr[1]["query_id"], kr[1]["rank"], kr[1]["clip_id"], kr[1]["clip_path"], kr[1]["distance"]))
+     | beam.combiners.ToList() | beam.Map(dump))  # fmt: skip
+    result = p.run()
+    result.wait_until_finish()
+    dt, dcpu = time.perf_counter() - t, _children_cpu() - cpu
+    counters = {}
+    for c in result.metrics().query(beam.metrics.MetricsFilter().with_namespace(NAMESPACE))["counters"]:
+        counters[c.key.metric.name] = counters.get(c.key.metric.name, 0) + c.committed
+    return dt, dcpu, counters
 
 
 def main(argv=None) -> int:
@@ -47,15 +112,18 @@ def main(argv=None) -> int:
     ap.add_argument("--index", help="an index directory of the real data (default: built once into the cache)")
     ap.add_argument("--cache", default=None)
     ap.add_argument("--shared", default=str(default_shared()))
-    ap.add_argument("--clips", type=int, default=20_000)
-    ap.add_argument("--queries", type=int, default=400)
+    ap.add_argument("--clips", type=int, default=10_000)
+    ap.add_argument("--queries", type=int, default=200)
     ap.add_argument("--shard-size", type=int, default=None)
+    ap.add_argument("--batches", type=int, action="append", default=[], help="also run with B query batches per shard forced")
     ap.add_argument("--repeats", type=int, default=1)
     args = ap.parse_args(argv)
     from mocap_retrieval.transforms.coarse import DEFAULT_SHORTLIST
     from mocap_retrieval.transforms.query import auto_query_batches
     from mocap_retrieval.transforms.store import shard_specs
 
+    print(f"load average at start: {load_average()} ({os.cpu_count()} cores)", flush=True)
+    t_all = time.perf_counter()
     index_dir = real_index(args)
     _, norm, table, _ = load_real(index_dir)
     qs = noisy_queries(table, args.queries, seed=4)
@@ -64,23 +132,37 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory(prefix="mocap-workers-", dir=str(cache_dir(args.cache))) as tmp:
         path = os.path.join(tmp, "signatures-0.parquet")
         write_replicated(table, args.clips, path)
+        qpath = os.path.join(tmp, "queries.pickle")
+        with open(qpath, "wb") as f:
+            pickle.dump(qs, f)
         n_shards = len(shard_specs([path], shard_size))
-        auto = auto_query_batches(n_shards)
-        print(f"{args.queries} queries x {args.clips} clips, {n_shards} shards of <= {shard_size}, K = {DEFAULT_SHORTLIST}, "
-              f"{os.cpu_count()} cores; wall seconds, best of {args.repeats}")
-        times = {}
+        print(f"{args.queries} queries x {args.clips} clips, {n_shards} shards of <= {shard_size}, K = {DEFAULT_SHORTLIST}; "
+              f"wall seconds, best of {args.repeats}", flush=True)
+        for w in (1, 2):
+            print(f"  empty pipeline, workers={w}: {empty_pipeline(w):5.1f} s (worker start-up)", flush=True)
+        variants = [(None, "auto units")] + [(b, f"{b} query batches") for b in args.batches]
+        times, rows = {}, {}
         for _ in range(args.repeats):
-            for batches, label in ((1, "whole shards (main)"), (auto, f"shard x {auto} query batches")):
+            for batches, label in variants:
                 for w in (1, 2):
-                    dt = run(path, args.clips, qs, norm, shard_size, DEFAULT_SHORTLIST, w, batches)
-                    key = (label, w)
-                    times[key] = min(times.get(key, float("inf")), dt)
-                    print(f"  {label:28s} workers={w}: {dt:6.1f} s", flush=True)
-        for label in dict.fromkeys(k[0] for k in times):
+                    out = os.path.join(tmp, f"rows-{w}-{batches}.pickle")
+                    dt, cpu, counters = run(path, qpath, args.queries, norm, shard_size, DEFAULT_SHORTLIST, w, batches, out)
+                    with open(out, "rb") as f:
+                        rows[(label, w)] = pickle.load(f)
+                    times[(label, w)] = min(times.get((label, w), float("inf")), dt)
+                    b = batches or auto_query_batches(n_shards, w)
+                    print(f"  {label:18s} workers={w}: {dt:6.1f} s wall, {cpu:6.1f} s worker CPU, {b} batch(es), "
+                          f"{counters.get('work_units', 0)} units, {counters.get('shards', 0)} shard reads, "
+                          f"{len(rows[(label, w)])} result rows (load {load_average()})", flush=True)
+        first = rows[(variants[0][1], 1)]
+        same = all(r == first for r in rows.values())
+        for _, label in variants:
             t1, t2 = times[(label, 1)], times[(label, 2)]
-            print(f"{label:28s}: 1 worker {t1:6.1f} s, 2 workers {t2:6.1f} s -> 2-worker speed-up {t1 / t2:.2f}x "
+            print(f"{label:18s}: 1 worker {t1:6.1f} s, 2 workers {t2:6.1f} s -> 2-worker speed-up {t1 / t2:.2f}x "
                   f"(target >= 1.85x: {'met' if t1 / t2 >= 1.85 else 'NOT met'})")
-    return 0
+        print(f"rankings identical across every run: {same} ({len(first)} rows)")
+    print(f"load average at end: {load_average()}; whole bench {time.perf_counter() - t_all:.0f} s")
+    return 0 if same else 1
 
 
 if __name__ == "__main__":

@@ -78,3 +78,94 @@ def test_batched_work_units_give_the_same_results(index_dir, config, tmp_path):
     assert len(one) == 7 * 5
     assert _rank(index_dir, queries, 3, config, tmp_path) == one
     assert _rank(index_dir, queries, None, config, tmp_path) == one  # auto: 3 shards x 11 batches
+
+
+def test_batches_follow_the_runner_worker_count():
+    # the fewest batches making the units a multiple of the workers, >= 2 per worker
+    assert auto_query_batches(8, 2) == 1 and auto_query_batches(5, 2) == 2 and auto_query_batches(1, 2) == 4
+    assert auto_query_batches(3, 3) == 2 and auto_query_batches(7, 4) == 4
+    assert auto_query_batches(8, 1) == 1 and auto_query_batches(3, 1) == 1  # one worker: whole shards
+    for shards in range(1, 30):
+        for workers in range(2, 9):
+            b = auto_query_batches(shards, workers)
+            assert (shards * b) % workers == 0 and shards * b >= 2 * workers
+
+
+def test_runner_workers_from_options():
+    from apache_beam.options.pipeline_options import PipelineOptions
+
+    from mocap_retrieval.transforms.query import runner_workers
+
+    assert runner_workers(PipelineOptions(["--direct_running_mode=multi_processing", "--direct_num_workers=2"])) == 2
+    assert runner_workers(PipelineOptions([])) is None
+    assert runner_workers(PipelineOptions(["--num_workers=5"])) == 5
+    assert runner_workers(PipelineOptions(["--num_workers=2", "--max_num_workers=7"])) == 7
+    assert runner_workers(None) is None
+
+
+def test_a_bundle_reads_each_shard_once_whatever_the_unit_order(index_dir, monkeypatch):
+    """Units of 3 shards x 2 batches delivered interleaved in one bundle: 3 reads (one per
+    shard, the configuration's columns only), and the same candidates as scoring unit by unit."""
+    from mocap_retrieval.transforms import store
+    from mocap_retrieval.transforms.query import _MergeTopK, _ScoreShardFn, query_from_row
+
+    table = IndexTable(str(index_dir / "index"))
+    specs = store.shard_specs(table.signature_files, 5)
+    assert len(specs) == 3
+    rows = tables.read_table(str(index_dir / "index"), "signatures").to_pylist()
+    queries = [query_from_row(r) for r in rows[:6]]
+    reads = []
+    real = store.read_shard
+    monkeypatch.setattr(store, "read_shard", lambda spec, open_file, configs=None: reads.append((spec, tuple(configs))) or real(spec, open_file, configs))
+
+    def score(units, one_bundle):
+        fn = _ScoreShardFn(table.normalization, "default", 4, False, False, query_batches=2)
+        out = []
+        for i, u in enumerate(units):
+            if i == 0 or not one_bundle:
+                fn.start_bundle()
+            assert list(fn.process(u, queries) or []) == []  # nothing before the bundle ends
+            if not one_bundle:
+                out += [wv.value for wv in fn.finish_bundle()]
+        if one_bundle:
+            out += [wv.value for wv in fn.finish_bundle()]
+        merged = {}
+        for key, cands in out:
+            merged.setdefault(key, []).append(cands)
+        return {k: _MergeTopK(4).merge_accumulators(v) for k, v in merged.items()}
+
+    interleaved = [(s, b) for b in range(2) for s in specs]  # s0 s1 s2 s0 s1 s2
+    got = score(interleaved, one_bundle=True)
+    assert len(reads) == 3 and {r[0] for r in reads} == set(specs)
+    assert all(r[1] == ("canonical", "generic") for r in reads)
+    reads.clear()
+    assert score(interleaved, one_bundle=False) == got  # one unit per bundle: the same candidates
+    assert len(reads) == 6
+    assert len(got) == 6 and all(len(c) == 4 for c in got.values())
+
+
+def test_two_worker_processes_rank_as_one(index_dir, tmp_path):
+    """The multi-process runner with 2 workers (auto units) gives the rows of the in-process run."""
+    import glob
+    import json
+
+    from apache_beam.options.pipeline_options import PipelineOptions
+
+    from mocap_retrieval.transforms.query import query_from_row
+
+    rows = tables.read_table(str(index_dir / "index"), "signatures").to_pylist()
+    queries = [query_from_row(r) for r in rows[:7]]
+    one = _rank(index_dir, queries, 1, "default", tmp_path)
+    prefix = str(tmp_path / "res-mp")
+    opts = PipelineOptions(["--direct_running_mode=multi_processing", "--direct_num_workers=2"])
+    with beam.Pipeline(options=opts) as p:
+        (p | beam.Create(queries, reshuffle=False)
+         | RankQueries(IndexTable(str(index_dir / "index")), config="default", top_k=5, shard_size=5, force_mode="sharded")
+         | beam.Filter(lambda kr: kr[0] == RESULT)
+         | beam.Map(lambda kr: json.dumps([kr[1]["query_path"], kr[1]["rank"], kr[1]["clip_id"], kr[1]["distance"]]))
+         | beam.io.WriteToText(prefix))  # fmt: skip
+    got = []
+    for f in glob.glob(prefix + "*"):
+        with open(f) as fh:
+            got += [tuple(json.loads(line)) for line in fh if line.strip()]
+    assert sorted(got) == one

@@ -10,11 +10,12 @@ Two ways to score, with identical results (ties broken by clip id, then clip pat
   (`apache_beam.utils.shared.Shared`, straight from Parquet into numpy) and every query is
   ranked against it;
 - sharded: the table is split into row ranges of at most `shard_size` clips; the work units are
-  (shard, query batch) pairs (queries split into batches by a stable hash of their key, about 32
-  units in all, `auto_query_batches`), so that 2 or more workers get even shares; each unit
-  scores its batch of the queries (the queries are the side input) against its shard and keeps
-  the top K per query; a per-query combine merges the lists. No worker holds more than one
-  shard of the index.
+  (shard, query batch) pairs (queries split into batches by a stable hash of their key; as few
+  batches as make the units a multiple of the runner's workers, `auto_query_batches`), so that
+  2 or more workers get even shares; each unit scores its batch of the queries (the queries
+  are the side input: one copy per worker and bundle) against its shard and keeps the top K per
+  query; a per-query combine merges the lists. A worker scores its bundle's units ordered by
+  shard (each shard read once per bundle) and holds one shard of the index at a time.
 
 Exclusions for evaluation (`exclude_self`, `exclude_same_performer`) are applied before top K.
 
@@ -257,17 +258,59 @@ def work_units(specs, batches: int) -> list[tuple]:
     return [(spec, b) for spec in specs for b in range(max(1, batches))]
 
 
-def auto_query_batches(n_shards: int, target_units: int = 32, most: int = 64) -> int:
-    """Query batches per shard so that there are about `target_units` work units: whole shards
-    alone split unevenly over workers when there are few of them (8 shards on 2 workers: the
-    last shards decide the wall time)."""
-    return int(min(most, max(1, -(-target_units // max(1, n_shards)))))
+def auto_query_batches(n_shards: int, workers: int | None = None, target_units: int = 32, most: int = 64) -> int:
+    """Query batches per shard.
+
+    Every extra batch costs a re-read of the shard on each worker that gets one of its units
+    (reading and packing a shard costs about as much as scoring 50 queries against it), so when
+    the runner names its worker count the batches are the fewest that make the units a multiple
+    of the workers, at least 2 per worker (8 shards on 2 workers: 1 batch, 4 whole shards each;
+    5 shards: 2 batches). Otherwise about `target_units` units (a runner that does not say how
+    many workers it has: whole shards alone split unevenly when there are few of them).
+
+    Args:
+      n_shards: shards of the index.
+      workers: worker processes of the runner (None: unknown; 1: whole shards).
+      target_units: the units aimed at when `workers` is unknown.
+      most: the most batches."""
+    n = max(1, n_shards)
+    if workers == 1:
+        return 1
+    if workers and workers > 1:
+        for b in range(1, most + 1):
+            if (n * b) % workers == 0 and n * b >= 2 * workers:
+                return b
+        return most
+    return int(min(most, max(1, -(-target_units // n))))
+
+
+def runner_workers(options) -> int | None:
+    """Worker processes a pipeline's options ask for: the DirectRunner's multi-process workers
+    (``--direct_num_workers``, 0 = one per core), else ``--max_num_workers`` / ``--num_workers``
+    (Dataflow); None when the options do not say."""
+    import os
+
+    from apache_beam.options.pipeline_options import DirectOptions, WorkerOptions
+
+    if options is None:
+        return None
+    d = options.view_as(DirectOptions)
+    if d.direct_running_mode in ("multi_processing", "multi_threading"):
+        return int(d.direct_num_workers) or os.cpu_count() or 1
+    w = options.view_as(WorkerOptions)
+    return w.max_num_workers or w.num_workers or None
 
 
 class _ScoreShardFn(beam.DoFn):
-    """One work unit: an index shard (a row range of one Parquet file) against one batch of the
-    queries (all queries when there is one batch). The worker keeps the last shard it read (one
-    shard in memory at a time), so consecutive units of one shard read it once."""
+    """Work units: an index shard (a row range of one Parquet file) against one batch of the
+    queries (all queries when there is one batch).
+
+    The units of a bundle are collected and scored at its end, ordered by shard, so that a
+    worker reads each shard once per bundle whatever order the runner delivers them in (the
+    DirectRunner's multi-process workers get one bundle each per stage); one shard is held at a
+    time (memory flat in N), through `Shared`, so threads of one worker process scoring the
+    same shard hold one copy. Only the columns of the configuration are read (its primary and
+    fallback signatures: the paper columns alone are half a shard's bytes)."""
 
     def __init__(self, normalization, config, top_k, exclude_self, exclude_same_performer, shortlist=None, metric=None,
                  query_batches: int = 1):
@@ -278,27 +321,53 @@ class _ScoreShardFn(beam.DoFn):
         self.top_k = top_k
         self.exclude_self, self.exclude_same_performer = exclude_self, exclude_same_performer
         self.query_batches = max(1, int(query_batches))
-        self._last = None
+        self.configs = [c for c in (self.config.signature, self.config.fallback) if c]
+        from apache_beam.utils.shared import Shared
+
+        self._shared = Shared()  # made here: its key travels with the pickled DoFn (one per process)
+        self._held = None  # (spec, _Holder) of the shard this instance scores now
+        self._pending = []
 
     def _stored(self, spec):
         from apache_beam.io.filesystems import FileSystems
 
         from .store import StoredIndex, read_shard
 
-        if self._last is None or self._last[0] != spec:
-            self._last = None  # drop the previous shard before reading the next: memory flat in N
+        if self._held is not None and self._held[0] == spec:
+            return self._held[1].value
+        self._held = None  # drop the previous shard before reading the next: memory flat in N
+
+        def load():
             try:
-                shard = read_shard(spec, FileSystems.open)
+                shard = read_shard(spec, FileSystems.open, self.configs)
             except FileNotFoundError as exc:
                 # Shards of two generations cannot be merged into one ranking: no retry here.
                 raise IOError(f"{spec.path}: the index generation this sharded query started on was deleted while it ran "
                               "(more commits than --keep-generations keeps); run the query again") from exc
-            self._last = (spec, StoredIndex(shard, self.normalization))
             Metrics.counter(NAMESPACE, "shards").inc()
-        return self._last[1]
+            return _Holder(StoredIndex(shard, self.normalization))
+
+        holder = self._shared.acquire(load, tag=(spec.path, spec.start, spec.stop, tuple(self.configs)))
+        self._held = (spec, holder)
+        return holder.value
+
+    def start_bundle(self):
+        self._pending = []
 
     def process(self, unit, queries):
-        spec, batch = unit
+        self._pending.append((unit, queries))
+
+    def finish_bundle(self):
+        from apache_beam.transforms.window import GlobalWindows
+
+        pending, self._pending = self._pending, []
+        pending.sort(key=lambda uq: (uq[0][0].path, uq[0][0].start, uq[0][0].stop, uq[0][1]))
+        for (spec, batch), queries in pending:
+            for kv in self._score(spec, batch, queries):
+                yield GlobalWindows.windowed_value(kv)
+        self._held = None
+
+    def _score(self, spec, batch, queries):
         todo = [q for q in queries if query_batch(q, self.query_batches) == batch]
         if not todo:
             return
@@ -307,7 +376,7 @@ class _ScoreShardFn(beam.DoFn):
         for q in todo:
             try:
                 cands = rank_candidates(stored, q, self.config, self.top_k, self.exclude_self, self.exclude_same_performer,
-                                    self.shortlist, self.metric)
+                                        self.shortlist, self.metric)
             except ValueError:
                 cands = None  # the query has no comparable signature; reported once, below
             yield ((q.query_id, q.query_path), cands)
@@ -405,7 +474,7 @@ class RankQueries(beam.PTransform):
 
             # the footers are read here: a generation deleted since the handle was made is replaced by the current one
             specs, table = load_stored(self.table, lambda t: shard_specs(t.signature_files, self.shard_size, FileSystems.open))
-            batches = self.query_batches or auto_query_batches(len(specs))
+            batches = self.query_batches or auto_query_batches(len(specs), runner_workers(items.pipeline.options))
             units = work_units(specs, batches)
             shards = items.pipeline | "ShardSpecs" >> beam.Create(units) | "SpreadShards" >> beam.Reshuffle()
             per_shard = shards | "ScoreShards" >> beam.ParDo(
