@@ -33,7 +33,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import cache_dir, default_shared  # noqa: E402
-from scale import load_real, noisy_queries, real_index, write_replicated  # noqa: E402
+from scale import load_real, noisy_queries, queries_from_file, real_index, write_replicated  # noqa: E402
 
 
 def load_average() -> str:
@@ -42,23 +42,6 @@ def load_average() -> str:
             return " ".join(f.read().split()[:3])
     except OSError:
         return "unknown"
-
-
-def queries_from_file(p, path: str, n: int):
-    """A PCollection of the n Query objects pickled at `path`, read by the worker that runs the
-    first stage (the DoFn class is made here so that it is pickled by value: workers cannot
-    import bench/)."""
-    import apache_beam as beam
-
-    class _Load(beam.DoFn):
-        def setup(self):
-            with open(path, "rb") as f:
-                self.queries = pickle.load(f)
-
-        def process(self, i):
-            yield self.queries[i]
-
-    return p | "QueryIds" >> beam.Create(list(range(n)), reshuffle=False) | "LoadQueries" >> beam.ParDo(_Load())
 
 
 def _children_cpu() -> float:

@@ -27,6 +27,7 @@ import argparse
 import glob
 import json
 import os
+import pickle
 import resource
 import shutil
 import subprocess
@@ -98,6 +99,23 @@ def noisy_queries(table, n: int, seed: int):
             sigs[c] = s
         out.append(dataclasses.replace(q, query_id=f"q{i}", query_path=f"query-{i}", clip_id=f"query-{i}", signatures=sigs))
     return out
+
+
+def queries_from_file(p, path: str, n: int):
+    """A PCollection of the n Query objects pickled at `path`, read by the worker that runs the
+    first stage (the DoFn class is made here so that it is pickled by value: workers cannot
+    import bench/)."""
+    import apache_beam as beam
+
+    class _Load(beam.DoFn):
+        def setup(self):
+            with open(path, "rb") as f:
+                self.queries = pickle.load(f)
+
+        def process(self, i):
+            yield self.queries[i]
+
+    return p | "QueryIds" >> beam.Create(list(range(n)), reshuffle=False) | "LoadQueries" >> beam.ParDo(_Load())
 
 
 # ------------------------------------------------------------------------------------------------
@@ -443,11 +461,14 @@ def bench_workers_query(base_table, norm, path, n_clips, n_queries, shard_size, 
     qs = noisy_queries(base_table, n_queries, seed=4)
     qs = [q.__class__(**{**q.__dict__, "signatures": {c: s for c, s in q.signatures.items() if c != "paper"}}) for q in qs]
     times = {}
+    qpath = os.path.join(os.path.dirname(path), "queries.pickle")
+    with open(qpath, "wb") as f:
+        pickle.dump(qs, f)
     for w in (1, 2):
         opts = PipelineOptions(["--direct_running_mode=multi_processing", f"--direct_num_workers={w}"])
         t = time.perf_counter()
         with beam.Pipeline(options=opts) as p:
-            (p | beam.Create(qs, reshuffle=False) | RankQueries(IndexTable.from_files([path], normalization=norm), config="default",
+            (queries_from_file(p, qpath, len(qs)) | RankQueries(IndexTable.from_files([path], normalization=norm), config="default",
                                                                  top_k=10, shard_size=shard_size, shortlist=K)
              | beam.combiners.Count.Globally() | beam.Map(lambda c: None))
         times[w] = time.perf_counter() - t

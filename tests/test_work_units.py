@@ -169,3 +169,21 @@ def test_two_worker_processes_rank_as_one(index_dir, tmp_path):
         with open(f) as fh:
             got += [tuple(json.loads(line)) for line in fh if line.strip()]
     assert sorted(got) == one
+
+
+def test_a_shard_of_some_configurations_uses_the_stored_coarse_vectors(index_dir, monkeypatch):
+    """read_shard(configs=...) keeps the other configurations' row counts, so the stored coarse
+    vectors split as in a full read (no recomputation) and the packed signatures are the same."""
+    from mocap_retrieval.transforms import coarse, store
+
+    table = IndexTable(str(index_dir / "index"))
+    spec = store.shard_specs(table.signature_files, 5)[1]
+    full = store.StoredIndex(store.read_shard(spec), table.normalization)
+    full_coarse = full.coarse.coarse
+    monkeypatch.setattr(coarse, "coarse_segment", lambda *a, **k: pytest.fail("coarse vectors recomputed"))
+    part = store.StoredIndex(store.read_shard(spec, configs=["canonical", "generic"]), table.normalization)
+    assert set(part.index.packed) == set(full.index.packed) - {"paper"} and part.index.packed
+    for c, p in part.index.packed.items():
+        np.testing.assert_array_equal(p.features, full.index.packed[c].features)
+        np.testing.assert_array_equal(part.coarse.coarse[c], full_coarse[c])
+    assert list(part.clip_ids) == list(full.clip_ids)

@@ -73,6 +73,8 @@ def _columns(configs) -> list[str]:
     cols = list(META_COLUMNS)
     for c in configs:
         cols += [f"{c}_rows", f"{c}_features", f"{c}_histogram"]
+    # the other configurations' row counts only: which segments each stored coarse vector holds
+    cols += [f"{c}_rows" for c in config_names() if c not in configs]
     return cols + [COARSE_COLUMN]
 
 
@@ -116,7 +118,7 @@ def read_tables(files: Sequence[str], open_file: Callable = _open, configs=None)
 
 
 def _packed(table: pa.Table, config: str) -> tuple[PackedSignatures | None, np.ndarray]:
-    if f"{config}_rows" not in table.column_names:
+    if f"{config}_features" not in table.column_names:  # not read (read_shard's configs)
         return None, np.zeros(0, np.int64)
     rows_col = table.column(f"{config}_rows")
     valid = pc.is_valid(rows_col).to_numpy(zero_copy_only=False).copy()
@@ -131,7 +133,7 @@ def _packed(table: pa.Table, config: str) -> tuple[PackedSignatures | None, np.n
     members = np.flatnonzero(valid).astype(np.int64)
     if members.size == 0:
         return None, members
-    sub = table.filter(pa.array(valid))
+    sub = table.select([f"{config}_rows", f"{config}_features", f"{config}_histogram"]).filter(pa.array(valid))
     sizes = sub.column(f"{config}_rows").to_numpy(zero_copy_only=False).astype(np.int64)
     feats = pc.list_flatten(sub.column(f"{config}_features")).to_numpy(zero_copy_only=False).astype(np.float32, copy=False)
     feats = feats.reshape(-1, N_FEATURES)
@@ -154,7 +156,10 @@ class StoredIndex:
 
     def __init__(self, table: pa.Table, normalization: dict | None):
         if table.num_rows:
-            table = table.sort_by([("clip_id", "ascending"), ("source_path", "ascending")])
+            order = pc.sort_indices(table.select(["clip_id", "source_path"]),
+                                    sort_keys=[("clip_id", "ascending"), ("source_path", "ascending")])
+            if not np.array_equal(order.to_numpy(zero_copy_only=False), np.arange(table.num_rows)):
+                table = table.take(order)  # (a copy of every column: skipped when the rows are in order)
         packed, members = {}, {}
         for c in config_names():
             p, m = _packed(table, c)
