@@ -3,7 +3,9 @@
 1. parse + forward kinematics, clips/s: ours vs the peer library bvhio (BVH files);
 2. signature alone (all three stored configurations), clips/s;
 3. the whole index pipeline (DirectRunner, multi_processing) at 1 and 2 workers, clips/s, with
-   the compiled kernels and with the pure-numpy path (MOCAP_RETRIEVAL_KERNELS=numpy) side by side.
+   the compiled kernels and with the pure-numpy path (MOCAP_RETRIEVAL_KERNELS=numpy) side by side;
+   printed with each: the worker processes' CPU seconds and the load average, and once the wall
+   time of an empty pipeline at each worker count (the runner's fixed start-up cost).
 
     python bench/index_throughput.py [--shared ../shared] [--clips 200] [--pipeline-only]
 """
@@ -81,6 +83,34 @@ def bench_signature(files: list[str]) -> None:
     print(f"signature paper+generic+canonical n={len(motions):4d}        {len(motions) / dt:8.1f} clips/s  ({dt / len(motions) * 1000:.1f} ms/clip, mean {frames / len(motions):.0f} frames)")
 
 
+def _children_cpu() -> float:
+    import resource
+
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
+
+
+def _load() -> str:
+    try:
+        with open("/proc/loadavg") as f:
+            return " ".join(f.read().split()[:3])
+    except OSError:
+        return "unknown"
+
+
+def empty_pipeline_seconds(workers: int) -> float:
+    """Wall seconds of a pipeline that does nothing, on the same runner: the worker start-up
+    (processes, imports) and stage overhead every run pays whatever it indexes."""
+    import apache_beam as beam
+    from apache_beam.options.pipeline_options import PipelineOptions
+
+    opts = PipelineOptions(["--direct_running_mode=multi_processing", f"--direct_num_workers={workers}"])
+    t = time.perf_counter()
+    with beam.Pipeline(options=opts) as p:
+        p | beam.Create(list(range(10)), reshuffle=False) | beam.combiners.Count.Globally() | beam.Map(lambda c: None)
+    return time.perf_counter() - t
+
+
 def bench_pipeline(files: list[str], workers: list[int], kernels=("auto",)) -> None:
     from apache_beam.options.pipeline_options import PipelineOptions
 
@@ -98,16 +128,19 @@ def bench_pipeline(files: list[str], workers: list[int], kernels=("auto",)) -> N
                 for asf in glob.glob(os.path.join(os.path.dirname(f), "*.asf")):
                     os.symlink(asf, sub / os.path.basename(asf))
         results = {}
+        print(f"pipeline  load average {_load()}; empty pipeline (start-up): "
+              + ", ".join(f"workers={n} {empty_pipeline_seconds(n):.1f} s" for n in workers), flush=True)
         for n in workers:
             for k in kernels:  # MOCAP_RETRIEVAL_KERNELS, inherited by the worker processes
                 os.environ["MOCAP_RETRIEVAL_KERNELS"] = k
                 opts = PipelineOptions(["--direct_running_mode=multi_processing", f"--direct_num_workers={n}"])
                 out = Path(tmp) / f"out{n}-{k}"
-                t = time.perf_counter()
+                cpu, t = _children_cpu(), time.perf_counter()
                 summary = run_index(IndexJob(inputs=[str(src / "**")], output=str(out)), opts)
-                dt = time.perf_counter() - t
+                dt, cpu = time.perf_counter() - t, _children_cpu() - cpu
                 results[(n, k)] = dt
-                print(f"pipeline  DirectRunner multi_processing workers={n} kernels={k:5s} {summary['signatures'] / dt:8.1f} clips/s  ({summary['signatures']} clips, {dt:.1f} s)", flush=True)
+                print(f"pipeline  DirectRunner multi_processing workers={n} kernels={k:5s} {summary['signatures'] / dt:8.1f} clips/s  "
+                      f"({summary['signatures']} clips, {dt:.1f} s wall, {cpu:.1f} s worker CPU, load {_load()})", flush=True)
         os.environ["MOCAP_RETRIEVAL_KERNELS"] = "auto"
         for k in kernels:
             if (1, k) in results and (2, k) in results:

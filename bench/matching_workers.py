@@ -10,12 +10,15 @@ as RankQueries picks them for the run's worker count (`auto_query_batches`); `--
 adds runs with B query batches per shard forced, for comparison.
 
 The queries enter each pipeline from a pickle file read by the first stage (`queries_from_file`):
-a `beam.Create` of 200 Query objects (8.7 MB) costs 20-30 s of pipeline start by itself (the
-list travels pickled inside the pipeline description), which is not matching. Printed besides
+a `beam.Create` of the 200 Query objects (8.7 MB pickled) takes 26 s (1 worker) / 36 s (2
+workers) in a pipeline of that Create and a Count alone on this runner (measured at load ~4),
+which is not matching, and was in the wall times of the earlier version of this bench. Printed besides
 each wall time: the CPU seconds of the worker processes (user + sys; 2 busy workers use about
-twice the wall time), the shard reads and work units (the DoFn's counters), and the wall time
-of an empty pipeline (worker start-up) at each worker count. The load (`uptime`) is printed at
-start and end: on a busy machine the 2-worker ratio is not the machine's.
+twice the wall time), the shard reads and work units (the DoFn's counters), and, before each
+run, the wall time of an empty pipeline at the same worker count (the runner's start-up: worker
+processes, imports, stages), with the ratio of the times beyond it (a diagnostic; the target is
+on the whole wall time). The load (`uptime`) is printed at start, with every run and at the end:
+on a busy machine the 2-worker ratio is not the machine's.
 
     python bench/matching_workers.py [--clips 10000] [--queries 200] [--batches 4] [--cache DIR]
 """
@@ -121,13 +124,15 @@ def main(argv=None) -> int:
         n_shards = len(shard_specs([path], shard_size))
         print(f"{args.queries} queries x {args.clips} clips, {n_shards} shards of <= {shard_size}, K = {DEFAULT_SHORTLIST}; "
               f"wall seconds, best of {args.repeats}", flush=True)
-        for w in (1, 2):
-            print(f"  empty pipeline, workers={w}: {empty_pipeline(w):5.1f} s (worker start-up)", flush=True)
+        empty = {}
         variants = [(None, "auto units")] + [(b, f"{b} query batches") for b in args.batches]
         times, rows = {}, {}
         for _ in range(args.repeats):
             for batches, label in variants:
                 for w in (1, 2):
+                    e = empty_pipeline(w)
+                    empty[w] = min(empty.get(w, float("inf")), e)
+                    print(f"  empty pipeline     workers={w}: {e:6.1f} s wall (worker start-up and stages)", flush=True)
                     out = os.path.join(tmp, f"rows-{w}-{batches}.pickle")
                     dt, cpu, counters = run(path, qpath, args.queries, norm, shard_size, DEFAULT_SHORTLIST, w, batches, out)
                     with open(out, "rb") as f:
@@ -142,7 +147,8 @@ def main(argv=None) -> int:
         for _, label in variants:
             t1, t2 = times[(label, 1)], times[(label, 2)]
             print(f"{label:18s}: 1 worker {t1:6.1f} s, 2 workers {t2:6.1f} s -> 2-worker speed-up {t1 / t2:.2f}x "
-                  f"(target >= 1.85x: {'met' if t1 / t2 >= 1.85 else 'NOT met'})")
+                  f"(target >= 1.85x: {'met' if t1 / t2 >= 1.85 else 'NOT met'}); beyond the empty pipeline's "
+                  f"{empty[1]:.1f} / {empty[2]:.1f} s: {(t1 - empty[1]) / max(1e-9, t2 - empty[2]):.2f}x")
         print(f"rankings identical across every run: {same} ({len(first)} rows)")
     print(f"load average at end: {load_average()}; whole bench {time.perf_counter() - t_all:.0f} s")
     return 0 if same else 1

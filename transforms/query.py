@@ -476,7 +476,7 @@ class RankQueries(beam.PTransform):
             specs, table = load_stored(self.table, lambda t: shard_specs(t.signature_files, self.shard_size, FileSystems.open))
             batches = self.query_batches or auto_query_batches(len(specs), runner_workers(items.pipeline.options))
             units = work_units(specs, batches)
-            shards = items.pipeline | "ShardSpecs" >> beam.Create(units) | "SpreadShards" >> beam.Reshuffle()
+            shards = items.pipeline | "ShardSpecs" >> beam.Create(units, reshuffle=False) | "SpreadShards" >> beam.Reshuffle()
             per_shard = shards | "ScoreShards" >> beam.ParDo(
                 _ScoreShardFn(table.normalization, self.config, self.top_k, self.exclude_self, self.exclude_same_performer,
                               self.shortlist, table.metric if self.metric == "auto" else None, batches),
