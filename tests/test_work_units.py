@@ -187,3 +187,42 @@ def test_a_shard_of_some_configurations_uses_the_stored_coarse_vectors(index_dir
         np.testing.assert_array_equal(p.features, full.index.packed[c].features)
         np.testing.assert_array_equal(part.coarse.coarse[c], full_coarse[c])
     assert list(part.clip_ids) == list(full.clip_ids)
+
+
+def test_one_shard_in_memory_at_a_time(index_dir, monkeypatch):
+    """When a worker moves to the next shard, the previous one is freed before the read."""
+    import gc
+    import weakref
+
+    from mocap_retrieval.transforms import store
+    from mocap_retrieval.transforms.query import _ScoreShardFn, query_from_row
+
+    table = IndexTable(str(index_dir / "index"))
+    specs = store.shard_specs(table.signature_files, 5)
+    rows = tables.read_table(str(index_dir / "index"), "signatures").to_pylist()
+    queries = [query_from_row(r) for r in rows[:3]]
+    alive_at_read = []
+    loaded = []
+    real_init = store.StoredIndex.__init__
+
+    def init(self, *a, **k):
+        real_init(self, *a, **k)
+        loaded.append(weakref.ref(self))
+
+    real = store.read_shard
+
+    def read(spec, open_file, configs=None):
+        gc.collect()
+        alive_at_read.append(sum(r() is not None for r in loaded))
+        return real(spec, open_file, configs)
+
+    monkeypatch.setattr(store.StoredIndex, "__init__", init)
+    monkeypatch.setattr(store, "read_shard", read)
+    fn = _ScoreShardFn(table.normalization, "default", 3, False, False)
+    fn.start_bundle()
+    for s in specs:
+        fn.process((s, 0), queries)
+    assert len(list(fn.finish_bundle())) == 3 * len(specs)
+    assert alive_at_read == [0] * len(specs)
+    gc.collect()
+    assert all(r() is None for r in loaded)  # nothing kept after the bundle

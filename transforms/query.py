@@ -29,6 +29,8 @@ from __future__ import annotations
 
 import hashlib
 import heapq
+import threading
+import weakref
 from dataclasses import dataclass, field
 
 import apache_beam as beam
@@ -301,6 +303,14 @@ def runner_workers(options) -> int | None:
     return w.max_num_workers or w.num_workers or None
 
 
+# The shards held by this process's _ScoreShardFn instances (one per thread), by shard and
+# columns: threads scoring the same shard share one copy. Weak values, not Beam's Shared: Shared
+# keeps the last object it handed out alive, so the previous shard would live on while the next
+# one is read (two shards at a time).
+_SHARDS: "weakref.WeakValueDictionary" = weakref.WeakValueDictionary()
+_SHARDS_LOCK = threading.Lock()
+
+
 class _ScoreShardFn(beam.DoFn):
     """Work units: an index shard (a row range of one Parquet file) against one batch of the
     queries (all queries when there is one batch).
@@ -308,8 +318,8 @@ class _ScoreShardFn(beam.DoFn):
     The units of a bundle are collected and scored at its end, ordered by shard, so that a
     worker reads each shard once per bundle whatever order the runner delivers them in (the
     DirectRunner's multi-process workers get one bundle each per stage); one shard is held at a
-    time (memory flat in N), through `Shared`, so threads of one worker process scoring the
-    same shard hold one copy. Only the columns of the configuration are read (its primary and
+    time (memory flat in N), and threads of one worker process scoring the same shard hold one
+    copy (`_SHARDS`). Only the columns of the configuration are read (its primary and
     fallback signatures: the paper columns alone are half a shard's bytes)."""
 
     def __init__(self, normalization, config, top_k, exclude_self, exclude_same_performer, shortlist=None, metric=None,
@@ -322,9 +332,7 @@ class _ScoreShardFn(beam.DoFn):
         self.exclude_self, self.exclude_same_performer = exclude_self, exclude_same_performer
         self.query_batches = max(1, int(query_batches))
         self.configs = [c for c in (self.config.signature, self.config.fallback) if c]
-        from apache_beam.utils.shared import Shared
-
-        self._shared = Shared()  # made here: its key travels with the pickled DoFn (one per process)
+        self._norm_key = hashlib.blake2b(repr(normalization).encode(), digest_size=8).hexdigest()
         self._held = None  # (spec, _Holder) of the shard this instance scores now
         self._pending = []
 
@@ -336,8 +344,10 @@ class _ScoreShardFn(beam.DoFn):
         if self._held is not None and self._held[0] == spec:
             return self._held[1].value
         self._held = None  # drop the previous shard before reading the next: memory flat in N
-
-        def load():
+        tag = (spec.path, spec.start, spec.stop, tuple(self.configs), self._norm_key)
+        with _SHARDS_LOCK:
+            holder = _SHARDS.get(tag)
+        if holder is None:
             try:
                 shard = read_shard(spec, FileSystems.open, self.configs)
             except FileNotFoundError as exc:
@@ -345,9 +355,9 @@ class _ScoreShardFn(beam.DoFn):
                 raise IOError(f"{spec.path}: the index generation this sharded query started on was deleted while it ran "
                               "(more commits than --keep-generations keeps); run the query again") from exc
             Metrics.counter(NAMESPACE, "shards").inc()
-            return _Holder(StoredIndex(shard, self.normalization))
-
-        holder = self._shared.acquire(load, tag=(spec.path, spec.start, spec.stop, tuple(self.configs)))
+            loaded = _Holder(StoredIndex(shard, self.normalization))
+            with _SHARDS_LOCK:  # another thread may have loaded it meanwhile: keep one copy
+                holder = _SHARDS.setdefault(tag, loaded)
         self._held = (spec, holder)
         return holder.value
 
