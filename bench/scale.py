@@ -16,7 +16,8 @@ ascending s); queries are real clips with their own fresh 1 % noise (not in the 
    holds generic signatures only for the clips without a canonical one, the only ones that
    configuration compares them for).
 3. Parquet bytes per N (the real schema, coarse vectors included) and build time; peak memory of
-   a worker scoring shards of the sharded path (a subprocess, ru_maxrss), per N.
+   a worker scoring shards with the query job's DoFn (`_ScoreShardFn`, one bundle of 3 shards;
+   a subprocess, VmHWM), per N.
 4. DirectRunner multi_processing, 1 vs 2 workers: indexing 2,000 clips (symlinked real files),
    and ranking 1,000 queries against 10^5 clips (RankQueries with --shortlist).
 """
@@ -365,8 +366,8 @@ def writer_seconds_per_clip(base_table, n=300):
 _MEM_CHILD = r"""
 import json, resource, sys, time
 import numpy as np
-from mocap_retrieval.transforms.store import StoredIndex, read_shard, shard_specs
-from mocap_retrieval.transforms.query import rank_candidates
+from mocap_retrieval.transforms.store import shard_specs
+from mocap_retrieval.transforms.query import _ScoreShardFn
 sys.path.insert(0, sys.argv[4])
 from scale import noisy_queries
 path, shard_size, norm = sys.argv[1], int(sys.argv[2]), json.load(open(sys.argv[3]))
@@ -375,11 +376,11 @@ specs = shard_specs([path], shard_size)
 pick = sorted({0, len(specs) // 2, len(specs) - 1})
 qs = noisy_queries(pq.ParquetFile(path).read_row_group(0), 5, seed=3)
 t = time.perf_counter()
+fn = _ScoreShardFn(norm, "default", 10, False, False, shortlist=200)  # the query job's DoFn, one bundle
+fn.start_bundle()
 for i in pick:
-    stored = StoredIndex(read_shard(specs[i]), norm)
-    for q in qs:
-        rank_candidates(stored, q, "default", 10, False, False, 200)
-    del stored
+    fn.process((specs[i], 0), qs)
+assert len(list(fn.finish_bundle())) == len(pick) * len(qs)
 # VmHWM, not ru_maxrss: Linux carries the parent's ru_maxrss over fork + exec
 hwm = [int(l.split()[1]) for l in open("/proc/self/status") if l.startswith("VmHWM:")][0]
 print(json.dumps({"maxrss_mb": hwm / 1024, "shards": len(specs),
