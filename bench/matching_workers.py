@@ -20,7 +20,12 @@ processes, imports, stages), with the ratio of the times beyond it (a diagnostic
 on the whole wall time). The load (`uptime`) is printed at start, with every run and at the end:
 on a busy machine the 2-worker ratio is not the machine's.
 
-    python bench/matching_workers.py [--clips 10000] [--queries 200] [--batches 4] [--cache DIR]
+With `--trace`, each run also prints per worker process its work units, when the first one
+started and the last one ended (seconds after the pipeline was started) and their CPU seconds
+(the query job's DoFn, subclassed here to time `_score`; the printed times come after the
+run's line).
+
+    python bench/matching_workers.py [--clips 10000] [--queries 200] [--batches 4] [--trace] [--cache DIR]
 """
 
 from __future__ import annotations
@@ -63,11 +68,38 @@ def empty_pipeline(workers: int) -> float:
     return time.perf_counter() - t
 
 
-def run(path, qpath, n_queries, norm, shard_size, K, workers, batches, out):
-    """(wall s, worker CPU s, {counter: value}); the result rows go to `out` as a sorted list."""
+def _traced_score_fn(trace_dir: str):
+    """The query job's shard DoFn, writing one line per work unit (start, end, CPU seconds) to
+    a file per worker process (made here so that it is pickled by value)."""
+    from mocap_retrieval.transforms import query
+
+    class _Traced(query._ScoreShardFn):
+        def _score(self, spec, batch, queries):
+            t0, c0 = time.time(), time.process_time()
+            out = list(super()._score(spec, batch, queries))
+            with open(os.path.join(trace_dir, f"worker-{os.getpid()}.txt"), "a") as f:
+                f.write(f"{t0:.3f} {time.time():.3f} {time.process_time() - c0:.3f}\n")
+            yield from out
+
+    return _Traced
+
+
+def _print_trace(trace_dir: str, t_start: float) -> None:
+    for name in sorted(os.listdir(trace_dir)):
+        with open(os.path.join(trace_dir, name)) as f:
+            units = [tuple(map(float, line.split())) for line in f if line.strip()]
+        if units:
+            print(f"    {name}: {len(units)} units, first starts at +{units[0][0] - t_start:.1f} s, last ends at "
+                  f"+{max(u[1] for u in units) - t_start:.1f} s, scoring CPU {sum(u[2] for u in units):.1f} s", flush=True)
+
+
+def run(path, qpath, n_queries, norm, shard_size, K, workers, batches, out, trace_dir=None):
+    """(wall s, worker CPU s, {counter: value}); the result rows go to `out` as a sorted list;
+    with `trace_dir`, per-worker unit times are printed."""
     import apache_beam as beam
     from apache_beam.options.pipeline_options import PipelineOptions
 
+    from mocap_retrieval.transforms import query
     from mocap_retrieval.transforms.index_table import IndexTable
     from mocap_retrieval.transforms.query import NAMESPACE, RESULT, RankQueries
 
@@ -76,17 +108,27 @@ def run(path, qpath, n_queries, norm, shard_size, K, workers, batches, out):
             pickle.dump(sorted(rows), f)
 
     opts = PipelineOptions(["--direct_running_mode=multi_processing", f"--direct_num_workers={workers}"])
-    cpu, t = _children_cpu(), time.perf_counter()
+    cpu, t, t_epoch = _children_cpu(), time.perf_counter(), time.time()
     p = beam.Pipeline(options=opts)
-    (queries_from_file(p, qpath, n_queries)
-     | RankQueries(IndexTable.from_files([path], normalization=norm), config="default", top_k=10, shard_size=shard_size,
-                   shortlist=K, force_mode="sharded", query_batches=batches)
-     | beam.Filter(lambda kr: kr[0] == RESULT)
-     | beam.Map(lambda kr: (kr[1]["query_id"], kr[1]["rank"], kr[1]["clip_id"], kr[1]["clip_path"], kr[1]["distance"]))
-     | beam.combiners.ToList() | beam.Map(dump))  # fmt: skip
+    real = query._ScoreShardFn
+    if trace_dir:
+        for name in os.listdir(trace_dir):
+            os.remove(os.path.join(trace_dir, name))
+        query._ScoreShardFn = _traced_score_fn(trace_dir)
+    try:
+        (queries_from_file(p, qpath, n_queries)
+         | RankQueries(IndexTable.from_files([path], normalization=norm), config="default", top_k=10, shard_size=shard_size,
+                       shortlist=K, force_mode="sharded", query_batches=batches)
+         | beam.Filter(lambda kr: kr[0] == RESULT)
+         | beam.Map(lambda kr: (kr[1]["query_id"], kr[1]["rank"], kr[1]["clip_id"], kr[1]["clip_path"], kr[1]["distance"]))
+         | beam.combiners.ToList() | beam.Map(dump))  # fmt: skip
+    finally:
+        query._ScoreShardFn = real
     result = p.run()
     result.wait_until_finish()
     dt, dcpu = time.perf_counter() - t, _children_cpu() - cpu
+    if trace_dir:
+        _print_trace(trace_dir, t_epoch)
     counters = {}
     for c in result.metrics().query(beam.metrics.MetricsFilter().with_namespace(NAMESPACE))["counters"]:
         counters[c.key.metric.name] = counters.get(c.key.metric.name, 0) + c.committed
@@ -103,6 +145,8 @@ def main(argv=None) -> int:
     ap.add_argument("--shard-size", type=int, default=None)
     ap.add_argument("--batches", type=int, action="append", default=[], help="also run with B query batches per shard forced")
     ap.add_argument("--repeats", type=int, default=1)
+    ap.add_argument("--trace", action="store_true",
+                    help="per worker process: work units, when the first started, when the last ended, scoring CPU seconds")
     args = ap.parse_args(argv)
     from mocap_retrieval.transforms.coarse import DEFAULT_SHORTLIST
     from mocap_retrieval.transforms.query import auto_query_batches
@@ -134,7 +178,12 @@ def main(argv=None) -> int:
                     empty[w] = min(empty.get(w, float("inf")), e)
                     print(f"  empty pipeline     workers={w}: {e:6.1f} s wall (worker start-up and stages)", flush=True)
                     out = os.path.join(tmp, f"rows-{w}-{batches}.pickle")
-                    dt, cpu, counters = run(path, qpath, args.queries, norm, shard_size, DEFAULT_SHORTLIST, w, batches, out)
+                    trace_dir = None
+                    if args.trace:
+                        trace_dir = os.path.join(tmp, "trace")
+                        os.makedirs(trace_dir, exist_ok=True)
+                    dt, cpu, counters = run(path, qpath, args.queries, norm, shard_size, DEFAULT_SHORTLIST, w, batches, out,
+                                            trace_dir)
                     with open(out, "rb") as f:
                         rows[(label, w)] = pickle.load(f)
                     times[(label, w)] = min(times.get((label, w), float("inf")), dt)
