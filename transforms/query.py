@@ -14,8 +14,9 @@ Two ways to score, with identical results (ties broken by clip id, then clip pat
   batches as make the units a multiple of the runner's workers, `auto_query_batches`), so that
   2 or more workers get even shares; each unit scores its batch of the queries (the queries
   are the side input: one copy per worker and bundle) against its shard and keeps the top K per
-  query; a per-query combine merges the lists. A worker scores its bundle's units ordered by
-  shard (each shard read once per bundle) and holds one shard of the index at a time.
+  query; the lists are merged per query where they are joined with the query. A worker scores
+  its bundle's units ordered by shard (each shard read once per bundle) and holds one shard of
+  the index at a time.
 
 Exclusions for evaluation (`exclude_self`, `exclude_same_performer`) are applied before top K.
 
@@ -492,24 +493,26 @@ class RankQueries(beam.PTransform):
                               self.shortlist, table.metric if self.metric == "auto" else None, batches),
                 beam.pvalue.AsList(queries),
             )
-            merged = per_shard | "MergeTopK" >> beam.CombinePerKey(_MergeTopK(self.top_k))
             by_key = queries | "KeyQueries" >> beam.Map(lambda q: ((q.query_id, q.query_path), q))
             config_name, indexed_at = self.config.name, self.indexed_at
+            merge = _MergeTopK(self.top_k)
 
             def emit(element):
                 _, grouped = element
-                qs, cands = list(grouped["query"]), list(grouped["cands"])
+                qs = list(grouped["query"])
                 if not qs:
                     return
                 q = qs[0]
-                got = cands[0] if cands else []
+                # the per-shard lists merged here, in the join: a separate per-key combine was
+                # one more stage (and barrier) per run for lists of top_k rows
+                got = merge.merge_accumulators([c for c in grouped["cands"] if c])
                 if not got and not _comparable(q, config_name):
                     yield query_error_row(q, MotionError("unsupported_format", "the query has no signature comparable to this configuration"), indexed_at)
                     return
                 Metrics.counter(NAMESPACE, "queries").inc()
                 yield from result_rows(q, got, config_name)
 
-            ranked = {"query": by_key, "cands": merged} | "JoinQueries" >> beam.CoGroupByKey() | "Emit" >> beam.FlatMap(emit)
+            ranked = {"query": by_key, "cands": per_shard} | "JoinQueries" >> beam.CoGroupByKey() | "Emit" >> beam.FlatMap(emit)
         return (ranked, errors) | "ResultsAndErrors" >> beam.Flatten()
 
 
