@@ -16,7 +16,8 @@ ascending s); queries are real clips with their own fresh 1 % noise (not in the 
    holds generic signatures only for the clips without a canonical one, the only ones that
    configuration compares them for).
 3. Parquet bytes per N (the real schema, coarse vectors included) and build time; peak memory of
-   a worker scoring shards of the sharded path (a subprocess, ru_maxrss), per N.
+   a worker scoring shards with the query job's DoFn (`_ScoreShardFn`, one bundle of 3 shards;
+   a subprocess, VmHWM), per N.
 4. DirectRunner multi_processing, 1 vs 2 workers: indexing 2,000 clips (symlinked real files),
    and ranking 1,000 queries against 10^5 clips (RankQueries with --shortlist).
 """
@@ -27,6 +28,7 @@ import argparse
 import glob
 import json
 import os
+import pickle
 import resource
 import shutil
 import subprocess
@@ -98,6 +100,23 @@ def noisy_queries(table, n: int, seed: int):
             sigs[c] = s
         out.append(dataclasses.replace(q, query_id=f"q{i}", query_path=f"query-{i}", clip_id=f"query-{i}", signatures=sigs))
     return out
+
+
+def queries_from_file(p, path: str, n: int):
+    """A PCollection of the n Query objects pickled at `path`, read by the worker that runs the
+    first stage (the DoFn class is made here so that it is pickled by value: workers cannot
+    import bench/)."""
+    import apache_beam as beam
+
+    class _Load(beam.DoFn):
+        def setup(self):
+            with open(path, "rb") as f:
+                self.queries = pickle.load(f)
+
+        def process(self, i):
+            yield self.queries[i]
+
+    return p | "QueryIds" >> beam.Create(list(range(n)), reshuffle=False) | "LoadQueries" >> beam.ParDo(_Load())
 
 
 # ------------------------------------------------------------------------------------------------
@@ -347,8 +366,8 @@ def writer_seconds_per_clip(base_table, n=300):
 _MEM_CHILD = r"""
 import json, resource, sys, time
 import numpy as np
-from mocap_retrieval.transforms.store import StoredIndex, read_shard, shard_specs
-from mocap_retrieval.transforms.query import rank_candidates
+from mocap_retrieval.transforms.store import shard_specs
+from mocap_retrieval.transforms.query import _ScoreShardFn
 sys.path.insert(0, sys.argv[4])
 from scale import noisy_queries
 path, shard_size, norm = sys.argv[1], int(sys.argv[2]), json.load(open(sys.argv[3]))
@@ -357,11 +376,11 @@ specs = shard_specs([path], shard_size)
 pick = sorted({0, len(specs) // 2, len(specs) - 1})
 qs = noisy_queries(pq.ParquetFile(path).read_row_group(0), 5, seed=3)
 t = time.perf_counter()
+fn = _ScoreShardFn(norm, "default", 10, False, False, shortlist=200)  # the query job's DoFn, one bundle
+fn.start_bundle()
 for i in pick:
-    stored = StoredIndex(read_shard(specs[i]), norm)
-    for q in qs:
-        rank_candidates(stored, q, "default", 10, False, False, 200)
-    del stored
+    fn.process((specs[i], 0), qs)
+assert len(list(fn.finish_bundle())) == len(pick) * len(qs)
 # VmHWM, not ru_maxrss: Linux carries the parent's ru_maxrss over fork + exec
 hwm = [int(l.split()[1]) for l in open("/proc/self/status") if l.startswith("VmHWM:")][0]
 print(json.dumps({"maxrss_mb": hwm / 1024, "shards": len(specs),
@@ -443,11 +462,14 @@ def bench_workers_query(base_table, norm, path, n_clips, n_queries, shard_size, 
     qs = noisy_queries(base_table, n_queries, seed=4)
     qs = [q.__class__(**{**q.__dict__, "signatures": {c: s for c, s in q.signatures.items() if c != "paper"}}) for q in qs]
     times = {}
+    qpath = os.path.join(os.path.dirname(path), "queries.pickle")
+    with open(qpath, "wb") as f:
+        pickle.dump(qs, f)
     for w in (1, 2):
         opts = PipelineOptions(["--direct_running_mode=multi_processing", f"--direct_num_workers={w}"])
         t = time.perf_counter()
         with beam.Pipeline(options=opts) as p:
-            (p | beam.Create(qs, reshuffle=False) | RankQueries(IndexTable.from_files([path], normalization=norm), config="default",
+            (queries_from_file(p, qpath, len(qs)) | RankQueries(IndexTable.from_files([path], normalization=norm), config="default",
                                                                  top_k=10, shard_size=shard_size, shortlist=K)
              | beam.combiners.Count.Globally() | beam.Map(lambda c: None))
         times[w] = time.perf_counter() - t
