@@ -121,3 +121,12 @@ def motion_cached_as(cache: Path, stem: str, key: str, read):
     np.savez_compressed(tmp, positions=m.positions, meta=np.asarray(json.dumps(meta)))
     os.replace(tmp, f)
     return m
+
+
+def load_average() -> str:
+    """The machine's 1/5/15-minute load average, printed beside every timing."""
+    try:
+        with open("/proc/loadavg") as f:
+            return " ".join(f.read().split()[:3])
+    except OSError:
+        return "unknown"

@@ -21,6 +21,9 @@ import tempfile
 import time
 from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import load_average  # noqa: E402
+
 REPO = Path(__file__).resolve().parents[1]
 
 
@@ -46,7 +49,6 @@ def bench_parse(files: list[str], peer_clips: int) -> None:
     compute world positions frame by frame in Python, so they get fewer files)."""
     from mocap_retrieval.transforms import read_motion
 
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
     import reader_peers as rp  # bench/reader_peers.py: the peer calls
 
     t = time.perf_counter()
@@ -90,14 +92,6 @@ def _children_cpu() -> float:
     return r.ru_utime + r.ru_stime
 
 
-def _load() -> str:
-    try:
-        with open("/proc/loadavg") as f:
-            return " ".join(f.read().split()[:3])
-    except OSError:
-        return "unknown"
-
-
 def empty_pipeline_seconds(workers: int) -> float:
     """Wall seconds of a pipeline that does nothing, on the same runner: the worker start-up
     (processes, imports) and stage overhead every run pays whatever it indexes."""
@@ -128,7 +122,7 @@ def bench_pipeline(files: list[str], workers: list[int], kernels=("auto",)) -> N
                 for asf in glob.glob(os.path.join(os.path.dirname(f), "*.asf")):
                     os.symlink(asf, sub / os.path.basename(asf))
         results = {}
-        print(f"pipeline  load average {_load()}; empty pipeline (start-up): "
+        print(f"pipeline  load average {load_average()}; empty pipeline (start-up): "
               + ", ".join(f"workers={n} {empty_pipeline_seconds(n):.1f} s" for n in workers), flush=True)
         for n in workers:
             for k in kernels:  # MOCAP_RETRIEVAL_KERNELS, inherited by the worker processes
@@ -140,7 +134,7 @@ def bench_pipeline(files: list[str], workers: list[int], kernels=("auto",)) -> N
                 dt, cpu = time.perf_counter() - t, _children_cpu() - cpu
                 results[(n, k)] = dt
                 print(f"pipeline  DirectRunner multi_processing workers={n} kernels={k:5s} {summary['signatures'] / dt:8.1f} clips/s  "
-                      f"({summary['signatures']} clips, {dt:.1f} s wall, {cpu:.1f} s worker CPU, load {_load()})", flush=True)
+                      f"({summary['signatures']} clips, {dt:.1f} s wall, {cpu:.1f} s worker CPU, load {load_average()})", flush=True)
         os.environ["MOCAP_RETRIEVAL_KERNELS"] = "auto"
         for k in kernels:
             if (1, k) in results and (2, k) in results:

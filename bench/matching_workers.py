@@ -40,16 +40,8 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import cache_dir, default_shared  # noqa: E402
+from _common import cache_dir, default_shared, load_average  # noqa: E402
 from scale import load_real, noisy_queries, queries_from_file, real_index, write_replicated  # noqa: E402
-
-
-def load_average() -> str:
-    try:
-        with open("/proc/loadavg") as f:
-            return " ".join(f.read().split()[:3])
-    except OSError:
-        return "unknown"
 
 
 def _children_cpu() -> float:

@@ -48,13 +48,15 @@ def index_dir(tmp_path_factory):
     return root
 
 
-def _rank(index_dir, queries, batches, config, out_dir):
+def _rank(index_dir, queries, batches, config, out_dir, options=None, name=None):
+    """Sorted (query path, rank, clip id, distance) rows of a sharded ranking; `batches` None:
+    the automatic units; `options`: the pipeline's options (None: in-process)."""
     import glob
     import json
 
     idx = str(index_dir / "index")
-    prefix = str(out_dir / f"res-{batches}")
-    with beam.Pipeline() as p:
+    prefix = str(out_dir / f"res-{name or batches}")
+    with beam.Pipeline(options=options) as p:
         (p | beam.Create(queries, reshuffle=False)
          | RankQueries(IndexTable(idx), config=config, top_k=5, shard_size=5,
                        force_mode="sharded", query_batches=batches)
@@ -146,9 +148,6 @@ def test_a_bundle_reads_each_shard_once_whatever_the_unit_order(index_dir, monke
 
 def test_two_worker_processes_rank_as_one(index_dir, tmp_path):
     """The multi-process runner with 2 workers (auto units) gives the rows of the in-process run."""
-    import glob
-    import json
-
     from apache_beam.options.pipeline_options import PipelineOptions
 
     from mocap_retrieval.transforms.query import query_from_row
@@ -156,19 +155,8 @@ def test_two_worker_processes_rank_as_one(index_dir, tmp_path):
     rows = tables.read_table(str(index_dir / "index"), "signatures").to_pylist()
     queries = [query_from_row(r) for r in rows[:7]]
     one = _rank(index_dir, queries, 1, "default", tmp_path)
-    prefix = str(tmp_path / "res-mp")
     opts = PipelineOptions(["--direct_running_mode=multi_processing", "--direct_num_workers=2"])
-    with beam.Pipeline(options=opts) as p:
-        (p | beam.Create(queries, reshuffle=False)
-         | RankQueries(IndexTable(str(index_dir / "index")), config="default", top_k=5, shard_size=5, force_mode="sharded")
-         | beam.Filter(lambda kr: kr[0] == RESULT)
-         | beam.Map(lambda kr: json.dumps([kr[1]["query_path"], kr[1]["rank"], kr[1]["clip_id"], kr[1]["distance"]]))
-         | beam.io.WriteToText(prefix))  # fmt: skip
-    got = []
-    for f in glob.glob(prefix + "*"):
-        with open(f) as fh:
-            got += [tuple(json.loads(line)) for line in fh if line.strip()]
-    assert sorted(got) == one
+    assert _rank(index_dir, queries, None, "default", tmp_path, options=opts, name="mp") == one
 
 
 def test_a_shard_of_some_configurations_uses_the_stored_coarse_vectors(index_dir, monkeypatch):

@@ -11,7 +11,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["Motion", "Limits", "MotionError", "ERROR_KINDS"]
+__all__ = ["Motion", "Limits", "MotionError", "ERROR_KINDS", "DEPTH_SMOOTHED_NOTE"]
+
+# The note a video motion carries when the video path smoothed its depth axis (a person seen
+# small: estimator.smooth_depth); queries read it back from their row (query.depth_smoothed).
+DEPTH_SMOOTHED_NOTE = "depth axis smoothed"
 
 # Error kinds, so that error rows can be counted and filtered. Keep in sync with the README.
 ERROR_KINDS = (

@@ -42,7 +42,7 @@ from ..schemas.signatures import config_names
 from .retrieval import clip_distances, resolve_config
 from .index import ERROR, SIGNATURE, IndexMotionFiles
 from .index_table import IndexTable, load_stored
-from .motion import MotionError
+from .motion import DEPTH_SMOOTHED_NOTE, MotionError
 from .rows import Provenance, error_row, signature_from_row
 
 __all__ = ["Query", "QueriesFromFiles", "MotionsToQueries", "RankQueries", "RESULT", "query_from_row"]
@@ -63,10 +63,6 @@ class Query:
     # a video whose person was seen small: the video path smoothed its depth (mostly noise there);
     # a learned metric then fuses in the default distance (metric.VIDEO_FUSION_WEIGHT)
     depth_smoothed: bool = False
-
-
-# The reader note of transforms/video/estimator.smooth_depth (tests/test_metric_video.py checks it).
-DEPTH_SMOOTHED_NOTE = "depth axis smoothed"
 
 
 def depth_smoothed(row: dict) -> bool:

@@ -360,20 +360,14 @@ def commit_tables(directory: str, generation: str, extra: dict | None = None, ta
         manifest = {"generation": generation, "files": files, "committed": datetime.datetime.now(datetime.timezone.utc).isoformat()}
         if base:
             manifest["previous"] = base
-        norm_name = f"normalization-{generation}.json"
-        staged_norm = FileSystems.join(stage, norm_name)
-        if FileSystems.exists(staged_norm):
-            fsync_path(staged_norm)
-            FileSystems.rename([staged_norm], [FileSystems.join(directory, norm_name)])
-            moved.append(FileSystems.join(directory, norm_name))
-            manifest["normalization"] = norm_name
-        metric_name = f"metric-{generation}.npz"  # the learned metric of the same generation (transforms/metric.py)
-        staged_metric = FileSystems.join(stage, metric_name)
-        if FileSystems.exists(staged_metric):
-            fsync_path(staged_metric)
-            FileSystems.rename([staged_metric], [FileSystems.join(directory, metric_name)])
-            moved.append(FileSystems.join(directory, metric_name))
-            manifest["metric"] = metric_name
+        # the generation's normalization and learned metric (transforms/metric.py), when staged
+        for key, name in (("normalization", f"normalization-{generation}.json"), ("metric", f"metric-{generation}.npz")):
+            staged_file = FileSystems.join(stage, name)
+            if FileSystems.exists(staged_file):
+                fsync_path(staged_file)
+                FileSystems.rename([staged_file], [FileSystems.join(directory, name)])
+                moved.append(FileSystems.join(directory, name))
+                manifest[key] = name
         manifest.update(extra or {})
         body = json.dumps(manifest, indent=2, sort_keys=True).encode("utf-8")
         write_durable(_history_path(directory, generation), body)

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..motion import Motion, MotionError
+from ..motion import DEPTH_SMOOTHED_NOTE, Motion, MotionError
 from .decode import VideoLimits, VideoStream, is_video_name
 from .detect import HogPersonDetector
 from .models import landmark_model_path
@@ -74,7 +74,7 @@ def smooth_depth(m: Motion, sigma_frames: float) -> Motion:
     p = np.array(m.positions, np.float64, copy=True)
     p[..., 2] = smooth(p[..., 2], sigma_frames)
     return m.replace(positions=p.astype(np.float32),
-                     notes=tuple(m.notes) + (f"depth axis smoothed, sigma {sigma_frames:g} frames",))
+                     notes=tuple(m.notes) + (f"{DEPTH_SMOOTHED_NOTE}, sigma {sigma_frames:g} frames",))
 
 def inside_fraction(vp: "VideoPoses") -> np.ndarray:
     """[F]: the share of the 33 image landmarks inside the frame (NaN landmarks count as outside)."""
