@@ -102,7 +102,10 @@ class WholeIndex:
         from mocap_retrieval.transforms.retrieval import clip_distances
 
         if config in self.scorers:  # a small-person video fuses in the default distance, as the query path does
-            return self.scorers[config].distances(q, fuse=FUSE[0] if getattr(q, "depth_smoothed", False) else 0.0)
+            from mocap_retrieval.transforms.metric import VIDEO_EXPANSION  # the product's rule for the other videos
+
+            small = getattr(q, "depth_smoothed", False)
+            return self.scorers[config].distances(q, fuse=FUSE[0] if small else 0.0, expand=0 if small else VIDEO_EXPANSION)
         return clip_distances(q, self.index, config)
 
 

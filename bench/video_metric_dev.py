@@ -9,11 +9,12 @@ by the product's MetricScorer, with the small-person video rule (`fuse`) as the 
 applies it (videos whose depth the video path smoothed). Printed per variant: rendered fold bd
 macro MAP vs the whole index, real half A hit@5 and macro MAP (transforms/metrics.py).
 
-Variants: the share of small-person views (NoiseOptions.small_person) x the noise weight, then
-the fusion weight (metric.VIDEO_FUSION_WEIGHT) on the shipped noise options.
+Variants: the share of small-person views (NoiseOptions.small_person) x the noise weight x
+the fusion weight (metric.VIDEO_FUSION_WEIGHT) x the query expansion of the other video queries
+(metric.VIDEO_EXPANSION; --expand-small also expands the small-person ones, on top of fusion).
 
     python bench/video_metric_dev.py [--cache DIR] [--shared DIR] [--small 0,0.5,1] [--weights 0.3,1]
-                                     [--fuse 0,0.5,1,2]
+                                     [--fuse 0,0.5,1,2] [--expand 0,1,3,5,10,20] [--expand-small]
 """
 
 from __future__ import annotations
@@ -96,6 +97,8 @@ def main(argv=None) -> int:
     ap.add_argument("--small", default="0,0.5,1", help="NoiseOptions.small_person values")
     ap.add_argument("--weights", default="0.3,1", help="noise weights")
     ap.add_argument("--fuse", default="0,0.5,1,2", help="fusion weights of the small-person video rule")
+    ap.add_argument("--expand", default="0,10", help="query expansion k of the other video queries")
+    ap.add_argument("--expand-small", action="store_true", help="expand the small-person video queries too")
     args = ap.parse_args(argv)
     shared, cache = Path(args.shared), cache_dir(args.cache)
     t0 = time.perf_counter()
@@ -123,19 +126,22 @@ def main(argv=None) -> int:
         b, _, blab = score(Wbd, rendered, fb)
         print(f"| {name} | {macro_map(b, blab)[0]:.3f} | {sum(h)}/{len(h)} | {macro_map(a, lab)[0]:.3f} |", flush=True)
 
-    def rule(sc, w):
-        return lambda s, small: sc.distances(s, fuse=w if small else 0.0)
+    def rule(sc, w, x):
+        return lambda s, small: sc.distances(s, fuse=w if small else 0.0, expand=x if args.expand_small or not small else 0)
 
     row("default configuration", lambda s, _: clip_distances(s, W.index, "default"),
         lambda s, _: clip_distances(s, Wbd.index, "default"))
     fuse = [float(v) for v in args.fuse.split(",") if v.strip()]
+    expand = [int(v) for v in args.expand.split(",") if v.strip()]
     ship = DEFAULT_NOISE or NoiseOptions()
     for sp in (float(v) for v in args.small.split(",") if v.strip()):
         for w in (float(v) for v in args.weights.split(",") if v.strip()):
             n = NoiseOptions(**{**ship.__dict__, "small_person": sp, "weight": w})
             sw, sb = W.scorer(shared, cache, n), Wbd.scorer(shared, cache, n)
             for f in fuse:
-                row(f"small_person {sp:g}, weight {w:g}, fuse {f:g}", rule(sw, f), rule(sb, f))
+                for x in expand:
+                    row(f"small_person {sp:g}, weight {w:g}, fuse {f:g}, expand {x}"
+                        + (" (small too)" if args.expand_small and x else ""), rule(sw, f, x), rule(sb, f, x))
     print(f"\ntotal {time.perf_counter() - t0:.0f} s")
     return 0
 

@@ -50,6 +50,7 @@ CONFIGS = ["paper", "default", METRIC]  # --mirror appends the default config wi
 SIG_CONFIGS = config_names()  # every registered signature configuration (schemas/signatures.py)
 _EXTRA_CONFIGS: dict = {}  # name -> RetrievalConfig for bench-only variants (--mirror)
 FUSE = [None]  # --fuse: the weight of the product's small-person video rule (default metric.VIDEO_FUSION_WEIGHT)
+EXPAND = [None]  # --expand: the product's query expansion of other video queries (default metric.VIDEO_EXPANSION)
 
 
 def noise_column(w) -> str:
@@ -139,7 +140,7 @@ def load_videos(shared: Path, cache: Path, views, limit, log=print, options=None
             motion, sigs = None, {c: exc for c in SIG_CONFIGS}
         out.append(dict(path=r["path"], label=r["label"], actor=actor, view=r["view"], poses=vp, motion=motion,
                         sigs=sigs, source=str((root / r["source_clip"]).resolve()),
-                        depth_smoothed=motion is not None and depth_smoothed(
+                        video=True, depth_smoothed=motion is not None and depth_smoothed(
                             {"format": motion.format, "reader_notes": motion.notes})))  # fmt: skip
         if not hit and (i + 1) % 10 == 0:
             log(f"  videos {i + 1}/{len(chosen)}: {fresh_frames} frames decoded+posed, "
@@ -185,28 +186,30 @@ class Fold:
                 m.info["calibration"] = calibration_factor(m, self.index, "default")
                 self.scorers[noise_column(w)] = MetricScorer(m, self.index, "default")
 
-    def distances(self, sigs, config, depth_smoothed=False):
+    def distances(self, sigs, config, depth_smoothed=False, video=False):
         """depth_smoothed: a video query of a person seen small; learned columns then fuse in the
-        default distance as the product's query path does (metric.VIDEO_FUSION_WEIGHT, FUSE)."""
+        default distance as the product's query path does (metric.VIDEO_FUSION_WEIGHT, FUSE);
+        other video queries are expanded as it does (metric.VIDEO_EXPANSION, EXPAND)."""
         from mocap_retrieval.transforms.retrieval import clip_distances
 
         q = {k: v for k, v in sigs.items() if not isinstance(v, Exception)}
         if config in self.scorers:
-            return self.scorers[config].distances(q, fuse=FUSE[0] if depth_smoothed else 0.0)
+            return self.scorers[config].distances(q, fuse=FUSE[0] if depth_smoothed else 0.0,
+                                                  expand=EXPAND[0] if video and not depth_smoothed else 0)
         return clip_distances(q, self.index, _cfg(config))
 
-    def ranked(self, sigs, config, k=None, depth_smoothed=False):
+    def ranked(self, sigs, config, k=None, depth_smoothed=False, video=False):
         """Labels of the index clips best first (None for incomparable ones); ValueError if the
         query has no comparable signature."""
         from mocap_retrieval.transforms.distance import ranking_order
 
-        d = self.distances(sigs, config, depth_smoothed)
+        d = self.distances(sigs, config, depth_smoothed, video)
         order = ranking_order(d, k)
         return [self.labels[i] if np.isfinite(d[i]) else None for i in order]
 
-    def ap(self, sigs, label, config, depth_smoothed=False) -> float:
+    def ap(self, sigs, label, config, depth_smoothed=False, video=False) -> float:
         try:
-            ranked = self.ranked(sigs, config, depth_smoothed=depth_smoothed)
+            ranked = self.ranked(sigs, config, depth_smoothed=depth_smoothed, video=video)
         except ValueError:  # no comparable signature: the query retrieves nothing
             return 0.0
         from mocap_retrieval.transforms.metrics import average_precision
@@ -234,7 +237,8 @@ def evaluate(folds, queries_by_set, configs=None):
     out = {}
     for name, qs in queries_by_set.items():
         for cfg in configs:
-            res = [(q["actor"], q["label"], folds[q["actor"]].ap(q["sigs"], q["label"], cfg, q.get("depth_smoothed", False)))
+            res = [(q["actor"], q["label"], folds[q["actor"]].ap(q["sigs"], q["label"], cfg, q.get("depth_smoothed", False),
+                                                                q.get("video", False)))
                    for q in qs]
             out[(name, cfg)] = fold_macro(res) + (len(qs),)
     return out
@@ -467,11 +471,15 @@ def main(argv=None) -> int:
     ap.add_argument("--fuse", type=float, default=None,
                     help="weight of the default distance fused into learned columns for video queries of a person "
                          "seen small (the product's rule; default metric.VIDEO_FUSION_WEIGHT; 0: off)")
+    ap.add_argument("--expand", type=int, default=None,
+                    help="query expansion of the other video queries in learned columns (the product's rule; default "
+                         "metric.VIDEO_EXPANSION; 0: off)")
     args = ap.parse_args(argv)
-    from mocap_retrieval.transforms.metric import VIDEO_FUSION_WEIGHT
+    from mocap_retrieval.transforms.metric import VIDEO_EXPANSION, VIDEO_FUSION_WEIGHT
 
     FUSE[0] = VIDEO_FUSION_WEIGHT if args.fuse is None else args.fuse
-    print(f"small-person video rule: fuse weight {FUSE[0]:g}")
+    EXPAND[0] = VIDEO_EXPANSION if args.expand is None else args.expand
+    print(f"small-person video rule: fuse weight {FUSE[0]:g}; other video queries: expansion {EXPAND[0]}")
     if args.actors:  # before the videos are loaded: only these actors' videos are queries
         QUERY_ACTORS[:] = [a for a in ACTORS if a in args.actors.split(",")]
     if args.mirror:

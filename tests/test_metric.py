@@ -169,3 +169,48 @@ def test_noise_covariance_makes_the_metric_ignore_the_degradation_direction():
     assert gap(robust) < 0.5 * gap(plain)
     with pytest.raises(ValueError):
         M.fit_metric(x, y, pca_dims=30, noise=(x, degraded[:3]))
+
+
+def test_query_expansion_pulls_a_displaced_query_to_its_class_and_is_stored():
+    """The reference (the labelled fit clips' embeddings) is stored with the metric, expansion
+    by k reference clips is e + their mean, renormalised, and it survives storage; k 0 or a
+    metric without a reference (a mocap-metric/1 file) leaves the query as it is."""
+    x, y, _ = synthetic(n_classes=4, per_class=10, seed=3)
+    m = M.fit_metric(x, y, pca_dims=30)
+    assert m.reference is not None and m.reference.shape == (x.shape[0], m.dims)
+    assert m.info["n_reference"] == x.shape[0]
+    np.testing.assert_array_equal(m.reference, m.embed_matrix(x))
+    e = m.embed_matrix(x[:1])[0]
+    assert m.expand(e, 0) is e
+    k = 3
+    nn = np.argsort(M.Metric.distances(e, m.reference), kind="stable")[:k]
+    want = e.astype(np.float64) + m.reference[nn].astype(np.float64).mean(axis=0)
+    got = m.expand(e, k)
+    np.testing.assert_allclose(got, want / np.linalg.norm(want), rtol=1e-6)
+    assert np.linalg.norm(got) == pytest.approx(1.0, abs=1e-6)
+    # a query halfway between two classes: expansion moves it towards the nearer class's clips
+    c0, c1 = (m.reference[np.asarray(y) == c].mean(axis=0) for c in ("c0", "c1"))
+    q = (0.6 * c0 + 0.4 * c1).astype(np.float32)
+    q /= np.linalg.norm(q)
+    own = m.reference[np.asarray(y) == "c0"]
+    assert M.Metric.distances(m.expand(q, 5), own).mean() < M.Metric.distances(q, own).mean()
+    back = M.metric_from_bytes(M.metric_bytes(m))
+    np.testing.assert_array_equal(back.reference, m.reference)
+    assert back.checksum() == m.checksum()
+    np.testing.assert_array_equal(back.expand(e, k), got)
+
+
+def test_a_version_1_metric_file_without_reference_still_reads():
+    x, y, _ = synthetic(n_classes=3, per_class=6)
+    m = M.fit_metric(x, y, pca_dims=8)
+    old = M.Metric(m.mean, m.std, m.projection, m.center, transform=m.transform, info=m.info)  # no reference
+
+    def v1(meta, arrays):
+        meta["format"] = "mocap-metric/1"
+
+    back = M.metric_from_bytes(_rewrite(M.metric_bytes(old), v1))
+    assert back.reference is None and back.checksum() == old.checksum()
+    e = back.embed_matrix(x[:1])[0]
+    assert back.expand(e, 10) is e
+    with pytest.raises(M.MetricError, match="reference"):
+        M.Metric(m.mean, m.std, m.projection, m.center, reference=np.zeros((3, m.dims + 1)))

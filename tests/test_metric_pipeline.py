@@ -252,3 +252,39 @@ def test_the_video_paths_depth_note_is_recognised():
     assert depth_smoothed({"format": "video", "reader_notes": notes})
     assert not depth_smoothed({"format": "video", "reader_notes": list(m.notes)})
     assert not depth_smoothed({"format": "trc", "reader_notes": notes})
+
+
+def test_other_video_queries_are_expanded_alike_in_every_shard(dirs):
+    """A video query whose depth was not smoothed is ranked after query expansion by the
+    metric's stored reference (metric.VIDEO_EXPANSION); MoCap and small-person video queries
+    are not expanded; a shard of the index scores its clips exactly as the whole index does."""
+    from mocap_retrieval.transforms.metric import VIDEO_EXPANSION, VIDEO_FUSION_WEIGHT
+    from mocap_retrieval.transforms.shortlist import subset_index
+
+    d = dirs["auto"]
+    stored = StoredIndex(read_tables(tables.current_files(d, "signatures")), tables.read_normalization(d))
+    metric = tables.read_metric(d)
+    assert metric.reference is not None and VIDEO_EXPANSION > 0
+    scorer = MetricScorer(metric, stored.index, "default")
+    rows = tables.read_table(d, "signatures").to_pylist()
+    row = next(r for r in rows if r["source_path"].endswith(".trc"))
+    plain = query_from_row(row)
+    video = query_from_row(dict(row, format="video"))
+    small = query_from_row(dict(row, format="video", reader_notes=["depth axis smoothed, sigma 8 frames"]))
+    assert video.video and not video.depth_smoothed and not plain.video
+    want = scorer.distances(plain.signatures, expand=VIDEO_EXPANSION)
+    assert not np.allclose(want[scorer.members], scorer.distances(plain.signatures)[scorer.members])
+
+    def ranked(q):
+        return {p: x for x, _, p, _ in rank_candidates(stored, q, "default", None, False, False, None, metric)}
+
+    assert ranked(video) == pytest.approx({p: want[i] for i, p in enumerate(stored.paths)}, rel=1e-12, abs=1e-12)
+    fused = scorer.distances(plain.signatures, fuse=VIDEO_FUSION_WEIGHT)
+    assert ranked(small) == pytest.approx({p: fused[i] for i, p in enumerate(stored.paths)}, rel=1e-12, abs=1e-12)
+    assert ranked(plain) == pytest.approx({p: x for p, x in zip(stored.paths, scorer.distances(plain.signatures))})
+    half = np.arange(0, stored.index.n, 2)
+    shard = MetricScorer(metric, subset_index(stored.index, half), "default")
+    np.testing.assert_allclose(shard.distances(plain.signatures, expand=VIDEO_EXPANSION), want[half], rtol=1e-12)
+    # without a metric (--metric none) the video flag changes nothing
+    assert rank_candidates(stored, video, "default", None, False, False, None, None) == \
+        rank_candidates(stored, plain, "default", None, False, False, None, None)

@@ -70,11 +70,13 @@ __all__ = [
     "metric_path",
     "degraded_noise_pairs",
     "VIDEO_FUSION_WEIGHT",
+    "VIDEO_EXPANSION",
     "leaky_queries",
     "leak_warning",
 ]
 
-METRIC_FORMAT_VERSION = "mocap-metric/1"
+METRIC_FORMAT_VERSION = "mocap-metric/2"  # /2: the optional reference embeddings (query expansion)
+READABLE_FORMATS = ("mocap-metric/1", METRIC_FORMAT_VERSION)  # a /1 file has no reference: no expansion
 CANONICAL_PAIRS = 120
 N_STATS = N_FEATURES - 1  # features 1..21
 # Fixed on the development split only (bench/retrieval_quality.py --metric-dev): see README.
@@ -97,6 +99,16 @@ STD_FLOOR = 1e-9
 # hit@5 5 / 7 / 7 / 10 of 16 at 0 / 0.5 / 1 / 2, rendered fold bd vs the whole index 0.752-0.756);
 # 0 turns it off.
 VIDEO_FUSION_WEIGHT = 2.0
+# A video query of a person NOT seen small (no depth smoothing) is expanded before it is ranked
+# (average query expansion): its embedding plus the mean embedding of its VIDEO_EXPANSION nearest
+# reference clips (the labelled clips the metric was fitted on, stored with it: Metric.reference,
+# so every shard expands a query alike), renormalised. Why: the video domain moves a query off
+# the archive's class clusters; its nearest archive clips pull it back towards the class it is
+# closest to. Fixed on the development data only (bench/video_metric_dev.py --expand: rendered fold
+# bd vs the whole index 0.753 -> 0.796 at 10; 1 / 3 / 5 / 20: 0.783 / 0.790 / 0.785 / 0.780;
+# expanding the small-person queries too cost real half A hit@5 10 -> 6 of 16); 0 turns it off.
+VIDEO_EXPANSION = 10
+MAX_REFERENCE = 10_000  # at most this many reference embeddings are stored (evenly spaced rows)
 
 
 class MetricError(ValueError):
@@ -125,7 +137,8 @@ def feature_matrix(signatures: Sequence[Signature | np.ndarray]) -> np.ndarray:
 class Metric:
     """mean, std: [D] of the transformed features over the fit rows; projection: [D, k] (PCA
     then LDA, one matrix); center: [k] subtracted before the cosine (the fit rows' mean
-    embedding, so the cosine measures directions around the data, not around 0)."""
+    embedding, so the cosine measures directions around the data, not around 0); reference:
+    optional [R, k] unit embeddings of the labelled fit clips (query expansion, `expand`)."""
 
     mean: np.ndarray
     std: np.ndarray
@@ -135,6 +148,7 @@ class Metric:
     signature: str = "canonical"
     signature_version: str = SIGNATURE_FORMAT_VERSION
     info: dict = field(default_factory=dict)
+    reference: np.ndarray | None = None
 
     def __post_init__(self):
         self.mean = np.asarray(self.mean, dtype=np.float64).reshape(-1)
@@ -150,6 +164,11 @@ class Metric:
             raise MetricError("metric arrays hold non-finite values or non-positive scales")
         if self.transform not in FEATURE_TRANSFORMS:
             raise MetricError(f"unknown feature transform {self.transform!r}")
+        if self.reference is not None:
+            self.reference = np.asarray(self.reference, dtype=np.float32)
+            if self.reference.ndim != 2 or self.reference.shape[1] != self.projection.shape[1] \
+                    or not np.all(np.isfinite(self.reference)):
+                raise MetricError("metric reference embeddings have a wrong shape or non-finite values")
 
     @property
     def dims(self) -> int:
@@ -176,6 +195,18 @@ class Metric:
             out[a:b] = self.embed_matrix(x)
         return out
 
+    def expand(self, e: np.ndarray, k: int) -> np.ndarray:
+        """Average query expansion of one embedded query e [k]: e plus the mean of its k nearest
+        reference embeddings (ties by reference order), renormalised; e unchanged without a
+        reference or with k <= 0."""
+        if k <= 0 or self.reference is None or self.reference.shape[0] == 0:
+            return e
+        d = self.distances(e, self.reference)
+        nn = np.argsort(d, kind="stable")[:k]
+        y = np.asarray(e, np.float64) + self.reference[nn].astype(np.float64).mean(axis=0)
+        n = np.linalg.norm(y)
+        return (y / n).astype(np.float32) if n > 0 else e
+
     @staticmethod
     def distances(query: np.ndarray, embedded: np.ndarray) -> np.ndarray:
         """1 - cosine of one embedded query [k] to embedded (unit) clips [N, k], float64 [N],
@@ -184,7 +215,10 @@ class Metric:
         return 0.5 * np.einsum("ij,ij->i", diff, diff)
 
     def arrays(self) -> dict[str, np.ndarray]:
-        return {"mean": self.mean, "std": self.std, "projection": self.projection, "center": self.center}
+        out = {"mean": self.mean, "std": self.std, "projection": self.projection, "center": self.center}
+        if self.reference is not None:
+            out["reference"] = self.reference
+        return out
 
     def checksum(self) -> str:
         h = hashlib.sha256()
@@ -312,7 +346,14 @@ def fit_metric(x: np.ndarray | Sequence[Signature], labels: Sequence[str], *, pc
         "dims": int(projection.shape[1]), "min_per_class": int(min_per_class),
         "lda_eigenvalues": [float(v) for v in evals[order]],
     }
-    return Metric(mean, std, projection, center, transform=transform, info=info)
+    m = Metric(mean, std, projection, center, transform=transform, info=info)
+    # the reference of query expansion: the labelled rows (every labelled one, fitted classes or not)
+    lab = np.flatnonzero(labels != "")
+    if lab.size > MAX_REFERENCE:
+        lab = lab[np.linspace(0, lab.size - 1, MAX_REFERENCE).round().astype(np.int64)]
+    m.reference = m.embed_matrix(x[lab])
+    m.info["n_reference"] = int(lab.size)
+    return m
 
 
 # --------------------------------------------------------------------------------------------
@@ -337,7 +378,8 @@ def metric_bytes(metric: Metric, generation: str | None = None) -> bytes:
     }
     buf = io.BytesIO()
     np.savez(buf, meta=np.asarray(json.dumps(meta, sort_keys=True)),
-             **{k: np.ascontiguousarray(v, dtype="<f8") for k, v in metric.arrays().items()})
+             **{k: np.ascontiguousarray(v, dtype="<f4" if k == "reference" else "<f8")
+                for k, v in metric.arrays().items()})
     return buf.getvalue()
 
 
@@ -346,12 +388,13 @@ def metric_from_bytes(data: bytes, expect_generation: str | None = None) -> Metr
         z = np.load(io.BytesIO(data), allow_pickle=False)
         meta = json.loads(str(z["meta"]))
         arrays = {k: z[k] for k in ("mean", "std", "projection", "center")}
+        arrays["reference"] = z["reference"] if "reference" in z.files else None
     except MetricError:
         raise
     except Exception as exc:
         raise MetricError(f"not a metric file: {exc}") from None
-    if meta.get("format") != METRIC_FORMAT_VERSION:
-        raise MetricError(f"metric format {meta.get('format')!r}, this version reads {METRIC_FORMAT_VERSION!r}")
+    if meta.get("format") not in READABLE_FORMATS:
+        raise MetricError(f"metric format {meta.get('format')!r}, this version reads {' / '.join(READABLE_FORMATS)}")
     if meta.get("signature_version") != SIGNATURE_FORMAT_VERSION:
         raise MetricError(f"metric fitted on signatures {meta.get('signature_version')!r}, the index has "
                           f"{SIGNATURE_FORMAT_VERSION!r}: re-index with --labels to refit")
@@ -458,7 +501,7 @@ class MetricScorer:
         return self.metric.embed([q])[0]
 
     def distances(self, query_signatures: Mapping, keep: np.ndarray | None = None, shortlist: int | None = None,
-                  coarse=None, min_per_group: int = 10, fuse: float = 0.0) -> np.ndarray:
+                  coarse=None, min_per_group: int = 10, fuse: float = 0.0, expand: int = 0) -> np.ndarray:
         """float64 [n]; +inf where incomparable. keep/shortlist/coarse: with a shortlist K, the
         clips scored by the fallback distance are first narrowed to their coarse shortlist
         (transforms/coarse.py) among `keep`; embedded clips are always scored exactly (one dot
@@ -470,12 +513,17 @@ class MetricScorer:
         stay on one scale. With a shortlist the configuration's distances are computed for its
         coarse shortlist only; an embedded clip outside it gets the largest of them (it is ranked
         by its metric distance on top of a shared worst case). A query the metric cannot embed
-        is ranked as without a metric whatever fuse is."""
+        is ranked as without a metric whatever fuse is.
+
+        expand: k > 0 expands the embedded query by its k nearest reference clips first
+        (`Metric.expand`, VIDEO_EXPANSION, for video queries of a person not seen small); the
+        same for every shard, the reference being the metric's."""
         from .retrieval import clip_distances
 
         e = self.embed_query(query_signatures) if self.active else None
         if e is None:
             return _config_distances(query_signatures, self.index, self.config, keep, shortlist, coarse, min_per_group)
+        e = self.metric.expand(e, int(expand or 0))
         out = np.full(self.index.n, np.inf)
         out[self.members] = Metric.distances(e, self.embedded)
         fuse = float(fuse or 0.0)

@@ -63,6 +63,9 @@ class Query:
     # a video whose person was seen small: the video path smoothed its depth (mostly noise there);
     # a learned metric then fuses in the default distance (metric.VIDEO_FUSION_WEIGHT)
     depth_smoothed: bool = False
+    # a video query (format "video"): a learned metric expands it when not depth_smoothed
+    # (metric.VIDEO_EXPANSION)
+    video: bool = False
 
 
 def depth_smoothed(row: dict) -> bool:
@@ -81,6 +84,7 @@ def query_from_row(row: dict) -> Query:
         signatures={c: signature_from_row(row, c) for c in config_names()},
         provenance={k: row[k] for k in ("container_path", "container_size", "container_mtime", "container_hash") if k in row},
         depth_smoothed=depth_smoothed(row),
+        video=row.get("format") == "video",
     )
 
 
@@ -138,13 +142,15 @@ def rank_candidates(stored, q: Query, config, k: int | None, exclude_self: bool,
     if exclude_same_performer and q.performer:
         keep &= stored.performers != q.performer
     if metric is not None:  # learned metric (transforms/metric.py); exact on embedded clips
-        from .metric import VIDEO_FUSION_WEIGHT
+        from .metric import VIDEO_EXPANSION, VIDEO_FUSION_WEIGHT
 
+        small = getattr(q, "depth_smoothed", False)
         d = _metric_scorer(stored, metric, config).distances(
             q.signatures, keep, shortlist if shortlist and shortlist > 0 else None,
             stored.coarse if shortlist and shortlist > 0 else None,
             min_per_group=k if k is not None else int(shortlist or 10),
-            fuse=VIDEO_FUSION_WEIGHT if getattr(q, "depth_smoothed", False) else 0.0)
+            fuse=VIDEO_FUSION_WEIGHT if small else 0.0,
+            expand=VIDEO_EXPANSION if getattr(q, "video", False) and not small else 0)
     elif shortlist is not None and shortlist > 0:
         from .shortlist import shortlist as coarse_shortlist
         from .shortlist import subset_index
