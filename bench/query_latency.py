@@ -200,6 +200,19 @@ def main(argv=None):
                 results.append(r)
                 print(f"  N={n:>6d} default + learned metric, small-person video rule {r['fast_ms']:9.2f} ms/query",
                       flush=True)
+                # another video query: expanded by its nearest reference clips first (metric.VIDEO_EXPANSION)
+                from mocap_retrieval.transforms.metric import VIDEO_EXPANSION
+
+                le = []
+                for q in queries:
+                    t = clock()
+                    d = scorer.distances(q, expand=VIDEO_EXPANSION)
+                    np.lexsort((np.arange(d.size), d))
+                    le.append(clock() - t)
+                r = dict(r, config="default + learned metric, video query expansion", fast_ms=1e3 * float(np.median(le)))
+                results.append(r)
+                print(f"  N={n:>6d} default + learned metric, video query expansion {r['fast_ms']:9.2f} ms/query",
+                      flush=True)
         del index, clips
     print("\n| N clips | config | compiled (RetrievalIndex + rank) ms/query | numpy path ms/query | compiled vs numpy | naive loop (signature_distance per clip) ms/query |")
     print("|---|---|---|---|---|---|")
