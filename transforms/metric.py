@@ -99,14 +99,11 @@ STD_FLOOR = 1e-9
 # hit@5 5 / 7 / 7 / 10 of 16 at 0 / 0.5 / 1 / 2, rendered fold bd vs the whole index 0.752-0.756);
 # 0 turns it off.
 VIDEO_FUSION_WEIGHT = 2.0
-# A video query of a person NOT seen small (no depth smoothing) is expanded before it is ranked
-# (average query expansion): its embedding plus the mean embedding of its VIDEO_EXPANSION nearest
-# reference clips (the labelled clips the metric was fitted on, stored with it: Metric.reference,
-# so every shard expands a query alike), renormalised. Why: the video domain moves a query off
-# the archive's class clusters; its nearest archive clips pull it back towards the class it is
-# closest to. Fixed on the development data only (bench/video_metric_dev.py --expand: rendered fold
-# bd vs the whole index 0.753 -> 0.796 at 10; 1 / 3 / 5 / 20: 0.783 / 0.790 / 0.785 / 0.780;
-# expanding the small-person queries too cost real half A hit@5 10 -> 6 of 16); 0 turns it off.
+# Other video queries (not depth-smoothed) are expanded (Metric.expand) by their VIDEO_EXPANSION
+# nearest reference clips (stored with the metric: every shard expands alike). Why: the video
+# domain moves a query off the class clusters; its nearest clips pull it back. Fixed on the
+# development data (bench/video_metric_dev.py --expand: rendered fold bd vs the whole index 0.753
+# -> 0.796; expanding small-person queries too: real half A 10 -> 6 of 16); 0 turns it off.
 VIDEO_EXPANSION = 10
 MAX_REFERENCE = 10_000  # at most this many reference embeddings are stored (evenly spaced rows)
 
@@ -166,8 +163,7 @@ class Metric:
             raise MetricError(f"unknown feature transform {self.transform!r}")
         if self.reference is not None:
             self.reference = np.asarray(self.reference, dtype=np.float32)
-            if self.reference.ndim != 2 or self.reference.shape[1] != self.projection.shape[1] \
-                    or not np.all(np.isfinite(self.reference)):
+            if self.reference.ndim != 2 or self.reference.shape[1] != self.dims or not np.isfinite(self.reference).all():
                 raise MetricError("metric reference embeddings have a wrong shape or non-finite values")
 
     @property
@@ -196,9 +192,8 @@ class Metric:
         return out
 
     def expand(self, e: np.ndarray, k: int) -> np.ndarray:
-        """Average query expansion of one embedded query e [k]: e plus the mean of its k nearest
-        reference embeddings (ties by reference order), renormalised; e unchanged without a
-        reference or with k <= 0."""
+        """Average query expansion of an embedded query e: e + the mean of its k nearest reference
+        embeddings (ties by reference order), renormalised; e itself without a reference or k <= 0."""
         if k <= 0 or self.reference is None or self.reference.shape[0] == 0:
             return e
         d = self.distances(e, self.reference)
@@ -347,8 +342,7 @@ def fit_metric(x: np.ndarray | Sequence[Signature], labels: Sequence[str], *, pc
         "lda_eigenvalues": [float(v) for v in evals[order]],
     }
     m = Metric(mean, std, projection, center, transform=transform, info=info)
-    # the reference of query expansion: the labelled rows (every labelled one, fitted classes or not)
-    lab = np.flatnonzero(labels != "")
+    lab = np.flatnonzero(labels != "")  # query expansion's reference: every labelled row, fitted class or not
     if lab.size > MAX_REFERENCE:
         lab = lab[np.linspace(0, lab.size - 1, MAX_REFERENCE).round().astype(np.int64)]
     m.reference = m.embed_matrix(x[lab])
@@ -513,11 +507,8 @@ class MetricScorer:
         stay on one scale. With a shortlist the configuration's distances are computed for its
         coarse shortlist only; an embedded clip outside it gets the largest of them (it is ranked
         by its metric distance on top of a shared worst case). A query the metric cannot embed
-        is ranked as without a metric whatever fuse is.
-
-        expand: k > 0 expands the embedded query by its k nearest reference clips first
-        (`Metric.expand`, VIDEO_EXPANSION, for video queries of a person not seen small); the
-        same for every shard, the reference being the metric's."""
+        is ranked as without a metric whatever fuse is. expand: k > 0 expands the embedded query by its k nearest reference clips first
+        (`Metric.expand`, VIDEO_EXPANSION: video queries of a person not seen small)."""
         from .retrieval import clip_distances
 
         e = self.embed_query(query_signatures) if self.active else None
