@@ -66,23 +66,39 @@ def _traced_score_fn(trace_dir: str):
     from mocap_retrieval.transforms import query
 
     class _Traced(query._ScoreShardFn):
+        def process(self, unit, queries):
+            if not self._pending:  # when the bundle's first unit (with the side input) arrived
+                with open(os.path.join(trace_dir, f"arrive-{os.getpid()}.txt"), "a") as f:
+                    f.write(f"{time.time():.3f}\n")
+            return super().process(unit, queries)
+
         def _score(self, spec, batch, queries):
             t0, c0 = time.time(), time.process_time()
             out = list(super()._score(spec, batch, queries))
             with open(os.path.join(trace_dir, f"worker-{os.getpid()}.txt"), "a") as f:
-                f.write(f"{t0:.3f} {time.time():.3f} {time.process_time() - c0:.3f}\n")
+                f.write(f"{t0:.3f} {time.time():.3f} {time.process_time() - c0:.3f} {spec.start} {batch} {len(out)}\n")
             yield from out
 
     return _Traced
 
 
-def _print_trace(trace_dir: str, t_start: float) -> None:
+def _print_trace(trace_dir: str, t_start: float, t_end: float) -> None:
     for name in sorted(os.listdir(trace_dir)):
+        if not name.startswith("worker-"):
+            continue
         with open(os.path.join(trace_dir, name)) as f:
             units = [tuple(map(float, line.split())) for line in f if line.strip()]
+        arrive = os.path.join(trace_dir, name.replace("worker-", "arrive-"))
+        got = ""
+        if os.path.exists(arrive):
+            with open(arrive) as f:
+                got = f"units with the queries received at +{float(f.readline()) - t_start:.1f} s, "
         if units:
-            print(f"    {name}: {len(units)} units, first starts at +{units[0][0] - t_start:.1f} s, last ends at "
-                  f"+{max(u[1] for u in units) - t_start:.1f} s, scoring CPU {sum(u[2] for u in units):.1f} s", flush=True)
+            print(f"    {name}: {len(units)} units, {got}first starts at +{units[0][0] - t_start:.1f} s, last ends at "
+                  f"+{max(u[1] for u in units) - t_start:.1f} s (pipeline done at +{t_end - t_start:.1f} s), "
+                  f"scoring CPU {sum(u[2] for u in units):.1f} s", flush=True)
+            print("      units (shard start row/batch: CPU s, queries): " + ", ".join(
+                f"{int(u[3])}/{int(u[4])}: {u[2]:.1f} s, {int(u[5])}" for u in units), flush=True)
 
 
 def run(path, qpath, n_queries, norm, shard_size, K, workers, batches, out, trace_dir=None):
@@ -120,7 +136,7 @@ def run(path, qpath, n_queries, norm, shard_size, K, workers, batches, out, trac
     result.wait_until_finish()
     dt, dcpu = time.perf_counter() - t, _children_cpu() - cpu
     if trace_dir:
-        _print_trace(trace_dir, t_epoch)
+        _print_trace(trace_dir, t_epoch, t_epoch + dt)
     counters = {}
     for c in result.metrics().query(beam.metrics.MetricsFilter().with_namespace(NAMESPACE))["counters"]:
         counters[c.key.metric.name] = counters.get(c.key.metric.name, 0) + c.committed

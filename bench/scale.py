@@ -88,8 +88,11 @@ def noisy_queries(table, n: int, seed: int):
     rows = table.sort_by([("clip_id", "ascending"), ("source_path", "ascending")]).to_pylist()
     pick = np.linspace(0, len(rows) - 1, n).round().astype(int)
     rng = np.random.default_rng(seed)
-    out = []
+    out, seen = [], {}
     for i in pick:
+        # n > clips repeats clips (with their own noise): ids stay unique (q<i>, q<i>.1, ...)
+        k = seen[i] = seen.get(i, -1) + 1
+        name = f"{i}" if k == 0 else f"{i}.{k}"
         q = query_from_row(rows[i])
         sigs = {}
         for c, s in q.signatures.items():
@@ -98,7 +101,8 @@ def noisy_queries(table, n: int, seed: int):
                 f[:, 1:] *= (1 + NOISE * rng.standard_normal(f[:, 1:].shape)).astype(np.float32)
                 s = dataclasses.replace(s, features=f)
             sigs[c] = s
-        out.append(dataclasses.replace(q, query_id=f"q{i}", query_path=f"query-{i}", clip_id=f"query-{i}", signatures=sigs))
+        out.append(dataclasses.replace(q, query_id=f"q{name}", query_path=f"query-{name}", clip_id=f"query-{name}",
+                                       signatures=sigs))
     return out
 
 

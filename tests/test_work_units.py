@@ -214,3 +214,25 @@ def test_one_shard_in_memory_at_a_time(index_dir, monkeypatch):
     assert alive_at_read == [0] * len(specs)
     gc.collect()
     assert all(r() is None for r in loaded)  # nothing kept after the bundle
+
+
+def test_sharded_query_without_a_comparable_signature_is_an_error_row(index_dir):
+    """The join carries the queries without their signatures (`_JoinedQuery`); a query with no
+    signature the configuration compares still becomes one "query" error row, the others rank."""
+    from apache_beam.testing.test_pipeline import TestPipeline
+    from apache_beam.testing.util import assert_that, equal_to
+
+    from mocap_retrieval.transforms.query import ERROR, _joined, query_from_row
+
+    rows = tables.read_table(str(index_dir / "index"), "signatures").to_pylist()
+    good = query_from_row(rows[0])
+    bare = _q(99)  # no signatures at all
+    assert not _joined(bare, "default").comparable and _joined(good, "default").comparable
+    assert not hasattr(_joined(good, "default"), "signatures")
+    with TestPipeline() as p:
+        out = (p | beam.Create([good, bare], reshuffle=False)
+               | RankQueries(IndexTable(str(index_dir / "index")), top_k=3, shard_size=5, force_mode="sharded"))
+        summary = out | beam.Map(lambda kr: (kr[0], kr[1].get("query_path") or kr[1].get("source_path"),
+                                             kr[1].get("rank") or kr[1].get("error_kind")))
+        assert_that(summary, equal_to([(RESULT, good.query_path, r) for r in (1, 2, 3)]
+                                      + [(ERROR, bare.query_path, "unsupported_format")]))

@@ -150,6 +150,11 @@ def normalization_from_tables(signature_files: Sequence[str], open_file=None, co
             both = table.filter(pc.and_(pc.is_valid(table.column(f"{primary}_rows")),
                                         pc.is_valid(table.column(f"{fallback}_rows"))))
             both = both.sort_by([("clip_id", "ascending"), ("source_path", "ascending")]).slice(0, max_calibration_clips)
+            # only what the calibration reads (RetrievalIndex.from_rows): the other columns'
+            # lists (the paper signature's above all) cost most of the commit as Python objects
+            keep = {"clip_id", "source_path", "signature_version"} | {
+                f"{c}_{part}" for c in (primary, fallback) for part in ("rows", "features", "histogram")}
+            both = both.select([n for n in both.column_names if n in keep])
             sample = samples[(primary, fallback)]
             sample.extend(both.to_pylist())
             sample.sort(key=lambda r: (r["clip_id"], r["source_path"]))

@@ -506,8 +506,10 @@ class RankQueries(beam.PTransform):
                               self.shortlist, table.metric if self.metric == "auto" else None, batches),
                 beam.pvalue.AsList(queries),
             )
-            by_key = queries | "KeyQueries" >> beam.Map(lambda q: ((q.query_id, q.query_path), q))
             config_name, indexed_at = self.config.name, self.indexed_at
+            # Into the join goes what the result and error rows need, not the signatures (tens of
+            # kB per query, decoded and re-encoded by the runner's shuffle after the last unit)
+            by_key = queries | "KeyQueries" >> beam.Map(lambda q: ((q.query_id, q.query_path), _joined(q, config_name)))
             merge = _MergeTopK(self.top_k)
 
             def emit(element):
@@ -519,7 +521,7 @@ class RankQueries(beam.PTransform):
                 # the per-shard lists merged here, in the join: a separate per-key combine was
                 # one more stage (and barrier) per run for lists of top_k rows
                 got = merge.merge_accumulators([c for c in grouped["cands"] if c])
-                if not got and not _comparable(q, config_name):
+                if not got and not q.comparable:
                     yield query_error_row(q, MotionError("unsupported_format", "the query has no signature comparable to this configuration"), indexed_at)
                     return
                 Metrics.counter(NAMESPACE, "queries").inc()
@@ -532,6 +534,22 @@ class RankQueries(beam.PTransform):
 def _comparable(q: Query, config_name: str) -> bool:
     cfg = resolve_config(config_name)
     return any(q.signatures.get(c) is not None for c in (cfg.signature, cfg.fallback) if c)
+
+
+@dataclass(frozen=True)
+class _JoinedQuery:
+    """A Query without its signatures (what `result_rows` and `query_error_row` read), plus
+    whether it has a signature the configuration compares."""
+
+    query_id: str
+    query_path: str
+    label: str | None
+    provenance: dict
+    comparable: bool
+
+
+def _joined(q: Query, config_name: str) -> _JoinedQuery:
+    return _JoinedQuery(q.query_id, q.query_path, q.label, dict(q.provenance), _comparable(q, config_name))
 
 
 # ---------------------------------------------------------------------------------------------
