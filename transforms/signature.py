@@ -37,8 +37,6 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.ndimage import gaussian_filter1d
-from scipy.sparse.csgraph import minimum_spanning_tree, shortest_path
 
 from ..schemas.signatures import SIGNATURE_CONFIGS, SignatureConfig, config_names
 from . import _kernels
@@ -127,6 +125,8 @@ def prepare_positions(
         x = resample(x, fps, config.resample_fps)
         fps = config.resample_fps
     if config.smooth_sigma_frames > 0 and x.shape[0] > 1:
+        from scipy.ndimage import gaussian_filter1d  # here: a process that only ranks never loads scipy.ndimage
+
         x = gaussian_filter1d(x, config.smooth_sigma_frames, axis=0, mode="nearest")
     centre = x[:, root : root + 1, :] if root is not None else x.mean(axis=1, keepdims=True)
     x = x - centre
@@ -211,6 +211,8 @@ def _pair_statistics_numpy(p, vel, acc, pairs, chunk_elements: int) -> np.ndarra
 
 def _shape_function(weights: np.ndarray, pairs: np.ndarray, n_points: int, floor: float) -> np.ndarray:
     """s(i, j) = (tree path length between i and j) / (total tree length), on the MMST."""
+    from scipy.sparse.csgraph import minimum_spanning_tree, shortest_path  # here: see prepare_positions
+
     graph = np.zeros((n_points, n_points))
     w = np.maximum(weights, floor)  # floor: zero weight means "no edge" to scipy
     graph[pairs[:, 0], pairs[:, 1]] = w
