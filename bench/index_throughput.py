@@ -8,6 +8,11 @@
    time of an empty pipeline at each worker count (the runner's fixed start-up cost).
 
     python bench/index_throughput.py [--shared ../shared] [--clips 200] [--pipeline-only]
+
+The pipeline's fixed start-up (runner, worker processes, imports, numba's first kernel load, the
+commit) is a large share of 200 clips' wall time; `--clips 600` (every CMU BVH, HDM05 ASF/AMC and
+DeepMimic file plus TRC files: what a nightly re-index of an archive looks like) measures the
+pipeline rather than its start-up. Report which workload each number is on.
 """
 
 from __future__ import annotations
@@ -105,6 +110,31 @@ def empty_pipeline_seconds(workers: int) -> float:
     return time.perf_counter() - t
 
 
+_WARM = """
+import sys
+from mocap_retrieval.transforms.readers import read_motion
+from mocap_retrieval.transforms.signature import compute_signatures
+from mocap_retrieval.transforms.retrieval import RetrievalIndex
+from mocap_retrieval.transforms.normalization import fit_normalization
+sigs = [compute_signatures(read_motion(f)) for f in sys.argv[1:]]
+fit_normalization(RetrievalIndex.from_signatures([{c: s for c, s in d.items() if not isinstance(s, Exception)} for d in sigs]))
+"""
+
+
+def warm_kernel_cache(files: list[str]) -> float:
+    """Fills numba's on-disk cache in a separate process (the first run after an install or an
+    edit of _kernels.py compiles for seconds; a nightly job finds it filled): one file of each
+    format read, signed and calibrated. Returns its wall seconds."""
+    import subprocess
+
+    one = {}
+    for f in files:
+        one.setdefault(os.path.splitext(f)[1], f)
+    t = time.perf_counter()
+    subprocess.run([sys.executable, "-c", _WARM, *one.values()], check=True, capture_output=True)
+    return time.perf_counter() - t
+
+
 def bench_pipeline(files: list[str], workers: list[int], kernels=("auto",)) -> None:
     from apache_beam.options.pipeline_options import PipelineOptions
 
@@ -121,7 +151,8 @@ def bench_pipeline(files: list[str], workers: list[int], kernels=("auto",)) -> N
             if f.endswith(".amc"):
                 for asf in glob.glob(os.path.join(os.path.dirname(f), "*.asf")):
                     os.symlink(asf, sub / os.path.basename(asf))
-        results = {}
+        results, cpus = {}, {}
+        print(f"pipeline  numba cache filled in a separate process ({warm_kernel_cache(files):.1f} s)", flush=True)
         print(f"pipeline  load average {load_average()}; empty pipeline (start-up): "
               + ", ".join(f"workers={n} {empty_pipeline_seconds(n):.1f} s" for n in workers), flush=True)
         for n in workers:
@@ -129,19 +160,24 @@ def bench_pipeline(files: list[str], workers: list[int], kernels=("auto",)) -> N
                 os.environ["MOCAP_RETRIEVAL_KERNELS"] = k
                 opts = PipelineOptions(["--direct_running_mode=multi_processing", f"--direct_num_workers={n}"])
                 out = Path(tmp) / f"out{n}-{k}"
-                cpu, t = _children_cpu(), time.perf_counter()
+                cpu, main, t = _children_cpu(), time.process_time(), time.perf_counter()
                 summary = run_index(IndexJob(inputs=[str(src / "**")], output=str(out)), opts)
-                dt, cpu = time.perf_counter() - t, _children_cpu() - cpu
+                dt, cpu, main = time.perf_counter() - t, _children_cpu() - cpu, time.process_time() - main
                 results[(n, k)] = dt
+                cpus[(n, k)] = cpu + main
                 print(f"pipeline  DirectRunner multi_processing workers={n} kernels={k:5s} {summary['signatures'] / dt:8.1f} clips/s  "
-                      f"({summary['signatures']} clips, {dt:.1f} s wall, {cpu:.1f} s worker CPU, load {load_average()})", flush=True)
+                      f"({summary['signatures']} clips, {dt:.1f} s wall, {cpu:.1f} s worker CPU + {main:.1f} s main process CPU, "
+                      f"load {load_average()})", flush=True)
         os.environ["MOCAP_RETRIEVAL_KERNELS"] = "auto"
         for k in kernels:
             if (1, k) in results and (2, k) in results:
                 print(f"pipeline  kernels={k}: 2-worker speed-up {results[(1, k)] / results[(2, k)]:.2f}x")
         if "numpy" in kernels and "auto" in kernels:
             for n in workers:
-                print(f"pipeline  workers={n}: compiled vs numpy path {results[(n, 'numpy')] / results[(n, 'auto')]:.2f}x clips/s")
+                print(f"pipeline  workers={n}: compiled vs numpy path {results[(n, 'numpy')] / results[(n, 'auto')]:.2f}x clips/s "
+                      f"(target >= 3x: {'met' if results[(n, 'numpy')] / results[(n, 'auto')] >= 3 else 'NOT met'}); "
+                      f"CPU seconds (workers + main process) {cpus[(n, 'numpy')]:.1f} vs {cpus[(n, 'auto')]:.1f}: "
+                      f"{cpus[(n, 'numpy')] / cpus[(n, 'auto')]:.2f}x (less sensitive to other jobs)")
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 
