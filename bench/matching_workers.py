@@ -60,7 +60,7 @@ def empty_pipeline(workers: int) -> float:
     return time.perf_counter() - t
 
 
-def _traced_score_fn(trace_dir: str):
+def _traced_score_fn(trace_dir: str, profile: bool = False):
     """The query job's shard DoFn, writing one line per work unit (start, end, CPU seconds) to
     a file per worker process (made here so that it is pickled by value)."""
     from mocap_retrieval.transforms import query
@@ -74,7 +74,16 @@ def _traced_score_fn(trace_dir: str):
 
         def _score(self, spec, batch, queries):
             t0, c0 = time.time(), time.process_time()
+            prof = None
+            if profile and not getattr(self, "_profiled", False):  # the process's first unit, profiled
+                import cProfile
+
+                self._profiled, prof = True, cProfile.Profile()
+                prof.enable()
             out = list(super()._score(spec, batch, queries))
+            if prof is not None:
+                prof.disable()
+                prof.dump_stats(os.path.join(trace_dir, f"first-unit-{os.getpid()}.prof"))
             with open(os.path.join(trace_dir, f"worker-{os.getpid()}.txt"), "a") as f:
                 f.write(f"{t0:.3f} {time.time():.3f} {time.process_time() - c0:.3f} {spec.start} {batch} {len(out)}\n")
             yield from out

@@ -236,3 +236,26 @@ def test_sharded_query_without_a_comparable_signature_is_an_error_row(index_dir)
                                              kr[1].get("rank") or kr[1].get("error_kind")))
         assert_that(summary, equal_to([(RESULT, good.query_path, r) for r in (1, 2, 3)]
                                       + [(ERROR, bare.query_path, "unsupported_format")]))
+
+
+def test_shard_read_is_the_exact_slice_across_row_groups(index_dir, tmp_path, monkeypatch):
+    """read_shard decodes in batches and keeps the shard's rows only: the same table (values,
+    schema and its metadata) as slicing a full read, for shards that cut row groups."""
+    import pyarrow.parquet as pq
+
+    from mocap_retrieval.transforms import store
+
+    src = tables.current_files(str(index_dir / "index"), "signatures")[0]
+    full = pq.read_table(src)
+    path = str(tmp_path / "signatures-small-groups.parquet")
+    pq.write_table(full, path, row_group_size=5)  # 12 rows: groups of 5, 5, 2
+    monkeypatch.setattr(store, "SHARD_READ_BATCH", 2)
+    for size in (1, 3, 4, 7, 12):
+        specs = store.shard_specs([path], size)
+        assert sum(s.rows for s in specs) == full.num_rows
+        for spec in specs:
+            for configs in (None, ["canonical", "generic"]):
+                got = store.read_shard(spec, configs=configs)
+                cols = [c for c in store._columns(configs or store.config_names()) if c in full.column_names]
+                want = full.select(cols).slice(spec.start, spec.rows)
+                assert got.equals(want) and got.schema.equals(want.schema, check_metadata=True), (size, spec)

@@ -88,6 +88,9 @@ def read_shard(spec: ShardSpec, open_file: Callable = _open, configs=None) -> pa
         raise _named(spec.path, exc) from exc
 
 
+SHARD_READ_BATCH = 256  # rows decoded at a time by read_shard
+
+
 def _read_shard(spec: ShardSpec, open_file: Callable, configs) -> pa.Table:
     with open_file(spec.path) as f:
         pf = pq.ParquetFile(f, pre_buffer=False)  # no Arrow pool threads (they can abort the process at exit)
@@ -98,9 +101,22 @@ def _read_shard(spec: ShardSpec, open_file: Callable, configs) -> pa.Table:
                 groups.append(g)
                 first_row = row if first_row is None else first_row
             row += n
-        names = set(pf.schema_arrow.names)
-        table = pf.read_row_groups(groups, columns=[c for c in _columns(configs) if c in names], use_threads=False)
-    return table.slice(spec.start - first_row, spec.rows)
+        file_schema = pf.schema_arrow
+        columns = [c for c in _columns(configs) if c in set(file_schema.names)]
+        schema = pa.schema([file_schema.field(c) for c in columns], metadata=file_schema.metadata)
+        # Decoded in batches, keeping only the shard's rows: whole row groups (a shard boundary
+        # inside one means two of them) held at once were 1.8x the shard's bytes, touched fresh
+        # by every worker's first read (seconds on a VM where a page's first touch is slow)
+        parts, pos = [], first_row or 0
+        if groups:
+            for batch in pf.iter_batches(batch_size=SHARD_READ_BATCH, row_groups=groups, columns=columns, use_threads=False):
+                lo, hi = max(spec.start, pos), min(spec.stop, pos + batch.num_rows)
+                if hi > lo:
+                    parts.append(batch.slice(lo - pos, hi - lo))
+                pos += batch.num_rows
+                if pos >= spec.stop:
+                    break
+    return pa.Table.from_batches(parts, schema=schema)
 
 
 def read_tables(files: Sequence[str], open_file: Callable = _open, configs=None) -> pa.Table:
