@@ -23,7 +23,8 @@ on a busy machine the 2-worker ratio is not the machine's.
 With `--trace`, each run also prints per worker process its work units, when the first one
 started and the last one ended (seconds after the pipeline was started) and their CPU seconds
 (the query job's DoFn, subclassed here to time `_score`; the printed times come after the
-run's line).
+run's line); `--profile-units` adds, per process, the functions its first unit spends more
+self time in than its second (cProfile of both: what a worker process pays once).
 
     python bench/matching_workers.py [--clips 10000] [--queries 200] [--batches 4] [--trace] [--cache DIR]
 """
@@ -75,15 +76,16 @@ def _traced_score_fn(trace_dir: str, profile: bool = False):
         def _score(self, spec, batch, queries):
             t0, c0 = time.time(), time.process_time()
             prof = None
-            if profile and not getattr(self, "_profiled", False):  # the process's first unit, profiled
+            done = getattr(self, "_profiled", 0)
+            if profile and done < 2:  # the process's first two units, profiled
                 import cProfile
 
-                self._profiled, prof = True, cProfile.Profile()
+                self._profiled, prof = done + 1, cProfile.Profile()
                 prof.enable()
             out = list(super()._score(spec, batch, queries))
             if prof is not None:
                 prof.disable()
-                prof.dump_stats(os.path.join(trace_dir, f"first-unit-{os.getpid()}.prof"))
+                prof.dump_stats(os.path.join(trace_dir, f"unit-{done + 1}-{os.getpid()}.prof"))
             with open(os.path.join(trace_dir, f"worker-{os.getpid()}.txt"), "a") as f:
                 f.write(f"{t0:.3f} {time.time():.3f} {time.process_time() - c0:.3f} {spec.start} {batch} {len(out)}\n")
             yield from out
@@ -110,7 +112,23 @@ def _print_trace(trace_dir: str, t_start: float, t_end: float) -> None:
                 f"{int(u[3])}/{int(u[4])}: {u[2]:.1f} s, {int(u[5])}" for u in units), flush=True)
 
 
-def run(path, qpath, n_queries, norm, shard_size, K, workers, batches, out, trace_dir=None):
+def _print_unit_profiles(trace_dir: str, top: int = 6) -> None:
+    """Per worker process: the functions whose self time differs most between its first and
+    second unit (cProfile of both; what a process pays once)."""
+    import glob
+    import pstats
+
+    for first in sorted(glob.glob(os.path.join(trace_dir, "unit-1-*.prof"))):
+        second = first.replace("unit-1-", "unit-2-")
+        if not os.path.exists(second):
+            continue
+        a, b = ({f"{k[0].split('/')[-1]}:{k[2]}": v[2] for k, v in pstats.Stats(f).stats.items()} for f in (first, second))
+        diff = sorted(((a.get(k, 0) - b.get(k, 0), k) for k in set(a) | set(b)), reverse=True)[:top]
+        print(f"    {os.path.basename(first)[7:-5]}: first unit minus second, self seconds: "
+              + ", ".join(f"{k} +{d:.2f}" for d, k in diff), flush=True)
+
+
+def run(path, qpath, n_queries, norm, shard_size, K, workers, batches, out, trace_dir=None, profile=False):
     """(wall s, worker CPU s, {counter: value}); the result rows go to `out` as a sorted list;
     with `trace_dir`, per-worker unit times are printed."""
     import apache_beam as beam
@@ -131,7 +149,7 @@ def run(path, qpath, n_queries, norm, shard_size, K, workers, batches, out, trac
     if trace_dir:
         for name in os.listdir(trace_dir):
             os.remove(os.path.join(trace_dir, name))
-        query._ScoreShardFn = _traced_score_fn(trace_dir)
+        query._ScoreShardFn = _traced_score_fn(trace_dir, profile)
     try:
         (queries_from_file(p, qpath, n_queries)
          | RankQueries(IndexTable.from_files([path], normalization=norm), config="default", top_k=10, shard_size=shard_size,
@@ -146,6 +164,8 @@ def run(path, qpath, n_queries, norm, shard_size, K, workers, batches, out, trac
     dt, dcpu = time.perf_counter() - t, _children_cpu() - cpu
     if trace_dir:
         _print_trace(trace_dir, t_epoch, t_epoch + dt)
+        if profile:
+            _print_unit_profiles(trace_dir)
     counters = {}
     for c in result.metrics().query(beam.metrics.MetricsFilter().with_namespace(NAMESPACE))["counters"]:
         counters[c.key.metric.name] = counters.get(c.key.metric.name, 0) + c.committed
@@ -164,6 +184,8 @@ def main(argv=None) -> int:
     ap.add_argument("--repeats", type=int, default=1)
     ap.add_argument("--trace", action="store_true",
                     help="per worker process: work units, when the first started, when the last ended, scoring CPU seconds")
+    ap.add_argument("--profile-units", action="store_true",
+                    help="with --trace: cProfile each worker process's first two units, print what the first costs more")
     args = ap.parse_args(argv)
     from mocap_retrieval.transforms.coarse import DEFAULT_SHORTLIST
     from mocap_retrieval.transforms.query import auto_query_batches
@@ -200,7 +222,7 @@ def main(argv=None) -> int:
                         trace_dir = os.path.join(tmp, "trace")
                         os.makedirs(trace_dir, exist_ok=True)
                     dt, cpu, counters = run(path, qpath, args.queries, norm, shard_size, DEFAULT_SHORTLIST, w, batches, out,
-                                            trace_dir)
+                                            trace_dir, args.profile_units)
                     with open(out, "rb") as f:
                         rows[(label, w)] = pickle.load(f)
                     times[(label, w)] = min(times.get((label, w), float("inf")), dt)
