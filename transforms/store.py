@@ -1,8 +1,9 @@
 """Signature tables as search indexes (Beam-free: pyarrow + numpy).
 
 Stored signatures go from Parquet straight into packed numpy arrays (no Python list per row),
-either the whole table or one shard of it: a shard is a row range of one file, read through
-the Parquet row groups that cover it, so a worker never loads more than its shard.
+either the whole table or one shard of it: a shard is a row range of one file, decoded from
+the Parquet row groups that cover it a few hundred rows at a time (only its rows kept), so a
+worker never holds more than its shard.
 """
 
 from __future__ import annotations
