@@ -214,3 +214,48 @@ def test_one_shard_in_memory_at_a_time(index_dir, monkeypatch):
     assert alive_at_read == [0] * len(specs)
     gc.collect()
     assert all(r() is None for r in loaded)  # nothing kept after the bundle
+
+
+def test_sharded_query_without_a_comparable_signature_is_an_error_row(index_dir):
+    """The join carries the queries without their signatures (`_JoinedQuery`); a query with no
+    signature the configuration compares still becomes one "query" error row, the others rank."""
+    from apache_beam.testing.test_pipeline import TestPipeline
+    from apache_beam.testing.util import assert_that, equal_to
+
+    from mocap_retrieval.transforms.query import ERROR, _joined, query_from_row
+
+    rows = tables.read_table(str(index_dir / "index"), "signatures").to_pylist()
+    good = query_from_row(rows[0])
+    bare = _q(99)  # no signatures at all
+    assert not _joined(bare, "default").comparable and _joined(good, "default").comparable
+    assert not hasattr(_joined(good, "default"), "signatures")
+    with TestPipeline() as p:
+        out = (p | beam.Create([good, bare], reshuffle=False)
+               | RankQueries(IndexTable(str(index_dir / "index")), top_k=3, shard_size=5, force_mode="sharded"))
+        summary = out | beam.Map(lambda kr: (kr[0], kr[1].get("query_path") or kr[1].get("source_path"),
+                                             kr[1].get("rank") or kr[1].get("error_kind")))
+        assert_that(summary, equal_to([(RESULT, good.query_path, r) for r in (1, 2, 3)]
+                                      + [(ERROR, bare.query_path, "unsupported_format")]))
+
+
+def test_shard_read_is_the_exact_slice_across_row_groups(index_dir, tmp_path, monkeypatch):
+    """read_shard decodes in batches and keeps the shard's rows only: the same table (values,
+    schema and its metadata) as slicing a full read, for shards that cut row groups."""
+    import pyarrow.parquet as pq
+
+    from mocap_retrieval.transforms import store
+
+    src = tables.current_files(str(index_dir / "index"), "signatures")[0]
+    full = pq.read_table(src)
+    path = str(tmp_path / "signatures-small-groups.parquet")
+    pq.write_table(full, path, row_group_size=5)  # 12 rows: groups of 5, 5, 2
+    monkeypatch.setattr(store, "SHARD_READ_BATCH", 2)
+    for size in (1, 3, 4, 7, 12):
+        specs = store.shard_specs([path], size)
+        assert sum(s.rows for s in specs) == full.num_rows
+        for spec in specs:
+            for configs in (None, ["canonical", "generic"]):
+                got = store.read_shard(spec, configs=configs)
+                cols = [c for c in store._columns(configs or store.config_names()) if c in full.column_names]
+                want = full.select(cols).slice(spec.start, spec.rows)
+                assert got.equals(want) and got.schema.equals(want.schema, check_metadata=True), (size, spec)
