@@ -24,10 +24,21 @@ signature statistics (canonical pairs, weighted L1 terms of transforms/distance.
 separate the best clip of the right class from the best clip of another class, with the
 query's median value beside both clips' (why the right class is not in the top 5).
 
+With ``--kinematics`` it prints what reaches the signature of the limbs' motion, per query and
+for the index clips of the same classes (median per class and source; ``--kin-classes`` adds
+classes, e.g. run): on the canonical points of the default signature (30 fps, root-centred),
+without and with the signature's own smoothing (canonical: Gaussian, sigma 6 frames at 30 fps):
+the std of the elbow and knee angles (degrees), the median wrist speed relative to the pelvis
+(m/s), the dominant frequency of the elbow / knee angle (Hz, unsmoothed) and the share of that
+frequency's amplitude the smoothing keeps (exp(-2 pi^2 sigma^2 f^2)), and the body size (sum of
+the limb segments, m; the signature's speeds are in m/s, so a wrongly sized skeleton would scale
+them). Motion faster than ~1.5 Hz barely reaches the signature of any clip, video or MoCap.
+
 It changes no parameter; it is a diagnosis of the development videos (both halves are printed,
 choices are made on half A).
 
     python bench/real_video_diagnosis.py [--cache DIR] [--classes punch,clap,jog] [--min-valid-s 0.5] [--ranks]
+        [--kinematics [--kin-classes run]]
 """
 
 from __future__ import annotations
@@ -90,11 +101,14 @@ STAT_NAMES = ["s"] + [f"{c}.{st}" for c in ("v1", "a1", "d", "v2", "a2", "v3", "
 
 def ranks(queries, est, cache, shared) -> None:
     """The --ranks table (see the module docstring)."""
+    import real_video_quality
     from real_video_quality import SIG_CONFIGS, WholeIndex, video_signatures
 
     from mocap_retrieval.transforms.degrade import NoiseOptions
     from mocap_retrieval.transforms.distance import _split_weights
-    from mocap_retrieval.transforms.metric import DEFAULT_NOISE
+    from mocap_retrieval.transforms.metric import DEFAULT_NOISE, VIDEO_FUSION_WEIGHT
+
+    real_video_quality.FUSE[0] = VIDEO_FUSION_WEIGHT  # the query job's small-person video rule, as the quality bench
     from mocap_retrieval.transforms.retrieval import resolve_config
 
     index = WholeIndex(shared, cache, noise={"learned+noise": DEFAULT_NOISE or NoiseOptions()})
@@ -134,6 +148,92 @@ def ranks(queries, est, cache, shared) -> None:
                   f"| {near} | {why} |", flush=True)
 
 
+def _angle(x, a, b, c):
+    u, w = x[:, a] - x[:, b], x[:, c] - x[:, b]
+    cos = (u * w).sum(axis=1) / np.maximum(np.linalg.norm(u, axis=1) * np.linalg.norm(w, axis=1), 1e-12)
+    return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+
+
+def _dominant_hz(y, fps) -> float:
+    """The strongest frequency in 0.25-8 Hz of a detrended, Hann-windowed curve (zero-padded FFT)."""
+    y = y - y.mean()
+    n = max(512, len(y))
+    f = np.fft.rfftfreq(n, 1.0 / fps)
+    a = np.abs(np.fft.rfft(y * np.hanning(len(y)), n))
+    band = (f >= 0.25) & (f <= 8.0)
+    return float(f[band][np.argmax(a[band])]) if band.any() else float("nan")
+
+
+# canonical points (canonical.CANONICAL_POINTS): (shoulder, elbow, wrist) and (hip, knee, ankle) per side
+_ARMS, _LEGS = ((4, 5, 6), (7, 8, 9)), ((10, 11, 12), (13, 14, 15))
+KIN_KEYS = ("elbow_sd", "elbow_sd_sig", "elbow_hz", "elbow_gain", "wrist_v", "wrist_v_sig", "knee_sd", "knee_sd_sig",
+            "knee_hz", "knee_gain", "size_m")
+
+
+def limb_kinematics(m) -> dict | None:
+    """The --kinematics numbers of one Motion (None when its names give no canonical points)."""
+    from dataclasses import replace
+
+    from mocap_retrieval.schemas.signatures import SIGNATURE_CONFIGS
+    from mocap_retrieval.transforms.canonical import canonical_points
+    from mocap_retrieval.transforms.signature import _fill_nan, body_size, prepare_positions
+
+    cfg = SIGNATURE_CONFIGS["canonical"]
+    p = canonical_points(m.joint_names, _fill_nan(m.positions))
+    if p is None:
+        return None
+    raw, fps = prepare_positions(p, m.fps, replace(cfg, smooth_sigma_frames=0.0), root=0, canonical=True)
+    sig, _ = prepare_positions(p, m.fps, cfg, root=0, canonical=True)
+    sigma_s = cfg.smooth_sigma_frames / fps
+    out = {"size_m": body_size(raw, "limbs")}
+    for name, chains in (("elbow", _ARMS), ("knee", _LEGS)):
+        curves = [(_angle(raw, *c), _angle(sig, *c)) for c in chains]
+        k = int(np.argmax([np.std(r) for r, _ in curves]))  # the limb that moves most
+        out[f"{name}_sd"], out[f"{name}_sd_sig"] = float(np.std(curves[k][0])), float(np.std(curves[k][1]))
+        hz = _dominant_hz(curves[k][0], fps)
+        out[f"{name}_hz"] = hz
+        out[f"{name}_gain"] = float(np.exp(-2.0 * np.pi ** 2 * sigma_s ** 2 * hz ** 2))
+    for key, x in (("wrist_v", raw), ("wrist_v_sig", sig)):
+        v = np.gradient(x, 1.0 / fps, axis=0)
+        out[key] = max(float(np.median(np.linalg.norm(v[:, j], axis=1))) for j in (6, 9))
+    return out
+
+
+def kinematics(queries, est, cache, shared, extra_classes) -> None:
+    """The --kinematics table (see the module docstring)."""
+    from collections import defaultdict
+
+    from _clips import cached_motion, read_manifest
+
+    from mocap_retrieval.transforms.motion import MotionError
+
+    print("\nLimb motion that reaches the signature (canonical points, 30 fps; '_sig': after the signature's "
+          "smoothing; degrees, m/s, Hz; gain: the share of the dominant frequency's amplitude the smoothing keeps)")
+    print("| h | clip | class | " + " | ".join(KIN_KEYS) + " |")
+    print("|---|---|---|" + "---|" * len(KIN_KEYS))
+    fmt = lambda k: " | ".join(f"{k[key]:.2f}" for key in KIN_KEYS)  # noqa: E731
+    for q in queries:
+        vp, _ = cached_video_poses(est, q["path"], cache)
+        try:
+            k = limb_kinematics(est.motion_from_poses(vp))
+        except MotionError:
+            k = None
+        print(f"| {q['half']} | {Path(q['name']).stem[:40]} | {q['label']} | " + (fmt(k) if k else "rejected") + " |")
+    classes = {q["label"] for q in queries} | set(extra_classes)
+    groups = defaultdict(list)
+    for r in read_manifest(shared):
+        if r["label"] in classes:
+            try:
+                k = limb_kinematics(cached_motion(shared, r["path"], cache))
+            except (MotionError, OSError, ValueError):
+                continue
+            if k:
+                groups[(r["label"], r["source"])].append(k)
+    for (lab, src), ks in sorted(groups.items()):
+        med = {key: float(np.median([k[key] for k in ks])) for key in KIN_KEYS}
+        print(f"| index | {src}, median of {len(ks)} | {lab} | " + fmt(med) + " |")
+
+
 def main(argv=None) -> int:
     from real_video_quality import real_queries
 
@@ -146,6 +246,9 @@ def main(argv=None) -> int:
     ap.add_argument("--classes", default="", help="only these query classes (default all scored ones)")
     ap.add_argument("--min-valid-s", type=float, default=0.5, help="the candidate minimum to compare with")
     ap.add_argument("--ranks", action="store_true", help="also the ranks against the whole shared index (slow)")
+    ap.add_argument("--kinematics", action="store_true",
+                    help="also the limb motion that reaches the signature, queries beside the index's clips")
+    ap.add_argument("--kin-classes", default="run", help="index classes added to the --kinematics table")
     args = ap.parse_args(argv)
     shared, cache = Path(args.shared), cache_dir(args.cache)
     index_classes = {"punch", "clap", "wave", "walk", "jog", "jump", "squat", "dance"}
@@ -176,6 +279,8 @@ def main(argv=None) -> int:
               f"| {d['run_s']:.2f} | {d.get('switches', '-')} | {d.get('lr_flips', '-')} | {d.get('jitter_w_mm', np.nan):.0f} "
               f"| {d.get('jitter_i_pct', np.nan):.1f} | {w[0]:.2f}/{w[1]:.2f}/{w[2]:.2f} | {i[0]:.2f}/{i[1]:.2f} "
               f"| {d.get('z_share', np.nan):.2f} | {d.get('facing_deg', np.nan):.0f} | {verdict[0]} | {verdict[1]} |")
+    if args.kinematics:
+        kinematics(queries, est, cache, shared, [c for c in args.kin_classes.split(",") if c])
     if args.ranks:
         ranks(queries, est, cache, shared)
     return 0
