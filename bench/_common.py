@@ -65,6 +65,9 @@ def cached_video_poses(est, path, cache: Path):
     for k in ("mirror_below_px", "track_back_frames"):  # only when on: caches made before them stay valid
         if getattr(o, k):
             opts[k] = getattr(o, k)
+    for k in ("roi_scale", "crop_interpolation"):  # only when not MediaPipe's: caches made before them stay valid
+        if getattr(o, k) != getattr(type(o)(), k):
+            opts[k] = getattr(o, k)
     model = _file_key(est.model_path) if est.model_path and os.path.exists(est.model_path) else est.model_path
     key = _digest(_file_key(path), model, json.dumps(opts, sort_keys=True), "poses/1")
     d = cache / "video_poses"

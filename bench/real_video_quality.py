@@ -19,7 +19,8 @@ as a miss with AP 0, and is listed. ``--min-valid-s S`` evaluates the video path
 minimum (a diagnosis of that choice; the shipped value is VideoOptions().min_valid_s).
 
     python bench/real_video_quality.py [--cache DIR] [--shared DIR] [--min-valid-s S] [--json FILE] [--noise]
-        [--variants ...] [--track-back-frames N] [--edge-inside-ratio R] [--mirror-below-px PX]
+        [--variants ...] [--option-variants ...] [--track-back-frames N] [--edge-inside-ratio R]
+        [--mirror-below-px PX]
 
 BlazePose outputs are cached per video under --cache (default ~/.cache/mocap-retrieval/bench).
 """
@@ -161,21 +162,21 @@ def summary(rows):
     return dict(hit5=hits, n=len(rows), hit5_share=hits / max(len(rows), 1), macro_map=mmap, per_class=per)
 
 
-def compare_variants(index, queries, est, cache, spec, over):
-    """Side by side: hit@5 and macro MAP per half for each skeleton:depth_sigma variant."""
+def compare_variants(index, queries, est, cache, variants, title):
+    """Side by side: hit@5 and macro MAP per half for each (label, VideoOptions overrides, model
+    variant) of `variants`."""
     from mocap_retrieval.transforms.video import VideoOptions, VideoPoseEstimator
 
-    print("\nVideo-path variants (VideoOptions skeleton : depth_sigma_frames : depth_smoothing_below_px : "
-          "mirror_below_px), "
-          "hit@5 (share) | macro MAP:")
+    print(f"\nVideo-path variants ({title}), hit@5 (share) | macro MAP:")
     print("| variant | half | " + " | ".join(CONFIGS) + " | rejected |")
     print("|---|---|" + "---|" * len(CONFIGS) + "---|")
-    for item in spec.split(","):
-        sk, ds, below, mirror = (item.split(":") + ["", "", ""])[:4]
-        o = VideoOptions(**{**over, "skeleton": sk, "depth_sigma_frames": float(ds or 0),
-                            **({"depth_smoothing_below_px": float(below)} if below else {}),
-                            **({"mirror_below_px": float(mirror)} if mirror else {})})
-        e = VideoPoseEstimator(model=est.model, options=o, lifter=est.lifter if sk != "world" else None)
+    models = {None: est}
+    for label, kw, model in variants:
+        o = VideoOptions(**kw)
+        if model not in models:
+            models[model] = VideoPoseEstimator(variant=model, options=o)
+        base = models[model]
+        e = VideoPoseEstimator(model=base.model, options=o, lifter=est.lifter if o.skeleton != "world" else None)
         sigs = {q["name"]: video_signatures(e, q["path"], cache)[0] for q in queries}
         res = {c: score(index, queries, sigs, c) for c in CONFIGS}
         n_rej = sum(s is None for s in sigs.values())
@@ -183,10 +184,47 @@ def compare_variants(index, queries, est, cache, spec, over):
             cells = []
             for c in CONFIGS:
                 s = summary([r for r in res[c] if sel is None or r["half"] == sel])
-                cells.append(f"{s['hit5']}/{s['n']} ({s['hit5_share']:.2f}) | {s['macro_map']:.3f}")
-            print(f"| {sk}:{float(ds or 0):g}:{o.depth_smoothing_below_px:g}:{o.mirror_below_px:g} | {name} | " + " | ".join(c.replace(' | ', ', ') for c in cells) +
-                  f" | {n_rej} |", flush=True)
+                cells.append(f"{s['hit5']}/{s['n']} ({s['hit5_share']:.2f}), {s['macro_map']:.3f}")
+            print(f"| {label} | {name} | " + " | ".join(cells) + f" | {n_rej} |", flush=True)
     print()
+
+
+def skeleton_variants(spec, over):
+    """--variants skeleton:depth_sigma[:below_px[:mirror_px]],... -> compare_variants' list."""
+    from mocap_retrieval.transforms.video import VideoOptions
+
+    out = []
+    for item in spec.split(","):
+        sk, ds, below, mirror = (item.split(":") + ["", "", ""])[:4]
+        kw = {**over, "skeleton": sk, "depth_sigma_frames": float(ds or 0),
+              **({"depth_smoothing_below_px": float(below)} if below else {}),
+              **({"mirror_below_px": float(mirror)} if mirror else {})}
+        o = VideoOptions(**kw)
+        out.append((f"{sk}:{float(ds or 0):g}:{o.depth_smoothing_below_px:g}:{o.mirror_below_px:g}", kw, None))
+    return out
+
+
+def option_variants(spec, over):
+    """--option-variants 'k=v+k=v|k=v|...' (VideoOptions fields; model=lite picks the landmark
+    model variant) -> compare_variants' list, the shipped options first."""
+    from dataclasses import fields
+
+    from mocap_retrieval.transforms.video import VideoOptions
+
+    types = {f.name: type(getattr(VideoOptions(), f.name)) for f in fields(VideoOptions)}
+    out = [("shipped", dict(over), None)]
+    for item in filter(None, spec.split("|")):
+        kw, model = dict(over), None
+        for setting in item.split("+"):
+            k, _, v = setting.partition("=")
+            if k == "model":
+                model = v
+            elif k in types:
+                kw[k] = (v.lower() in ("1", "true", "yes")) if types[k] is bool else types[k](v)
+            else:
+                sys.exit(f"--option-variants: {k!r} is not a VideoOptions field (nor 'model')")
+        out.append((item, kw, model))
+    return out
 
 
 def main(argv=None) -> int:
@@ -206,6 +244,10 @@ def main(argv=None) -> int:
                     help="video-path variants compared side by side before the main table, as "
                          "skeleton:depth_sigma[:below_px[:mirror_px]], e.g. world:0,world:8:inf,lifted:8,world:8:128:160 "
                          "(VideoOptions skeleton / depth_sigma_frames / depth_smoothing_below_px / mirror_below_px)")
+    ap.add_argument("--option-variants", default="",
+                    help="more video-path variants side by side, '|'-separated, each '+'-joined VideoOptions "
+                         "field=value settings (model=lite: the lite landmark model), e.g. "
+                         "'crop_interpolation=cubic|roi_scale=1.1|limb_swaps=legs,arms|model=lite'")
     ap.add_argument("--skeleton", default=None, help="VideoOptions.skeleton of the main table (default: as shipped)")
     ap.add_argument("--depth-sigma", type=float, default=None,
                     help="VideoOptions.depth_sigma_frames of the main table (default: as shipped)")
@@ -248,7 +290,11 @@ def main(argv=None) -> int:
     opts = VideoOptions(**over)
     est = VideoPoseEstimator(options=opts)
     if args.variants:
-        compare_variants(index, queries, est, cache, args.variants, over)
+        compare_variants(index, queries, est, cache, skeleton_variants(args.variants, over),
+                         "VideoOptions skeleton : depth_sigma_frames : depth_smoothing_below_px : mirror_below_px")
+    if args.option_variants:
+        compare_variants(index, queries, est, cache, option_variants(args.option_variants, over),
+                         "VideoOptions overrides; model=lite: the lite landmark model")
     print(f"index: {index.index.n} labelled clips, {len(set(index.labels))} classes; metric {index.metric.dims} dims "
           f"(fitted on the index's labels); video min_valid_s {opts.min_valid_s:g}")
     print(f"queries: {len(queries)} labelled real videos of index classes "
@@ -283,8 +329,9 @@ def main(argv=None) -> int:
             h, n, m = out[f"all|{c}"]["per_class"][lab]
             cells.append(f"{h}/{n}, {m:.3f}")
         print(f"| {lab} | " + " | ".join(cells) + " |")
-    print("\nTop 5 labels per query (learned | default):")
-    for rl, rd in zip(results["learned"], results["default"]):
+    shown = CONFIGS[-1]  # the query job's ranking when --noise (learned + noise term + the small-person rule)
+    print(f"\nTop 5 labels per query ({shown} | default):")
+    for rl, rd in zip(results[shown], results["default"]):
         print(f"  [{rl['half']}] {rl['name']:<58} {rl['label']:<6} {'HIT ' if rl['hit5'] else 'miss'} "
               f"{','.join(rl['top5'])}  |  {'HIT ' if rd['hit5'] else 'miss'} {','.join(rd['top5'])}")
     if args.json:

@@ -27,7 +27,8 @@ from .models import landmark_model_path
 from .pose import load_landmark_model
 from .keypoints import H36M16, Keypoints2D, to_h36m16
 from .lift import H36M16_PARENTS
-from .smoothing import BLAZEPOSE_NAMES, MEDIAPIPE_TO_Y_UP, MIN_VALID_S, poses_to_motion, smooth
+from .pose import CROP_INTERPOLATION, ROI_SCALE
+from .smoothing import BLAZEPOSE_NAMES, LIMB_GROUPS, MEDIAPIPE_TO_Y_UP, MIN_VALID_S, fix_limb_swaps, poses_to_motion, smooth
 from .track import PoseTracker
 
 SKELETONS = ("world", "lifted", "fusion")
@@ -169,6 +170,20 @@ class VideoOptions:
     # frames it adds are mostly of a person half inside the image), both 0.160 / 0.237; hit@5
     # 9/16 and 5/16 in all three. Rendered videos: no frame of the 132 is dropped.
     edge_inside_ratio: float = 0.9
+    # Tried for the people of 58-78 px in the KTH clips (issue 11) and left at MediaPipe's
+    # behaviour, because none was better on the real development half A with the query job's
+    # ranking (bench/real_video_quality.py --option-variants; learned metric + noise term + the
+    # small-person rule, hit@5 of 16 and MAP: shipped 10/16 0.266):
+    # - crop_interpolation, how the tracking crop is resampled to 256 x 256 (pose.CROP_INTERPOLATION):
+    #   "cubic" 9/16 0.263, "lanczos" 7/16 0.246;
+    # - roi_scale, the tracking crop's side over twice the alignment-point distance (MediaPipe's
+    #   1.25): 1.1 (the person larger in the crop) 9/16 0.276, 1.4 7/16 0.226;
+    # - limb_swaps, the legs' and / or arms' left/right labels re-assigned per frame where a side
+    #   view exchanged the near and far limb (smoothing.fix_limb_swaps; 7-31 of ~36-65 frames per
+    #   KTH walking / jogging clip): "legs" 9/16 0.222, "arms" 9/16 0.247, "legs,arms" 9/16 0.221.
+    crop_interpolation: str = "linear"
+    roi_scale: float = ROI_SCALE
+    limb_swaps: str = ""  # comma-separated LIMB_GROUPS names; "" = off
 
 
 @dataclass
@@ -209,7 +224,16 @@ class VideoPoseEstimator:
         self.detector = HogPersonDetector(max_side=self.options.hog_max_side)
         if self.options.skeleton not in SKELETONS:
             raise ValueError(f"VideoOptions.skeleton {self.options.skeleton!r}: use one of {', '.join(SKELETONS)}")
+        if self.options.crop_interpolation not in CROP_INTERPOLATION:
+            raise ValueError(f"VideoOptions.crop_interpolation {self.options.crop_interpolation!r}: use one of "
+                             f"{', '.join(CROP_INTERPOLATION)}")
+        bad = [g for g in self._limb_groups() if g not in LIMB_GROUPS]
+        if bad:
+            raise ValueError(f"VideoOptions.limb_swaps {self.options.limb_swaps!r}: use names of {', '.join(LIMB_GROUPS)}")
         self._lifter = lifter
+
+    def _limb_groups(self) -> tuple[str, ...]:
+        return tuple(g.strip() for g in self.options.limb_swaps.split(",") if g.strip())
 
     @property
     def lifter(self):
@@ -225,7 +249,8 @@ class VideoPoseEstimator:
         src = source or str(path)
         vs = VideoStream(path, target_fps=o.target_fps, limits=self.limits)
         tracker = PoseTracker(self.model, self.detector, presence_threshold=o.presence_threshold, refine=o.refine_heatmap,
-                              miss_skip_max=o.miss_skip_max, mirror_below_px=o.mirror_below_px)
+                              miss_skip_max=o.miss_skip_max, mirror_below_px=o.mirror_below_px, roi_scale=o.roi_scale,
+                              crop_interpolation=o.crop_interpolation)  # fmt: skip
         img, wld, pres, val = [], [], [], []
         give_up = self._give_up_after(path, vs) if o.early_stop else None
         missing = 0
@@ -308,6 +333,10 @@ class VideoPoseEstimator:
             if cut:
                 notes.append(f"{cut} frames at the start/end with the person partly outside the image dropped")
                 vp = replace(vp, valid=valid)
+        if self._limb_groups():
+            image, world, counts = fix_limb_swaps(vp.image, vp.world, vp.valid, self._limb_groups())
+            vp = replace(vp, image=image, world=world)
+            notes.append("left/right labels re-assigned per limb: " + ", ".join(f"{g} {n} frames" for g, n in counts.items()))
         common = dict(source=vp.source, sigma_frames=o.sigma_frames, max_gap_s=o.max_gap_s, min_valid_s=o.min_valid_s,
                       min_valid_fraction=o.min_valid_fraction, fmt="video", lr_flip_ratio=o.lr_flip_ratio)  # fmt: skip
         if o.skeleton == "world":

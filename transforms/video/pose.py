@@ -159,27 +159,34 @@ class Roi:
         return out
 
 
-def crop_roi(image_rgb: np.ndarray, roi: Roi) -> np.ndarray:
-    """float32 [256, 256, 3] in [0, 1] from a uint8 RGB image."""
+# Resampling of the crop (VideoOptions.crop_interpolation): MediaPipe's ImageToTensorCalculator is
+# bilinear; bicubic / Lanczos upsample a small person less blurred (measured, not better: estimator.py).
+CROP_INTERPOLATION = {"linear": cv2.INTER_LINEAR, "cubic": cv2.INTER_CUBIC, "lanczos": cv2.INTER_LANCZOS4}
+ROI_SCALE = 1.25  # MediaPipe's RectTransformation scale of the tracking crop
+
+
+def crop_roi(image_rgb: np.ndarray, roi: Roi, interpolation: str = "linear") -> np.ndarray:
+    """float32 [256, 256, 3] in [0, 1] from a uint8 RGB image (interpolation: CROP_INTERPOLATION)."""
     m = roi.crop_to_image_matrix()
     # cv2 works on pixel-centre (index) coordinates: index = continuous - 0.5.
     a = m[:, :2]
     t = m[:, 2] + a @ np.array([0.5, 0.5]) - 0.5
     m_idx = np.hstack([a, t[:, None]])
     crop = cv2.warpAffine(
-        image_rgb, m_idx, (INPUT, INPUT), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+        image_rgb, m_idx, (INPUT, INPUT), flags=CROP_INTERPOLATION[interpolation] | cv2.WARP_INVERSE_MAP,
         borderMode=cv2.BORDER_REPLICATE,
     )  # fmt: skip
     return crop.astype(np.float32) * (1.0 / 255.0)
 
 
-def roi_from_alignment(p33: np.ndarray, p34: np.ndarray) -> Roi:
-    """MediaPipe's tracking ROI from the alignment points (image pixel coords)."""
+def roi_from_alignment(p33: np.ndarray, p34: np.ndarray, scale: float = ROI_SCALE) -> Roi:
+    """MediaPipe's tracking ROI from the alignment points (image pixel coords); `scale` is
+    MediaPipe's 1.25 unless VideoOptions.roi_scale says otherwise."""
     dx, dy = float(p34[0] - p33[0]), float(p34[1] - p33[1])
     r = math.hypot(dx, dy)
     rot = math.pi / 2 - math.atan2(-dy, dx)
     rot = rot - 2 * math.pi * math.floor((rot + math.pi) / (2 * math.pi))
-    return Roi(float(p33[0]), float(p33[1]), 2.0 * r * 1.25, rot)
+    return Roi(float(p33[0]), float(p33[1]), 2.0 * r * float(scale), rot)
 
 
 def roi_from_box(box) -> Roi:
@@ -257,10 +264,12 @@ def infer_mirror_averaged(model, crop: np.ndarray, refine: bool = True) -> dict:
                 presence=0.5 * (float(a["presence"]) + float(b["presence"])), heatmap=None)
 
 
-def run_pose(model, image_rgb: np.ndarray, roi: Roi, *, refine: bool = True, mirror_below_px: float = 0.0) -> PoseResult:
+def run_pose(model, image_rgb: np.ndarray, roi: Roi, *, refine: bool = True, mirror_below_px: float = 0.0,
+             interpolation: str = "linear") -> PoseResult:
     """One crop through the model. mirror_below_px: a crop of fewer image pixels than this
-    (an upsampled small person) is averaged with its mirror image (`infer_mirror_averaged`)."""
-    crop = crop_roi(image_rgb, roi)
+    (an upsampled small person) is averaged with its mirror image (`infer_mirror_averaged`);
+    interpolation: how the crop is resampled (CROP_INTERPOLATION)."""
+    crop = crop_roi(image_rgb, roi, interpolation)
     if roi.size < mirror_below_px:
         out = infer_mirror_averaged(model, crop, refine)
         lm = out["landmarks"]

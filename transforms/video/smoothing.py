@@ -48,7 +48,7 @@ from scipy.ndimage import gaussian_filter1d
 from ..motion import Motion, MotionError
 
 __all__ = ["BLAZEPOSE_NAMES", "MIN_VALID_S", "fill_gaps", "smooth", "poses_to_motion", "MEDIAPIPE_TO_Y_UP", "left_right_permutation",
-           "fix_left_right_flips"]
+           "fix_left_right_flips", "LIMB_GROUPS", "limb_swap_frames", "fix_limb_swaps"]
 
 BLAZEPOSE_NAMES = (
     "nose", "left_eye_inner", "left_eye", "left_eye_outer", "right_eye_inner", "right_eye",
@@ -121,6 +121,66 @@ def fix_left_right_flips(x: np.ndarray, valid: np.ndarray, names=BLAZEPOSE_NAMES
         prev = x[t]
     return x, swapped
 
+
+# BlazePose indices of each limb's points below the girdle (left side, right side): a side view
+# often exchanges the near and far leg (or arm) alone, which the whole-body test above misses.
+LIMB_GROUPS = {
+    "legs": ((25, 27, 29, 31), (26, 28, 30, 32)),  # knee, ankle, heel, foot index
+    "arms": ((13, 15, 17, 19, 21), (14, 16, 18, 20, 22)),  # elbow, wrist, pinky, index, thumb
+}
+
+
+def limb_swap_frames(image: np.ndarray, valid: np.ndarray, group) -> np.ndarray:
+    """bool [F]: the valid frames whose left/right labels of one limb group (LIMB_GROUPS) are to
+    be exchanged so that the group's image points, relative to the hip centre, move most smoothly:
+    least summed acceleration |p[k] - 2 p[k-1] + p[k-2]| over consecutive valid frames (a Viterbi
+    over the labelling of two frames; acceleration, not displacement, because two legs passing
+    each other in a side view move as little when they "bounce" as when they cross). Of the two
+    labellings that move alike (all exchanged or none), the one closer to the model's own is kept."""
+    left, right = list(group[0]), list(group[1])
+    idx = np.flatnonzero(np.asarray(valid, bool))
+    out = np.zeros(len(valid), bool)
+    if len(idx) < 3:
+        return out
+    xy = np.asarray(image, np.float64)[idx, :, :2]
+    rel = xy - 0.5 * (xy[:, 23:24] + xy[:, 24:25])
+    lab = np.stack([np.concatenate([rel[:, left], rel[:, right]], 1), np.concatenate([rel[:, right], rel[:, left]], 1)])
+    s = np.array([0, 1])
+    # cost[a, b]: the best path with labelling a at frame k-1 and b at frame k
+    cost = np.linalg.norm(lab[s[None, :], 1] - lab[s[:, None], 0], axis=-1).sum(axis=-1)
+    back = np.zeros((len(idx), 2, 2), np.int8)
+    for k in range(2, len(idx)):
+        # acc[a, b, c]: labellings a, b, c at frames k-2, k-1, k
+        acc = np.linalg.norm(lab[s[None, None, :], k] - 2 * lab[s[None, :, None], k - 1] + lab[s[:, None, None], k - 2],
+                             axis=-1).sum(axis=-1)
+        total = cost[:, :, None] + acc
+        back[k] = np.argmin(total, axis=0)
+        cost = total.min(axis=0)
+    b, c = np.unravel_index(int(np.argmin(cost)), cost.shape)
+    states = np.zeros(len(idx), bool)
+    states[-1], states[-2] = bool(c), bool(b)
+    for k in range(len(idx) - 1, 1, -1):
+        states[k - 2] = bool(back[k, int(states[k - 1]), int(states[k])])
+    if states.mean() > 0.5:  # exchanging every frame's labels moves the same: keep the model's majority
+        states = ~states
+    out[idx] = states
+    return out
+
+
+def fix_limb_swaps(image: np.ndarray, world: np.ndarray, valid: np.ndarray, groups=("legs", "arms")):
+    """(image, world, frames exchanged per group): copies with each group's left/right points
+    exchanged where `limb_swap_frames` says (image [F, 33, >=2], world [F, 33, 3])."""
+    image, world = np.array(image, copy=True), np.array(world, copy=True)
+    counts = {}
+    for g in groups:
+        left, right = LIMB_GROUPS[g]
+        sw = limb_swap_frames(image, valid, LIMB_GROUPS[g])
+        for a in (image, world):
+            part = a[sw]
+            part[:, list(left) + list(right)] = part[:, list(right) + list(left)]
+            a[sw] = part
+        counts[g] = int(sw.sum())
+    return image, world, counts
 
 def smooth(x: np.ndarray, sigma_frames: float) -> np.ndarray:
     if sigma_frames and sigma_frames > 0 and len(x) > 1:

@@ -32,7 +32,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .detect import HogPersonDetector
-from .pose import PoseResult, Roi, roi_from_alignment, roi_from_box, run_pose
+from .pose import ROI_SCALE, PoseResult, Roi, roi_from_alignment, roi_from_box, run_pose
 
 __all__ = ["FramePose", "PoseTracker"]
 
@@ -50,7 +50,8 @@ class FramePose:
 class PoseTracker:
     def __init__(self, model, detector: HogPersonDetector | None = None, *, presence_threshold: float = 0.5,
                  refine: bool = True, full_frame_fallback: bool = True, min_roi_px: float = 24.0,
-                 miss_skip_max: int = 15, mirror_below_px: float = 0.0):  # fmt: skip
+                 miss_skip_max: int = 15, mirror_below_px: float = 0.0, roi_scale: float = ROI_SCALE,
+                 crop_interpolation: str = "linear"):  # fmt: skip
         self.model = model
         self.detector = detector or HogPersonDetector()
         self.presence_threshold = float(presence_threshold)
@@ -59,6 +60,8 @@ class PoseTracker:
         self.min_roi_px = float(min_roi_px)
         self.miss_skip_max = max(0, int(miss_skip_max))
         self.mirror_below_px = float(mirror_below_px)  # pose.run_pose
+        self.roi_scale = float(roi_scale)  # pose.roi_from_alignment
+        self.crop_interpolation = crop_interpolation  # pose.crop_roi
         self.reset()
 
     def reset(self) -> None:
@@ -79,7 +82,7 @@ class PoseTracker:
         return r.presence >= self.presence_threshold
 
     def _next_roi(self, r: PoseResult, shape) -> Roi | None:
-        roi = roi_from_alignment(r.image[33, :2], r.image[34, :2])
+        roi = roi_from_alignment(r.image[33, :2], r.image[34, :2], self.roi_scale)
         h, w = shape[:2]
         if not (roi.size >= self.min_roi_px and -w < roi.cx < 2 * w and -h < roi.cy < 2 * h):
             return None
@@ -95,12 +98,14 @@ class PoseTracker:
             h, w = image.shape[:2]
             candidates.append(Roi(w / 2.0, h / 2.0, float(max(h, w)), 0.0))
         for roi in candidates:
-            r = run_pose(self.model, image, roi, refine=self.refine, mirror_below_px=self.mirror_below_px)
+            r = run_pose(self.model, image, roi, refine=self.refine, mirror_below_px=self.mirror_below_px,
+                     interpolation=self.crop_interpolation)
             if not self._ok(r):
                 continue
             nxt = self._next_roi(r, image.shape)
             if nxt is not None:
-                r2 = run_pose(self.model, image, nxt, refine=self.refine, mirror_below_px=self.mirror_below_px)
+                r2 = run_pose(self.model, image, nxt, refine=self.refine, mirror_below_px=self.mirror_below_px,
+                     interpolation=self.crop_interpolation)
                 if self._ok(r2):
                     r = r2
             return r, box
@@ -117,7 +122,8 @@ class PoseTracker:
         for k in range(len(frames) - 1, -1, -1):
             if roi is None:
                 break
-            r = run_pose(self.model, frames[k], roi, refine=self.refine, mirror_below_px=self.mirror_below_px)
+            r = run_pose(self.model, frames[k], roi, refine=self.refine, mirror_below_px=self.mirror_below_px,
+                     interpolation=self.crop_interpolation)
             if not self._ok(r):
                 break
             out[k] = self._frame_pose(r, False, None)
@@ -134,7 +140,8 @@ class PoseTracker:
         self.frames += 1
         r, acquired, box = None, False, None
         if self.roi is not None:
-            r = run_pose(self.model, image_rgb, self.roi, refine=self.refine, mirror_below_px=self.mirror_below_px)
+            r = run_pose(self.model, image_rgb, self.roi, refine=self.refine, mirror_below_px=self.mirror_below_px,
+                     interpolation=self.crop_interpolation)
             if not self._ok(r):
                 r = None
         if r is None:
