@@ -179,8 +179,10 @@ class VideoOptions:
     # - roi_scale, the tracking crop's side over twice the alignment-point distance (MediaPipe's
     #   1.25): 1.1 (the person larger in the crop) 9/16 0.276, 1.4 7/16 0.226;
     # - limb_swaps, the legs' and / or arms' left/right labels re-assigned per frame where a side
-    #   view exchanged the near and far limb (smoothing.fix_limb_swaps; 7-31 of ~36-65 frames per
-    #   KTH walking / jogging clip): "legs" 9/16 0.222, "arms" 9/16 0.247, "legs,arms" 9/16 0.221.
+    #   view exchanged the near and far limb (smoothing.fix_limb_swaps; legs exchanged in 7-17 of
+    #   36-38 frames per KTH jogging clip, 20-23 of 61-65 per walking clip): "legs" 10/16 0.233,
+    #   "arms" 8/16 0.247, "legs,arms" 7/16 0.216;
+    # - the lite landmark model (bench only, model=lite): 8/16 0.229.
     crop_interpolation: str = "linear"
     roi_scale: float = ROI_SCALE
     limb_swaps: str = ""  # comma-separated LIMB_GROUPS names; "" = off
