@@ -24,10 +24,9 @@ from ..motion import DEPTH_SMOOTHED_NOTE, Motion, MotionError
 from .decode import VideoLimits, VideoStream, is_video_name
 from .detect import HogPersonDetector
 from .models import landmark_model_path
-from .pose import load_landmark_model
+from .pose import CROP_INTERPOLATION, ROI_SCALE, load_landmark_model
 from .keypoints import H36M16, Keypoints2D, to_h36m16
 from .lift import H36M16_PARENTS
-from .pose import CROP_INTERPOLATION, ROI_SCALE
 from .smoothing import BLAZEPOSE_NAMES, LIMB_GROUPS, MEDIAPIPE_TO_Y_UP, MIN_VALID_S, fix_limb_swaps, poses_to_motion, smooth
 from .track import PoseTracker
 

@@ -99,13 +99,13 @@ class PoseTracker:
             candidates.append(Roi(w / 2.0, h / 2.0, float(max(h, w)), 0.0))
         for roi in candidates:
             r = run_pose(self.model, image, roi, refine=self.refine, mirror_below_px=self.mirror_below_px,
-                     interpolation=self.crop_interpolation)
+                         interpolation=self.crop_interpolation)
             if not self._ok(r):
                 continue
             nxt = self._next_roi(r, image.shape)
             if nxt is not None:
                 r2 = run_pose(self.model, image, nxt, refine=self.refine, mirror_below_px=self.mirror_below_px,
-                     interpolation=self.crop_interpolation)
+                              interpolation=self.crop_interpolation)
                 if self._ok(r2):
                     r = r2
             return r, box
@@ -123,7 +123,7 @@ class PoseTracker:
             if roi is None:
                 break
             r = run_pose(self.model, frames[k], roi, refine=self.refine, mirror_below_px=self.mirror_below_px,
-                     interpolation=self.crop_interpolation)
+                         interpolation=self.crop_interpolation)
             if not self._ok(r):
                 break
             out[k] = self._frame_pose(r, False, None)
@@ -141,7 +141,7 @@ class PoseTracker:
         r, acquired, box = None, False, None
         if self.roi is not None:
             r = run_pose(self.model, image_rgb, self.roi, refine=self.refine, mirror_below_px=self.mirror_below_px,
-                     interpolation=self.crop_interpolation)
+                         interpolation=self.crop_interpolation)
             if not self._ok(r):
                 r = None
         if r is None:
