@@ -34,11 +34,19 @@ frequency's amplitude the smoothing keeps (exp(-2 pi^2 sigma^2 f^2)), and the bo
 the limb segments, m; the signature's speeds are in m/s, so a wrongly sized skeleton would scale
 them). Motion faster than ~1.5 Hz barely reaches the signature of any clip, video or MoCap.
 
+With ``--signature-sigma 6,3,1.5`` (a counterfactual, ~1-2 min per value) the default
+configuration ranks the queries against the whole index with the canonical signature's smoothing
+set to each sigma (frames at 30 fps) for the index's clips and the queries alike (6 is the shipped
+signature, so its row repeats the quality bench's default column): hit@5 per half and per
+class, and the first rank of the right class for punch and jog. It asks whether the signature's
+smoothing, not the video path, is what hides the jabs and the strides; the stored signatures and
+the shipped configuration are left as they are.
+
 It changes no parameter; it is a diagnosis of the development videos (both halves are printed,
 choices are made on half A).
 
     python bench/real_video_diagnosis.py [--cache DIR] [--classes punch,clap,jog] [--min-valid-s 0.5] [--ranks]
-        [--kinematics [--kin-classes run]]
+        [--kinematics [--kin-classes run]] [--signature-sigma 6,3,1.5]
 """
 
 from __future__ import annotations
@@ -234,6 +242,60 @@ def kinematics(queries, est, cache, shared, extra_classes) -> None:
         print(f"| index | {src}, median of {len(ks)} | {lab} | " + fmt(med) + " |")
 
 
+def smoothing_counterfactual(queries, est, cache, shared, sigmas) -> None:
+    """The --signature-sigma table (see the module docstring)."""
+    from collections import defaultdict
+    from dataclasses import replace
+
+    from _clips import cached_signatures, read_manifest
+
+    from mocap_retrieval.schemas.signatures import SIGNATURE_CONFIGS
+    from mocap_retrieval.transforms.motion import MotionError
+    from mocap_retrieval.transforms.normalization import fit_normalization
+    from mocap_retrieval.transforms.retrieval import RetrievalIndex, clip_distances
+    from mocap_retrieval.transforms.signature import Signature, compute_signature
+
+    rows = read_manifest(shared)
+    labels = np.array([r["label"] for r in rows], dtype=object)
+    generic = cached_signatures(shared, rows, cache, "generic")
+    motions = {}
+    for q in queries:
+        vp, _ = cached_video_poses(est, q["path"], cache)
+        try:
+            motions[q["name"]] = est.motion_from_poses(vp)
+        except MotionError:
+            motions[q["name"]] = None
+    print("\nDefault configuration with the canonical signature smoothed by sigma frames at 30 fps (index and "
+          "queries alike; 6 = shipped): hit@5 | first rank of the right class (punch, jog)")
+    print("| sigma | half A | half B | all | per class (all) | punch first ranks | jog first ranks |")
+    print("|---|---|---|---|---|---|---|")
+    for sigma in sigmas:
+        cfg = replace(SIGNATURE_CONFIGS["canonical"], smooth_sigma_frames=float(sigma))
+        canon = cached_signatures(shared, rows, cache, cfg)
+        sigs = [{c: v for c, v in (("canonical", canon[i]), ("generic", generic[i])) if isinstance(v, Signature)}
+                for i in range(len(rows))]
+        index = RetrievalIndex.from_signatures(sigs)
+        index = RetrievalIndex(index.n, index.packed, index.members, fit_normalization(index, ("default",)))
+        res = []
+        for q in queries:
+            m = motions[q["name"]]
+            if m is None:
+                res.append((q, False, None))
+                continue
+            d = clip_distances({"canonical": compute_signature(m, cfg)}, index, "default")
+            order = np.lexsort((np.arange(d.size), np.where(np.isfinite(d), d, np.inf)))
+            rel = labels[order] == q["label"]
+            res.append((q, bool(rel[:5].any()), int(np.argmax(rel)) if rel.any() else None))
+        cell = lambda sel: f"{sum(h for q, h, _ in sel)}/{len(sel)}"  # noqa: E731
+        per = defaultdict(list)
+        for r in res:
+            per[r[0]["label"]].append(r)
+        print(f"| {sigma:g} | {cell([r for r in res if r[0]['half'] == 'A'])} | {cell([r for r in res if r[0]['half'] == 'B'])} "
+              f"| {cell(res)} | " + " ".join(f"{lab} {cell(rs)}" for lab, rs in sorted(per.items())) + " | "
+              + " ".join(str(r[2]) for r in per.get("punch", [])) + " | " + " ".join(str(r[2]) for r in per.get("jog", []))
+              + " |", flush=True)
+
+
 def main(argv=None) -> int:
     from real_video_quality import real_queries
 
@@ -249,6 +311,9 @@ def main(argv=None) -> int:
     ap.add_argument("--kinematics", action="store_true",
                     help="also the limb motion that reaches the signature, queries beside the index's clips")
     ap.add_argument("--kin-classes", default="run", help="index classes added to the --kinematics table")
+    ap.add_argument("--signature-sigma", default="",
+                    help="comma-separated canonical-signature smoothing sigmas (frames at 30 fps) for the "
+                         "counterfactual ranking table, e.g. 6,3,1.5 (6: the shipped signature)")
     args = ap.parse_args(argv)
     shared, cache = Path(args.shared), cache_dir(args.cache)
     index_classes = {"punch", "clap", "wave", "walk", "jog", "jump", "squat", "dance"}
@@ -281,6 +346,8 @@ def main(argv=None) -> int:
               f"| {d.get('z_share', np.nan):.2f} | {d.get('facing_deg', np.nan):.0f} | {verdict[0]} | {verdict[1]} |")
     if args.kinematics:
         kinematics(queries, est, cache, shared, [c for c in args.kin_classes.split(",") if c])
+    if args.signature_sigma:
+        smoothing_counterfactual(queries, est, cache, shared, [float(x) for x in args.signature_sigma.split(",")])
     if args.ranks:
         ranks(queries, est, cache, shared)
     return 0
