@@ -37,6 +37,10 @@ class _Nobody:
         self.calls += 1
         return None
 
+    def detect_all(self, image):
+        self.calls += 1
+        return np.zeros((0, 4)), np.zeros(0)
+
 
 def test_schedule_backs_off_after_misses_and_zero_keeps_every_frame(model):
     img = np.full((64, 64, 3), 128, np.uint8)

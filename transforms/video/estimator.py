@@ -185,6 +185,11 @@ class VideoOptions:
     crop_interpolation: str = "linear"
     roi_scale: float = ROI_SCALE
     limb_swaps: str = ""  # comma-separated LIMB_GROUPS names; "" = off
+    # Follow the main actor only (track.py, "Several people"): the largest person at the first
+    # acquisition, re-acquired only where they were lost and at their size; nobody else is ever
+    # switched to (issue 11: the sports2d demo switched from the man on the roof to a walker at
+    # frame 169). False: the first person found, and after a loss whoever HOG scores best.
+    single_person: bool = True
 
 
 @dataclass
@@ -251,7 +256,8 @@ class VideoPoseEstimator:
         vs = VideoStream(path, target_fps=o.target_fps, limits=self.limits)
         tracker = PoseTracker(self.model, self.detector, presence_threshold=o.presence_threshold, refine=o.refine_heatmap,
                               miss_skip_max=o.miss_skip_max, mirror_below_px=o.mirror_below_px, roi_scale=o.roi_scale,
-                              crop_interpolation=o.crop_interpolation)  # fmt: skip
+                              crop_interpolation=o.crop_interpolation, single_person=o.single_person,
+                              fps=vs.fps)  # fmt: skip
         img, wld, pres, val = [], [], [], []
         give_up = self._give_up_after(path, vs) if o.early_stop else None
         missing = 0

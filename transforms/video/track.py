@@ -19,14 +19,30 @@ per frame; frames with a tracked person are untouched (tracking never waits). 0 
 every frame (the former behaviour). The frames the schedule waits on are not even converted to
 pixels (`looks_at_next`; the estimator then asks the stream to only grab them).
 
-Several people: one is followed. Tracking sticks to the person it has (its crop follows that
-person); on re-acquisition the HOG box overlapping the last tracked person's box most is
-preferred, else the highest-scoring box. So the followed person is the first one found and kept
-while visible; it is not re-chosen as "largest" later.
+Several people: the main actor is followed, and only them (`single_person`, default on).
+  * choosing: at the first acquisition, the person the clip is about is taken to be the one
+    nearest the camera, i.e. the LARGEST confirmed person: up to `max_candidates` HOG boxes
+    (best SVM score first) each go through the landmark model, those whose presence score
+    passes are people, and the one with the largest tracking crop (2.5 x the alignment-point
+    distance, a body-size measure that does not shrink when the person bends) wins; a candidate
+    whose crop is the same person as the best-scoring box's (centres within a quarter of a crop,
+    sizes within 25 %) does not displace it. Not "present longest" (that needs the future of
+    a stream) and not "most central" (a user steps aside, a bystander walks through the middle).
+  * keeping: a tracked pose that jumps (`consistent`: hip centre moved more than half a crop in
+    one frame, or the crop grew / shrank over 1.5x) is another person the crop slid onto, and
+    tracking counts as lost on that frame;
+  * re-acquiring: after a loss only a person consistent with the last tracked pose is taken:
+    crop size within 1.5x and hip centre within (0.5 + 1.0 / s lost) crop sides, at most one
+    side, of where they were last seen (HOG boxes are pre-filtered by the same rule, nearest
+    first; the full-frame crop's answer is tested likewise). Anyone else leaves the frames as
+    gaps: the followed person's segment ends there instead of switching to someone else.
+  `single_person=False` is the former rule: the highest-scoring box first, on re-acquisition the
+  box overlapping the last tracked person's most, with no consistency test.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -51,7 +67,8 @@ class PoseTracker:
     def __init__(self, model, detector: HogPersonDetector | None = None, *, presence_threshold: float = 0.5,
                  refine: bool = True, full_frame_fallback: bool = True, min_roi_px: float = 24.0,
                  miss_skip_max: int = 15, mirror_below_px: float = 0.0, roi_scale: float = ROI_SCALE,
-                 crop_interpolation: str = "linear"):  # fmt: skip
+                 crop_interpolation: str = "linear", single_person: bool = True, fps: float = 30.0,
+                 max_candidates: int = 3):  # fmt: skip
         self.model = model
         self.detector = detector or HogPersonDetector()
         self.presence_threshold = float(presence_threshold)
@@ -62,6 +79,9 @@ class PoseTracker:
         self.mirror_below_px = float(mirror_below_px)  # pose.run_pose
         self.roi_scale = float(roi_scale)  # pose.roi_from_alignment
         self.crop_interpolation = crop_interpolation  # pose.crop_roi
+        self.single_person = bool(single_person)  # the module doc: the main actor only
+        self.fps = float(fps) if fps and fps > 0 else 30.0  # frames -> seconds lost
+        self.max_candidates = max(1, int(max_candidates))
         self.reset()
 
     def reset(self) -> None:
@@ -72,6 +92,9 @@ class PoseTracker:
         self.misses = 0  # consecutive acquisitions that found nobody
         self.wait = 0  # frames left before the next acquisition (detection schedule)
         self.skipped = 0  # frames not searched because of the schedule
+        self.followed: Roi | None = None  # the followed person's last crop (single_person)
+        self.lost = 0  # frames since the followed person was last seen
+        self.rejected = 0  # people found but not taken: inconsistent with the followed one
 
     def looks_at_next(self) -> bool:
         """Whether `step` will look at the next frame's pixels (False while the detection
@@ -88,27 +111,99 @@ class PoseTracker:
             return None
         return roi
 
+    def _person_roi(self, r: PoseResult) -> Roi:
+        return roi_from_alignment(r.image[33, :2], r.image[34, :2], self.roi_scale)
+
+    def consistent(self, roi: Roi, lost: int | None = None, slack: float = 0.0, ratio: float = 1.5) -> bool:
+        """Whether a person with crop `roi` can be the followed one, `lost` frames after they were
+        last seen (module doc: size within `ratio`, centre within (0.5 + 1.0 / s) sides, at most
+        1 + `slack`). True while nobody is followed."""
+        f = self.followed
+        if f is None:
+            return True
+        lost = self.lost if lost is None else lost
+        if not (f.size > 0 and roi.size > 0) or max(roi.size / f.size, f.size / roi.size) > ratio:
+            return False
+        tol = min(0.5 + lost / self.fps, 1.0) + slack
+        return math.hypot(roi.cx - f.cx, roi.cy - f.cy) <= tol * f.size
+
+    def _confirm(self, image, roi: Roi) -> PoseResult | None:
+        """Landmark model on a crop, then on the crop from its alignment points; None if no person."""
+        r = run_pose(self.model, image, roi, refine=self.refine, mirror_below_px=self.mirror_below_px,
+                     interpolation=self.crop_interpolation)
+        if not self._ok(r):
+            return None
+        nxt = self._next_roi(r, image.shape)
+        if nxt is not None:
+            r2 = run_pose(self.model, image, nxt, refine=self.refine, mirror_below_px=self.mirror_below_px,
+                          interpolation=self.crop_interpolation)
+            if self._ok(r2):
+                r = r2
+        return r
+
+    def _fallback(self, image) -> Roi | None:
+        if not self.full_frame_fallback:
+            return None
+        h, w = image.shape[:2]
+        return Roi(w / 2.0, h / 2.0, float(max(h, w)), 0.0)
+
     def _acquire(self, image):
         self.detections += 1
+        if not self.single_person:
+            return self._acquire_first_found(image)
+        boxes = [tuple(float(v) for v in b) for b in self.detector.detect_all(image)[0]]
+        if self.followed is None:
+            return self._choose(image, boxes)
+        # re-acquisition: boxes near where the followed person was (roi_from_box is a rough crop:
+        # a looser size ratio and half a side of slack), nearest first
+        f = self.followed
+        near = [b for b in boxes if self.consistent(roi_from_box(b), slack=0.5, ratio=2.0)]
+        near.sort(key=lambda b: math.hypot(b[0] + b[2] / 2 - f.cx, b[1] + b[3] / 2 - f.cy))
+        tries = [(roi_from_box(b), b) for b in near[: self.max_candidates]]
+        fb = self._fallback(image)
+        if fb is not None:
+            tries.append((fb, None))
+        for roi, b in tries:
+            r = self._confirm(image, roi)
+            if r is None:
+                continue
+            if self.consistent(self._person_roi(r)):
+                return r, b
+            self.rejected += 1
+        return None, (near[0] if near else None)
+
+    def _choose(self, image, boxes):
+        """First acquisition: the largest confirmed person (module doc)."""
+        found = []
+        for b in boxes[: self.max_candidates]:
+            r = self._confirm(image, roi_from_box(b))
+            if r is not None:
+                found.append((r, b, self._person_roi(r)))
+        if not found:
+            fb = self._fallback(image)
+            r = self._confirm(image, fb) if fb is not None else None
+            return r, (boxes[0] if boxes else None)
+        best = found[0]
+        for cand in found[1:]:
+            a, c = best[2], cand[2]
+            same = math.hypot(a.cx - c.cx, a.cy - c.cy) <= 0.25 * a.size and max(a.size / c.size, c.size / a.size) <= 1.25
+            if c.size > a.size and not same:
+                best = cand
+        return best[0], best[1]
+
+    def _acquire_first_found(self, image):
+        """The former rule (single_person=False): highest score, or the box overlapping the last one."""
         box = self.detector.detect(image, prefer=self.last_box)
         candidates = []
         if box is not None:
             candidates.append(roi_from_box(box))
-        if self.full_frame_fallback:
-            h, w = image.shape[:2]
-            candidates.append(Roi(w / 2.0, h / 2.0, float(max(h, w)), 0.0))
+        fb = self._fallback(image)
+        if fb is not None:
+            candidates.append(fb)
         for roi in candidates:
-            r = run_pose(self.model, image, roi, refine=self.refine, mirror_below_px=self.mirror_below_px,
-                         interpolation=self.crop_interpolation)
-            if not self._ok(r):
-                continue
-            nxt = self._next_roi(r, image.shape)
-            if nxt is not None:
-                r2 = run_pose(self.model, image, nxt, refine=self.refine, mirror_below_px=self.mirror_below_px,
-                              interpolation=self.crop_interpolation)
-                if self._ok(r2):
-                    r = r2
-            return r, box
+            r = self._confirm(image, roi)
+            if r is not None:
+                return r, box
         return None, box
 
     def track_back(self, frames) -> list[FramePose | None]:
@@ -144,6 +239,10 @@ class PoseTracker:
                          interpolation=self.crop_interpolation)
             if not self._ok(r):
                 r = None
+            elif self.single_person and not self.consistent(self._person_roi(r), lost=0):
+                r = None  # the crop slid onto someone else: lost (module doc)
+        if self.followed is not None:
+            self.lost += 1
         if r is None:
             if self.wait > 0:  # nobody found lately: this frame is not searched (schedule)
                 self.wait -= 1
@@ -160,6 +259,8 @@ class PoseTracker:
             return None
         self.misses = 0
         self.wait = 0
+        if self.single_person:
+            self.followed, self.lost = self._person_roi(r), 0
         self.roi = self._next_roi(r, image_rgb.shape)
         pts = r.image[:33, :2]
         x0, y0 = pts.min(axis=0)
