@@ -3,10 +3,10 @@
 The other revision's tree is extracted (``git archive``) into a temporary directory and imported
 as ``mocap_retrieval`` in a child process (PYTHONPATH first, ahead of the editable install); both
 sides run `VideoPoseEstimator.poses_from_video` with the same options on every video of
-``shared/data/video/real/manifest.csv`` and the per-frame image / world landmarks, presence and
+``shared/data/video/real/manifest.csv`` (``--labelled``: and of ``real_labelled/manifest.csv``) and the per-frame image / world landmarks, presence and
 validity are compared: speed work must leave them bit for bit as they were.
 
-    python bench/video_identity.py [--ref main] [--target-fps 0] [--videos a.mp4,b.avi]
+    python bench/video_identity.py [--ref main] [--target-fps 0] [--videos a.mp4,b.avi] [--labelled]
 """
 
 from __future__ import annotations
@@ -51,14 +51,17 @@ def main(argv=None) -> int:
     ap.add_argument("--ref", default="main", help="the git revision to compare with (default main)")
     ap.add_argument("--target-fps", type=float, default=0.0, help="sampling (0: every source frame; 30: the product's)")
     ap.add_argument("--videos", default=None, help="comma-separated manifest paths (default: all)")
+    ap.add_argument("--labelled", action="store_true", help="also the videos of real_labelled/ (KTH, HMDB)")
     args = ap.parse_args(argv)
-    real = Path(args.shared) / "data/video/real"
-    with open(real / "manifest.csv", newline="") as f:
-        rows = [r["path"] for r in csv.DictReader(f)]
+    real = Path(args.shared) / "data/video"
+    rows = []
+    for sub in ("real",) + (("real_labelled",) if args.labelled else ()):
+        with open(real / sub / "manifest.csv", newline="") as f:
+            rows += [f"{sub}/{r['path']}" if sub != "real" else r["path"] for r in csv.DictReader(f)]
     if args.videos:
         want = {v.strip() for v in args.videos.split(",")}
         rows = [r for r in rows if r in want]
-    videos = [str(real / r) for r in rows]
+    videos = [str(real / (r if r.startswith("real_labelled/") else f"real/{r}")) for r in rows]
     with tempfile.TemporaryDirectory(prefix="mocap-video-identity-") as tmp:
         tree = Path(tmp) / "pkg" / "mocap_retrieval"
         tree.mkdir(parents=True)
