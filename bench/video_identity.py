@@ -3,8 +3,9 @@
 The other revision's tree is extracted (``git archive``) into a temporary directory and imported
 as ``mocap_retrieval`` in a child process (PYTHONPATH first, ahead of the editable install); both
 sides run `VideoPoseEstimator.poses_from_video` with the same options on every video of
-``shared/data/video/real/manifest.csv`` (``--labelled``: and of ``real_labelled/manifest.csv``) and the per-frame image / world landmarks, presence and
-validity are compared: speed work must leave them bit for bit as they were.
+``shared/data/video/real/manifest.csv`` (``--labelled``: and of ``real_labelled/manifest.csv``)
+and the per-frame image / world landmarks, presence and validity are compared: speed work must
+leave them bit for bit as they were.
 
     python bench/video_identity.py [--ref main] [--target-fps 0] [--videos a.mp4,b.avi] [--labelled]
 """

@@ -64,6 +64,19 @@ class FramePose:
 
 
 class PoseTracker:
+    """One person's BlazePose landmarks frame by frame (the module doc).
+
+    Args:
+        model: the landmark model (pose.LandmarkModel interface).
+        detector: the person detector (`detect_all`; `detect` for single_person=False).
+        presence_threshold: the model's person-present score below which tracking is lost.
+        miss_skip_max: the detection schedule's longest wait (frames); 0 = acquire every frame.
+        single_person: follow the main actor only (module doc, "Several people").
+        fps: the sampled frame rate (the re-acquisition gate widens per second lost).
+        max_candidates: HOG boxes confirmed by the landmark model per acquisition.
+        Others: pose.run_pose / roi_from_alignment settings (VideoOptions).
+    """
+
     def __init__(self, model, detector: HogPersonDetector | None = None, *, presence_threshold: float = 0.5,
                  refine: bool = True, full_frame_fallback: bool = True, min_roi_px: float = 24.0,
                  miss_skip_max: int = 15, mirror_below_px: float = 0.0, roi_scale: float = ROI_SCALE,
@@ -186,7 +199,8 @@ class PoseTracker:
         best = found[0]
         for cand in found[1:]:
             a, c = best[2], cand[2]
-            same = math.hypot(a.cx - c.cx, a.cy - c.cy) <= 0.25 * a.size and max(a.size / c.size, c.size / a.size) <= 1.25
+            same = (math.hypot(a.cx - c.cx, a.cy - c.cy) <= 0.25 * a.size
+                    and max(a.size / c.size, c.size / a.size) <= 1.25)
             if c.size > a.size and not same:
                 best = cand
         return best[0], best[1]
