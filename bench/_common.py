@@ -69,7 +69,7 @@ def cached_video_poses(est, path, cache: Path):
         if getattr(o, k) != getattr(type(o)(), k):
             opts[k] = getattr(o, k)
     if getattr(o, "single_person", False):  # track.py's main-actor rule: poses made before it are stale
-        opts["single_person"] = "main-actor/1"
+        opts["single_person"] = "main-actor/3"
     model = _file_key(est.model_path) if est.model_path and os.path.exists(est.model_path) else est.model_path
     key = _digest(_file_key(path), model, json.dumps(opts, sort_keys=True), "poses/1")
     d = cache / "video_poses"

@@ -19,13 +19,15 @@ class _NoDetector:
 def test_consistency_gate_size_and_distance_growing_with_time_lost():
     tr = PoseTracker(None, _NoDetector(), fps=10.0)
     assert tr.consistent(Roi(0, 0, 100))  # nobody followed yet: anyone
-    tr.followed = Roi(500, 300, 200)
+    tr.followed, tr.max_size = Roi(500, 300, 200), 200.0
     assert tr.consistent(Roi(560, 300, 210), lost=1)
     assert not tr.consistent(Roi(500, 300, 320), lost=1)  # 1.6x the size
     assert not tr.consistent(Roi(500, 300, 120), lost=1)
     assert not tr.consistent(Roi(650, 300, 200), lost=1)  # 0.75 sides away after 0.1 s
     assert tr.consistent(Roi(650, 300, 200), lost=4)  # ... fine after 0.4 s
     assert not tr.consistent(Roi(720, 300, 200), lost=1000)  # never more than one side away
+    tr.max_size = 400.0  # seen larger before (standing; now lying down): up to 1.5x that
+    assert tr.consistent(Roi(500, 300, 580), lost=1) and not tr.consistent(Roi(500, 300, 620), lost=1)
 
 
 @pytest.fixture(scope="module")

@@ -47,7 +47,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .detect import HogPersonDetector
+from .detect import HogPersonDetector, iou
 from .pose import ROI_SCALE, PoseResult, Roi, roi_from_alignment, roi_from_box, run_pose
 
 __all__ = ["FramePose", "PoseTracker"]
@@ -107,6 +107,9 @@ class PoseTracker:
         self.skipped = 0  # frames not searched because of the schedule
         self.followed: Roi | None = None  # the followed person's last crop (single_person)
         self.lost = 0  # frames since the followed person was last seen
+        self.run = 0  # consecutive frames with a pose
+        self.max_size = 0.0  # the followed person's largest crop
+        self.established = False  # the followed person tracked long enough to be the main actor
         self.rejected = 0  # people found but not taken: inconsistent with the followed one
 
     def looks_at_next(self) -> bool:
@@ -129,13 +132,16 @@ class PoseTracker:
 
     def consistent(self, roi: Roi, lost: int | None = None, slack: float = 0.0, ratio: float = 1.5) -> bool:
         """Whether a person with crop `roi` can be the followed one, `lost` frames after they were
-        last seen (module doc: size within `ratio`, centre within (0.5 + 1.0 / s) sides, at most
-        1 + `slack`). True while nobody is followed."""
+        last seen (module doc): size within `ratio` of the sizes they were seen at (from their
+        last crop to the largest one: lying down or bending shrinks the crop, standing up
+        restores it), centre within (0.5 + 1.0 / s) of their last crop's side, at most
+        1 + `slack`, of where they were last seen. True while nobody is followed."""
         f = self.followed
         if f is None:
             return True
         lost = self.lost if lost is None else lost
-        if not (f.size > 0 and roi.size > 0) or max(roi.size / f.size, f.size / roi.size) > ratio:
+        lo, hi = min(f.size, self.max_size) / ratio, max(f.size, self.max_size) * ratio
+        if not (f.size > 0 and lo <= roi.size <= hi):
             return False
         tol = min(0.5 + lost / self.fps, 1.0) + slack
         return math.hypot(roi.cx - f.cx, roi.cy - f.cy) <= tol * f.size
@@ -165,7 +171,7 @@ class PoseTracker:
         if not self.single_person:
             return self._acquire_first_found(image)
         boxes = [tuple(float(v) for v in b) for b in self.detector.detect_all(image)[0]]
-        if self.followed is None:
+        if not self.established:
             return self._choose(image, boxes)
         # re-acquisition: boxes near where the followed person was (roi_from_box is a rough crop:
         # a looser size ratio and half a side of slack), nearest first
@@ -185,25 +191,45 @@ class PoseTracker:
             self.rejected += 1
         return None, (near[0] if near else None)
 
+    @staticmethod
+    def _landmark_box(r: PoseResult) -> tuple:
+        pts = r.image[:33, :2]
+        (x0, y0), (x1, y1) = pts.min(axis=0), pts.max(axis=0)
+        return float(x0), float(y0), float(x1 - x0), float(y1 - y0)
+
+    @classmethod
+    def _same_person(cls, a: PoseResult, b: PoseResult) -> bool:
+        """Two answers of the model on the same person (from two crops of them): their landmark
+        boxes overlap, or one's hip centre is inside the other's box."""
+        ba, bb = cls._landmark_box(a), cls._landmark_box(b)
+        if iou(ba, bb) > 0.2:
+            return True
+        for box, r in ((ba, b), (bb, a)):
+            cx, cy = r.image[33, :2]
+            if box[0] <= cx <= box[0] + box[2] and box[1] <= cy <= box[1] + box[3]:
+                return True
+        return False
+
     def _choose(self, image, boxes):
-        """First acquisition: the largest confirmed person (module doc)."""
-        found = []
-        for b in boxes[: self.max_candidates]:
-            r = self._confirm(image, roi_from_box(b))
-            if r is not None:
-                found.append((r, b, self._person_roi(r)))
-        if not found:
+        """Acquisition while no one is established (module doc): the former rule's person (the
+        box overlapping the last one, else the best-scoring box, else the full-frame crop),
+        displaced by a larger, distinct person that another of the best HOG boxes holds."""
+        pick = None
+        if boxes:
+            ov = [iou(b, self.last_box) for b in boxes] if self.last_box is not None else [0.0]
+            pick = boxes[int(np.argmax(ov))] if max(ov) > 0.1 else boxes[0]
+        r = self._confirm(image, roi_from_box(pick)) if pick is not None else None
+        if r is None:
             fb = self._fallback(image)
-            r = self._confirm(image, fb) if fb is not None else None
-            return r, (boxes[0] if boxes else None)
-        best = found[0]
-        for cand in found[1:]:
-            a, c = best[2], cand[2]
-            same = (math.hypot(a.cx - c.cx, a.cy - c.cy) <= 0.25 * a.size
-                    and max(a.size / c.size, c.size / a.size) <= 1.25)
-            if c.size > a.size and not same:
-                best = cand
-        return best[0], best[1]
+            return (self._confirm(image, fb) if fb is not None else None), pick
+        best, best_box, size = r, pick, self._person_roi(r).size
+        for b in boxes[: self.max_candidates]:
+            if b == pick:
+                continue
+            c = self._confirm(image, roi_from_box(b))
+            if c is not None and self._person_roi(c).size > size and not self._same_person(c, r):
+                best, best_box, size = c, b, self._person_roi(c).size
+        return best, best_box
 
     def _acquire_first_found(self, image):
         """The former rule (single_person=False): highest score, or the box overlapping the last one."""
@@ -253,7 +279,7 @@ class PoseTracker:
                          interpolation=self.crop_interpolation)
             if not self._ok(r):
                 r = None
-            elif self.single_person and not self.consistent(self._person_roi(r), lost=0):
+            elif self.established and not self.consistent(self._person_roi(r), lost=0):
                 r = None  # the crop slid onto someone else: lost (module doc)
         if self.followed is not None:
             self.lost += 1
@@ -267,6 +293,7 @@ class PoseTracker:
             r, box = self._acquire(image_rgb)
         if r is None:
             self.roi = None
+            self.run = 0
             if self.miss_skip_max > 0:
                 self.misses += 1
                 self.wait = min(1 << min(self.misses - 1, 16), self.miss_skip_max)
@@ -274,7 +301,11 @@ class PoseTracker:
         self.misses = 0
         self.wait = 0
         if self.single_person:
-            self.followed, self.lost = self._person_roi(r), 0
+            self.followed, self.lost, self.run = self._person_roi(r), 0, self.run + 1
+            grow = self.established or self.run > 1  # the largest crop of the current run, kept once established
+            self.max_size = max(self.max_size, self.followed.size) if grow else self.followed.size
+            # a person tracked for half a second (at least 3 frames) is the main actor from then on
+            self.established = self.established or self.run >= max(3, round(0.5 * self.fps))
         self.roi = self._next_roi(r, image_rgb.shape)
         pts = r.image[:33, :2]
         x0, y0 = pts.min(axis=0)
