@@ -8,6 +8,12 @@ and the per-frame image / world landmarks, presence and validity are compared: s
 leave them bit for bit as they were.
 
     python bench/video_identity.py [--ref main] [--target-fps 0] [--videos a.mp4,b.avi] [--labelled]
+
+``--options-vs k=v,...`` compares instead, within this checkout, the shipped VideoOptions with
+those overrides (e.g. ``single_person=false``), at the product's sampling (30 fps), through the
+bench pose cache (--cache), on the same videos and (``--rendered``) the rendered ones:
+
+    python bench/video_identity.py --options-vs single_person=false --labelled --rendered
 """
 
 from __future__ import annotations
@@ -43,6 +49,34 @@ def dump(videos, target_fps: float, out: str) -> None:
     np.savez(out, **arrays)
 
 
+def options_vs(videos, spec: str, cache) -> int:
+    """The shipped VideoOptions against `spec`'s overrides ('k=v,k=v'), video by video."""
+    from dataclasses import fields
+
+    from _common import cache_dir, cached_video_poses
+    from mocap_retrieval.transforms.video import VideoOptions, VideoPoseEstimator
+
+    types = {f.name: type(getattr(VideoOptions(), f.name)) for f in fields(VideoOptions)}
+    kw = {}
+    for item in filter(None, spec.split(",")):
+        k, _, v = item.partition("=")
+        if k not in types:
+            sys.exit(f"--options-vs: {k!r} is not a VideoOptions field")
+        kw[k] = (v.lower() in ("1", "true", "yes")) if types[k] is bool else types[k](v)
+    cache = cache_dir(cache)
+    shipped = VideoPoseEstimator()
+    other = VideoPoseEstimator(model=shipped.model, options=VideoOptions(**kw))
+    changed = []
+    for v in videos:
+        a, _ = cached_video_poses(shipped, v, cache)
+        b, _ = cached_video_poses(other, v, cache)
+        if not all(np.array_equal(getattr(a, f), getattr(b, f), equal_nan=True) for f in FIELDS):
+            changed.append(f"{Path(v).name} (valid frames {int(a.valid.sum())} shipped / {int(b.valid.sum())} {spec})")
+    print(f"poses, shipped options vs {spec}: {len(videos)} videos, {len(changed)} different" +
+          "".join(f"\n  {c}" for c in changed))
+    return 0
+
+
 def main(argv=None) -> int:
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     from _common import default_shared
@@ -53,6 +87,9 @@ def main(argv=None) -> int:
     ap.add_argument("--target-fps", type=float, default=0.0, help="sampling (0: every source frame; 30: the product's)")
     ap.add_argument("--videos", default=None, help="comma-separated manifest paths (default: all)")
     ap.add_argument("--labelled", action="store_true", help="also the videos of real_labelled/ (KTH, HMDB)")
+    ap.add_argument("--options-vs", default=None, help="VideoOptions overrides compared with the shipped options")
+    ap.add_argument("--rendered", action="store_true", help="with --options-vs: also data/video/rendered/*.mp4")
+    ap.add_argument("--cache", default=None, help="with --options-vs: the bench pose cache")
     args = ap.parse_args(argv)
     real = Path(args.shared) / "data/video"
     rows = []
@@ -63,6 +100,10 @@ def main(argv=None) -> int:
         want = {v.strip() for v in args.videos.split(",")}
         rows = [r for r in rows if r in want]
     videos = [str(real / (r if r.startswith("real_labelled/") else f"real/{r}")) for r in rows]
+    if args.options_vs:
+        if args.rendered:
+            videos += [str(p) for p in sorted((real / "rendered").glob("*.mp4"))]
+        return options_vs(videos, args.options_vs, args.cache)
     with tempfile.TemporaryDirectory(prefix="mocap-video-identity-") as tmp:
         tree = Path(tmp) / "pkg" / "mocap_retrieval"
         tree.mkdir(parents=True)

@@ -20,22 +20,27 @@ every frame (the former behaviour). The frames the schedule waits on are not eve
 pixels (`looks_at_next`; the estimator then asks the stream to only grab them).
 
 Several people: the main actor is followed, and only them (`single_person`, default on).
-  * choosing: at the first acquisition, the person the clip is about is taken to be the one
-    nearest the camera, i.e. the LARGEST confirmed person: up to `max_candidates` HOG boxes
-    (best SVM score first) each go through the landmark model, those whose presence score
-    passes are people, and the one with the largest tracking crop (2.5 x the alignment-point
-    distance, a body-size measure that does not shrink when the person bends) wins; a candidate
-    whose crop is the same person as the best-scoring box's (centres within a quarter of a crop,
-    sizes within 25 %) does not displace it. Not "present longest" (that needs the future of
-    a stream) and not "most central" (a user steps aside, a bystander walks through the middle).
-  * keeping: a tracked pose that jumps (`consistent`: hip centre moved more than half a crop in
-    one frame, or the crop grew / shrank over 1.5x) is another person the crop slid onto, and
-    tracking counts as lost on that frame;
-  * re-acquiring: after a loss only a person consistent with the last tracked pose is taken:
-    crop size within 1.5x and hip centre within (0.5 + 1.0 / s lost) crop sides, at most one
-    side, of where they were last seen (HOG boxes are pre-filtered by the same rule, nearest
-    first; the full-frame crop's answer is tested likewise). Anyone else leaves the frames as
-    gaps: the followed person's segment ends there instead of switching to someone else.
+  * choosing: while no one is established, an acquisition takes the former rule's person (the
+    HOG box overlapping the last tracked person's most, else the best-scoring box, else the
+    full-frame crop), unless another of the best `max_candidates` HOG boxes holds a LARGER
+    person, distinct from it (landmark boxes not overlapping, neither hip centre inside the
+    other's box): the one nearest the camera is taken to be the one the clip is about. Not
+    "present longest" (that needs the future of a stream), not "most central" (a user steps
+    aside, a bystander walks through the middle). Size = the tracking crop's side (2.5 x the
+    alignment-point distance).
+  * established: a person tracked for 0.5 s (at least 3 frames) is the main actor from then on
+    (before that, a first crop on part of a person may still converge, its size changing
+    several-fold within a few frames);
+  * keeping: a tracked pose of the established person that jumps (`consistent` with 0 frames
+    lost fails: hip centre moved over half a crop side in one frame, or a crop size outside the
+    range below) is someone else the crop slid onto: tracking counts as lost on that frame;
+  * re-acquiring: after a loss only a person consistent with the followed one is taken: crop
+    size within 1.5x of the sizes they were seen at (their last crop to their largest: someone
+    lying down or bending shrinks the crop, standing up restores it), hip centre within
+    (0.5 + 1.0 / s lost) of their last crop's side, at most one side, of where they were last
+    seen (HOG boxes are pre-filtered by the same rule, nearest first; the full-frame crop's
+    answer is tested likewise). Anyone else leaves the frames as gaps: the followed person's
+    segment ends there instead of switching to someone else.
   `single_person=False` is the former rule: the highest-scoring box first, on re-acquisition the
   box overlapping the last tracked person's most, with no consistency test.
 """
