@@ -25,6 +25,23 @@ def mocap_dir(shared_dir) -> Path:
     return shared_dir / "data" / "mocap"
 
 
+@pytest.fixture(scope="session")
+def landmark_model_path(shared_dir) -> Path:
+    """The BlazePose full landmark model of ../shared/models (skips when it is absent)."""
+    path = shared_dir / "models" / "blazepose" / "pose_landmark_full.onnx"
+    if not path.is_file():
+        pytest.skip(f"BlazePose model not found at {path}")
+    return path
+
+
+@pytest.fixture(scope="session")
+def landmark_model(landmark_model_path):
+    """The landmark model loaded once for the session (its ONNX session is read-only)."""
+    from mocap_retrieval.transforms.video import VideoPoseEstimator
+
+    return VideoPoseEstimator(landmark_model_path).model
+
+
 def random_walk_clip(frames=120, joints=15, seed=0, scale=0.01) -> np.ndarray:
     rng = np.random.default_rng(seed)
     return np.cumsum(rng.normal(size=(frames, joints, 3)) * scale, axis=0).astype(np.float32)

@@ -36,11 +36,8 @@ def real_dir(shared_dir):
 
 
 @pytest.fixture(scope="module")
-def estimator(shared_dir):
-    model = shared_dir / "models" / "blazepose" / "pose_landmark_full.onnx"
-    if not model.is_file():
-        pytest.skip(f"BlazePose model not found at {model}")
-    return VideoPoseEstimator(model)
+def estimator(landmark_model_path):
+    return VideoPoseEstimator(landmark_model_path)
 
 
 def write_video(path, frames, fps=10.0, fourcc="MJPG"):

@@ -31,14 +31,6 @@ def test_consistency_gate_size_and_distance_growing_with_time_lost():
 
 
 @pytest.fixture(scope="module")
-def model(shared_dir):
-    path = shared_dir / "models" / "blazepose" / "pose_landmark_full.onnx"
-    if not path.is_file():
-        pytest.skip(f"BlazePose model not found at {path}")
-    return VideoPoseEstimator(path).model
-
-
-@pytest.fixture(scope="module")
 def squat_frames(shared_dir):
     path = shared_dir / "data" / "video" / "real" / "tfjs_pose_squats.mp4"
     if not path.is_file():
@@ -68,12 +60,12 @@ def _hip_x(fp):
     return float(fp.image[[23, 24], 0].mean())
 
 
-def test_two_people_the_larger_is_followed_and_never_switched_to_the_other(model, squat_frames):
+def test_two_people_the_larger_is_followed_and_never_switched_to_the_other(landmark_model, squat_frames):
     absent = set(range(10, 20))
     frames = _two_people(squat_frames, 26, absent)
     poses = {}
     for rule in (True, False):
-        tr = PoseTracker(model, fps=5.0, single_person=rule)
+        tr = PoseTracker(landmark_model, fps=5.0, single_person=rule)
         poses[rule] = [tr.step(f) for f in frames]
     new, old = poses[True], poses[False]
     assert all(new[k] is not None and _hip_x(new[k]) < 400 for k in range(10))  # A from the first frame
@@ -84,7 +76,7 @@ def test_two_people_the_larger_is_followed_and_never_switched_to_the_other(model
     assert any(old[k] is not None and _hip_x(old[k]) > 900 for k in absent)
 
 
-def test_sports2d_demo_stays_on_the_first_person(model, shared_dir):
+def test_sports2d_demo_stays_on_the_first_person(landmark_model, shared_dir):
     """The sports2d demo: a man on a roof from the first frame (arms, a back flip at ~frame 165),
     a woman walking through the lower half from ~frame 50. The former rule switched to the
     walker after the flip (frame 169); the main-actor rule keeps the man and leaves the rest
@@ -93,8 +85,8 @@ def test_sports2d_demo_stays_on_the_first_person(model, shared_dir):
     if not path.is_file():
         pytest.skip(f"{path} not found")
     opts = dict(first_frames=185, early_stop=False)
-    new = VideoPoseEstimator(model=model, options=VideoOptions(**opts)).poses_from_video(path)
-    old = VideoPoseEstimator(model=model, options=VideoOptions(single_person=False, **opts)).poses_from_video(path)
+    new = VideoPoseEstimator(model=landmark_model, options=VideoOptions(**opts)).poses_from_video(path)
+    old = VideoPoseEstimator(model=landmark_model, options=VideoOptions(single_person=False, **opts)).poses_from_video(path)
     hip_y = lambda vp: vp.image[vp.valid][:, [23, 24], 1].mean(axis=1)  # noqa: E731
     assert new.valid[:150].all() and (hip_y(new) < 500).all()  # the roof (the walker's hips are at y ~740)
     assert (hip_y(old) > 600).sum() >= 10  # the former rule's switch

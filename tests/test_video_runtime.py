@@ -4,20 +4,11 @@ graph, bit for bit."""
 from __future__ import annotations
 
 import numpy as np
-import pytest
 
 from mocap_retrieval.transforms.video.pose import INPUT, LandmarkModel
 from mocap_retrieval.transforms.video.runtime import _fields, onnx_session, prune_onnx
 
 OUTPUTS = ["Identity", "Identity_1", "Identity_3", "Identity_4"]
-
-
-@pytest.fixture(scope="module")
-def model_path(shared_dir):
-    p = shared_dir / "models" / "blazepose" / "pose_landmark_full.onnx"
-    if not p.is_file():
-        pytest.skip(f"BlazePose model not found at {p}")
-    return p
 
 
 def _graph_counts(model: bytes) -> dict:
@@ -28,9 +19,9 @@ def _graph_counts(model: bytes) -> dict:
     return counts
 
 
-def test_pruned_landmark_model_gives_the_same_outputs(model_path):
-    whole = onnx_session(model_path)
-    cut = onnx_session(model_path, outputs=OUTPUTS)
+def test_pruned_landmark_model_gives_the_same_outputs(landmark_model_path):
+    whole = onnx_session(landmark_model_path)
+    cut = onnx_session(landmark_model_path, outputs=OUTPUTS)
     assert [o.name for o in whole.get_outputs()] == ["Identity", "Identity_1", "Identity_2", "Identity_3", "Identity_4"]
     assert [o.name for o in cut.get_outputs()] == OUTPUTS
     rng = np.random.default_rng(0)
@@ -38,14 +29,14 @@ def test_pruned_landmark_model_gives_the_same_outputs(model_path):
         x = rng.random((1, INPUT, INPUT, 3), dtype=np.float32)
         for a, b in zip(whole.run(OUTPUTS, {"input_1": x}), cut.run(OUTPUTS, {"input_1": x})):
             np.testing.assert_array_equal(a, b)
-    raw = model_path.read_bytes()
+    raw = landmark_model_path.read_bytes()
     before, after = _graph_counts(raw), _graph_counts(prune_onnx(raw, OUTPUTS))
     assert after[1] < before[1] and after[12] == 4 and before[12] == 5  # fewer nodes, one output less
     # the shipped model class uses the cut graph
-    assert [o.name for o in LandmarkModel(model_path).session.get_outputs()] == OUTPUTS
+    assert [o.name for o in LandmarkModel(landmark_model_path).session.get_outputs()] == OUTPUTS
 
 
-def test_prune_leaves_a_model_whole_when_nothing_is_dropped_or_an_output_is_missing(model_path):
-    raw = model_path.read_bytes()
+def test_prune_leaves_a_model_whole_when_nothing_is_dropped_or_an_output_is_missing(landmark_model_path):
+    raw = landmark_model_path.read_bytes()
     assert prune_onnx(raw, OUTPUTS + ["Identity_2"]) is raw
     assert prune_onnx(raw, ["Identity", "no_such_output"]) is raw

@@ -10,14 +10,6 @@ from mocap_retrieval.transforms.video import VideoOptions, VideoPoseEstimator
 from mocap_retrieval.transforms.video.track import PoseTracker
 
 
-@pytest.fixture(scope="module")
-def model(shared_dir):
-    path = shared_dir / "models" / "blazepose" / "pose_landmark_full.onnx"
-    if not path.is_file():
-        pytest.skip(f"BlazePose model not found at {path}")
-    return VideoPoseEstimator(path).model
-
-
 def _nobody(path, frames=48, size=(320, 240)):
     import cv2
 
@@ -42,11 +34,11 @@ class _Nobody:
         return np.zeros((0, 4)), np.zeros(0)
 
 
-def test_schedule_backs_off_after_misses_and_zero_keeps_every_frame(model):
+def test_schedule_backs_off_after_misses_and_zero_keeps_every_frame(landmark_model):
     img = np.full((64, 64, 3), 128, np.uint8)
     for skip_max, expected in ((0, 40), (15, None)):
         det = _Nobody()
-        tr = PoseTracker(model, det, full_frame_fallback=False, miss_skip_max=skip_max)
+        tr = PoseTracker(landmark_model, det, full_frame_fallback=False, miss_skip_max=skip_max)
         out = [tr.step(img) for _ in range(40)]
         assert all(o is None for o in out)
         if expected is not None:
@@ -55,11 +47,11 @@ def test_schedule_backs_off_after_misses_and_zero_keeps_every_frame(model):
             assert det.calls == 6 and tr.skipped == 34
 
 
-def test_no_person_video_same_error_fewer_detections(model, tmp_path):
+def test_no_person_video_same_error_fewer_detections(landmark_model, tmp_path):
     p = tmp_path / "nobody.mp4"
     _nobody(p)
-    old = VideoPoseEstimator(model=model, options=VideoOptions(miss_skip_max=0, early_stop=False))
-    new = VideoPoseEstimator(model=model)
+    old = VideoPoseEstimator(model=landmark_model, options=VideoOptions(miss_skip_max=0, early_stop=False))
+    new = VideoPoseEstimator(model=landmark_model)
     a, b = old.poses_from_video(p), new.poses_from_video(p)
     assert a.detections == 48 and len(a.valid) == 48
     assert b.detections < 16 and len(b.valid) < 48  # (the full-frame model may see a 'person' in noise)
@@ -72,26 +64,26 @@ def test_no_person_video_same_error_fewer_detections(model, tmp_path):
     assert kinds[0] == kinds[1] == "no_motion"
 
 
-def test_person_video_landmarks_unchanged(model, shared_dir):
+def test_person_video_landmarks_unchanged(landmark_model, shared_dir):
     path = shared_dir / "data" / "video" / "real" / "tfjs_pose_squats.mp4"
     if not path.is_file():
         pytest.skip(f"{path} not found")
     opts = dict(first_frames=30)
-    a = VideoPoseEstimator(model=model, options=VideoOptions(miss_skip_max=0, early_stop=False, **opts)).poses_from_video(path)
-    b = VideoPoseEstimator(model=model, options=VideoOptions(**opts)).poses_from_video(path)
+    a = VideoPoseEstimator(model=landmark_model, options=VideoOptions(miss_skip_max=0, early_stop=False, **opts)).poses_from_video(path)
+    b = VideoPoseEstimator(model=landmark_model, options=VideoOptions(**opts)).poses_from_video(path)
     np.testing.assert_array_equal(a.valid, b.valid)
     np.testing.assert_array_equal(a.image[a.valid], b.image[b.valid])
 
 
-def test_a_runner_entering_the_frame_is_tracked_back_to_where_it_came_in(model, shared_dir):
+def test_a_runner_entering_the_frame_is_tracked_back_to_where_it_came_in(landmark_model, shared_dir):
     """KTH jogging: the runner enters during the detection back-off; tracking back from the
     first acquisition recovers the frames before it, and the clip passes the 50 % rule that it
     failed without (44 % of its frames)."""
     path = shared_dir / "data" / "video" / "real_labelled" / "kth_person01_jogging_d1_seq4.avi"
     if not path.is_file():
         pytest.skip(f"{path} not found")
-    off = VideoPoseEstimator(model=model, options=VideoOptions(track_back_frames=0))
-    on = VideoPoseEstimator(model=model)
+    off = VideoPoseEstimator(model=landmark_model, options=VideoOptions(track_back_frames=0))
+    on = VideoPoseEstimator(model=landmark_model)
     assert on.options.track_back_frames > 0
     a, b = off.poses_from_video(path), on.poses_from_video(path)
     assert len(a.valid) == len(b.valid)
@@ -109,8 +101,8 @@ def test_a_runner_entering_the_frame_is_tracked_back_to_where_it_came_in(model, 
     assert m.positions.shape[0] >= 0.5 * len(b.valid)  # (the first frames, half inside the image, are dropped)
 
 
-def test_track_back_without_a_tracked_person_finds_nothing(model):
-    tr = PoseTracker(model, _Nobody(), full_frame_fallback=False)
+def test_track_back_without_a_tracked_person_finds_nothing(landmark_model):
+    tr = PoseTracker(landmark_model, _Nobody(), full_frame_fallback=False)
     img = np.full((64, 64, 3), 128, np.uint8)
     assert tr.step(img) is None
     assert tr.track_back([img, img]) == [None, None]
