@@ -67,6 +67,17 @@ def build_clips(base: list[dict], n: int, seed=0) -> list[dict]:
     return out
 
 
+def _median_query_seconds(scorer, queries, clock, **kw) -> float:
+    """Median per query of the learned metric's distances plus the job's complete ascending order."""
+    times = []
+    for q in queries:
+        t = clock()
+        d = scorer.distances(q, **kw)
+        np.lexsort((np.arange(d.size), d))
+        times.append(clock() - t)
+    return float(np.median(times))
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--sizes", default="1000,10000,100000")
@@ -172,47 +183,20 @@ def main(argv=None):
             if cname == "default" and metric is not None:
                 # the query job's path with the metric: MetricScorer (clips embedded once, not
                 # timed) + the same complete ascending order the job takes
-                from mocap_retrieval.transforms.metric import MetricScorer
+                from mocap_retrieval.transforms.metric import VIDEO_EXPANSION, VIDEO_FUSION_WEIGHT, MetricScorer
 
                 scorer = MetricScorer(metric, index, cfg)
                 scorer.distances(queries[0], fuse=1.0)  # warm-up, and the calibration factor computed once
-                lm = []
-                for q in queries:
-                    t = clock()
-                    d = scorer.distances(q)
-                    np.lexsort((np.arange(d.size), d))
-                    lm.append(clock() - t)
-                r = dict(n=n, config="default + learned metric", fast_ms=1e3 * float(np.median(lm)),
-                         naive_ms=r["naive_ms"], extrapolated=r["extrapolated"], naive_sub=sub, build_s=build_s)
-                results.append(r)
-                print(f"  N={n:>6d} default + learned metric {r['fast_ms']:9.2f} ms/query", flush=True)
-                # a video query of a person seen small: the metric plus the default distance
-                # (metric.VIDEO_FUSION_WEIGHT, the query job's rule for such queries)
-                from mocap_retrieval.transforms.metric import VIDEO_FUSION_WEIGHT
-
-                lf = []
-                for q in queries:
-                    t = clock()
-                    d = scorer.distances(q, fuse=VIDEO_FUSION_WEIGHT)
-                    np.lexsort((np.arange(d.size), d))
-                    lf.append(clock() - t)
-                r = dict(r, config="default + learned metric, small-person video rule", fast_ms=1e3 * float(np.median(lf)))
-                results.append(r)
-                print(f"  N={n:>6d} default + learned metric, small-person video rule {r['fast_ms']:9.2f} ms/query",
-                      flush=True)
-                # another video query: expanded by its nearest reference clips first (metric.VIDEO_EXPANSION)
-                from mocap_retrieval.transforms.metric import VIDEO_EXPANSION
-
-                le = []
-                for q in queries:
-                    t = clock()
-                    d = scorer.distances(q, expand=VIDEO_EXPANSION)
-                    np.lexsort((np.arange(d.size), d))
-                    le.append(clock() - t)
-                r = dict(r, config="default + learned metric, video query expansion", fast_ms=1e3 * float(np.median(le)))
-                results.append(r)
-                print(f"  N={n:>6d} default + learned metric, video query expansion {r['fast_ms']:9.2f} ms/query",
-                      flush=True)
+                # the plain metric (MoCap queries); a video query of a person seen small: the metric
+                # plus the default distance (metric.VIDEO_FUSION_WEIGHT); another video query:
+                # expanded by its nearest reference clips first (metric.VIDEO_EXPANSION)
+                base = dict(n=n, naive_ms=r["naive_ms"], extrapolated=r["extrapolated"], naive_sub=sub, build_s=build_s)
+                for label, kw in (("default + learned metric", {}),
+                                  ("default + learned metric, small-person video rule", {"fuse": VIDEO_FUSION_WEIGHT}),
+                                  ("default + learned metric, video query expansion", {"expand": VIDEO_EXPANSION})):
+                    r = dict(base, config=label, fast_ms=1e3 * _median_query_seconds(scorer, queries, clock, **kw))
+                    results.append(r)
+                    print(f"  N={n:>6d} {label} {r['fast_ms']:9.2f} ms/query", flush=True)
         del index, clips
     print("\n| N clips | config | compiled (RetrievalIndex + rank) ms/query | numpy path ms/query | compiled vs numpy | naive loop (signature_distance per clip) ms/query |")
     print("|---|---|---|---|---|---|")
