@@ -171,7 +171,7 @@ def run_evaluate(job: QueryJob, pipeline_options: PipelineOptions | None = None)
     metrics["index"] = job.index
     metrics["exclusions"] = {"exclude_self": job.exclude_self, "exclude_same_performer": job.exclude_same_performer}
     metrics["query_errors"] = summary["errors"]
-    from mocap_retrieval.transforms.metric import leak_warning, leaky_queries
+    from mocap_retrieval.transforms.metrics import leak_warning, leaky_queries
 
     used_metric = job.metric == "auto" and table.metric is not None
     leaky = leaky_queries(queries, [r["source_path"] for r in index if r["label"]]) if used_metric else []

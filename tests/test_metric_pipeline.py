@@ -198,7 +198,7 @@ def test_evaluate_warns_when_the_queries_fitted_the_metric(dirs, tmp_path, capsy
 
 
 def test_leaky_queries_match_normalised_paths(tmp_path):
-    from mocap_retrieval.transforms.metric import leak_warning, leaky_queries
+    from mocap_retrieval.transforms.metrics import leak_warning, leaky_queries
 
     a = str(tmp_path / "a.bvh")
     assert leaky_queries([str(tmp_path / "x" / ".." / "a.bvh"), str(tmp_path / "b.bvh")], [a]) == \

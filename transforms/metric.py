@@ -71,8 +71,6 @@ __all__ = [
     "degraded_noise_pairs",
     "VIDEO_FUSION_WEIGHT",
     "VIDEO_EXPANSION",
-    "leaky_queries",
-    "leak_warning",
 ]
 
 METRIC_FORMAT_VERSION = "mocap-metric/2"  # /2: the optional reference embeddings (query expansion)
@@ -692,28 +690,3 @@ def degraded_noise_pairs(x: np.ndarray, paths: Sequence[str | None], noise, read
     if len(deg) < 2:
         return None, info
     return (np.stack(clean), np.stack(deg)), info
-
-
-def _path_key(p: str) -> str:
-    import os
-
-    p = str(p)
-    return p if "://" in p else os.path.normpath(os.path.abspath(p))
-
-
-def leaky_queries(query_paths: Sequence[str], labelled_index_paths: Sequence[str]) -> list[str]:
-    """The queries that are themselves labelled clips of the index (same path, normalised for
-    local files): with a learned metric their labels helped fit it, so an evaluation on them is
-    optimistic (the benches refit the metric without the query's fold instead)."""
-    labelled = {_path_key(p) for p in labelled_index_paths}
-    return [q for q in query_paths if _path_key(q) in labelled]
-
-
-def leak_warning(n_leaky: int, n_queries: int) -> str | None:
-    """The one-line warning `evaluate` prints when queries are labelled index clips and the
-    index's learned metric ranks them (None when there is nothing to warn about)."""
-    if not n_leaky:
-        return None
-    return (f"warning: {n_leaky} of {n_queries} evaluated queries are labelled clips of the index, whose learned "
-            "metric was fitted on their labels: the metrics are optimistic; evaluate clips the index was built "
-            "without, or use --metric none")

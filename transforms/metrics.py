@@ -30,6 +30,7 @@ and listed in `excluded_queries` with the reason.
 from __future__ import annotations
 
 import math
+import os
 from collections import Counter, defaultdict
 from typing import Any, Collection, Mapping, Sequence
 
@@ -45,6 +46,8 @@ __all__ = [
     "own_source_share",
     "evaluate_rankings",
     "mean_ap_matrix",
+    "leaky_queries",
+    "leak_warning",
 ]
 
 METRICS_FORMAT_VERSION = "mocap-metrics/1"
@@ -292,3 +295,29 @@ def evaluate_rankings(
                           for e in per_query],
         }
     return out
+
+
+# Queries that helped fit the index's learned metric (transforms/metric.py): evaluating on them leaks labels
+
+
+def _path_key(p: str) -> str:
+    p = str(p)
+    return p if "://" in p else os.path.normpath(os.path.abspath(p))
+
+
+def leaky_queries(query_paths: Sequence[str], labelled_index_paths: Sequence[str]) -> list[str]:
+    """The queries that are themselves labelled clips of the index (same path, normalised for
+    local files): with a learned metric their labels helped fit it, so an evaluation on them is
+    optimistic (the benches refit the metric without the query's fold instead)."""
+    labelled = {_path_key(p) for p in labelled_index_paths}
+    return [q for q in query_paths if _path_key(q) in labelled]
+
+
+def leak_warning(n_leaky: int, n_queries: int) -> str | None:
+    """The one-line warning `evaluate` prints when queries are labelled index clips and the
+    index's learned metric ranks them (None when there is nothing to warn about)."""
+    if not n_leaky:
+        return None
+    return (f"warning: {n_leaky} of {n_queries} evaluated queries are labelled clips of the index, whose learned "
+            "metric was fitted on their labels: the metrics are optimistic; evaluate clips the index was built "
+            "without, or use --metric none")
