@@ -200,6 +200,18 @@ def test_query_expansion_pulls_a_displaced_query_to_its_class_and_is_stored():
     np.testing.assert_array_equal(back.expand(e, k), got)
 
 
+def test_an_expanded_query_is_computed_once_per_metric():
+    """Every shard a worker scores expands the same video query: the metric remembers the
+    expansion (same values, read-only), per k and per query."""
+    x, y, _ = synthetic(n_classes=4, per_class=10, seed=3)
+    m = M.fit_metric(x, y, pca_dims=30)
+    e = m.embed_matrix(x[:1])[0]
+    first = m.expand(e, 3)
+    assert m.expand(e.copy(), 3) is first and not first.flags.writeable
+    assert m.expand(e, 5) is not first
+    np.testing.assert_array_equal(M.metric_from_bytes(M.metric_bytes(m)).expand(e, 3), first)
+
+
 def test_a_version_1_metric_file_without_reference_still_reads():
     x, y, _ = synthetic(n_classes=3, per_class=6)
     m = M.fit_metric(x, y, pca_dims=8)

@@ -103,6 +103,7 @@ VIDEO_FUSION_WEIGHT = 2.0
 # development data (bench/video_metric_dev.py --expand: rendered fold bd vs the whole index 0.753
 # -> 0.796; expanding small-person queries too: real half A 10 -> 6 of 16); 0 turns it off.
 VIDEO_EXPANSION = 10
+_EXPANSION_CACHE = 4096  # expanded queries remembered per metric (per worker)
 MAX_REFERENCE = 10_000  # at most this many reference embeddings are stored (evenly spaced rows)
 
 
@@ -163,6 +164,9 @@ class Metric:
             self.reference = np.asarray(self.reference, dtype=np.float32)
             if self.reference.ndim != 2 or self.reference.shape[1] != self.dims or not np.isfinite(self.reference).all():
                 raise MetricError("metric reference embeddings have a wrong shape or non-finite values")
+        # query -> its expansion: every shard a worker scores ranks the same video query, and the
+        # reference search (up to MAX_REFERENCE rows) would otherwise run once per shard
+        self._expansions: dict = {}
 
     @property
     def dims(self) -> int:
@@ -194,11 +198,20 @@ class Metric:
         embeddings (ties by reference order), renormalised; e itself without a reference or k <= 0."""
         if k <= 0 or self.reference is None or self.reference.shape[0] == 0:
             return e
+        key = (k, np.asarray(e, np.float32).tobytes())
+        hit = self._expansions.get(key)
+        if hit is not None:
+            return hit
         d = self.distances(e, self.reference)
         nn = np.argsort(d, kind="stable")[:k]
         y = np.asarray(e, np.float64) + self.reference[nn].astype(np.float64).mean(axis=0)
         n = np.linalg.norm(y)
-        return (y / n).astype(np.float32) if n > 0 else e
+        out = (y / n).astype(np.float32) if n > 0 else np.array(e, np.float32)
+        out.flags.writeable = False  # shared by every shard's ranking of this query
+        if len(self._expansions) >= _EXPANSION_CACHE:
+            self._expansions.clear()
+        self._expansions[key] = out
+        return out
 
     @staticmethod
     def distances(query: np.ndarray, embedded: np.ndarray) -> np.ndarray:
