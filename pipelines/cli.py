@@ -82,7 +82,22 @@ class _Parser(_BeamArgumentParser):
         kwargs.setdefault("allow_abbrev", False)
         super().__init__(*args, **kwargs)
 
+    def parse_known_args(self, args=None, namespace=None):
+        self._seen_args = list(sys.argv[1:] if args is None else args)
+        return super().parse_known_args(args, namespace)
+
     def error(self, message):
+        if message.startswith("the following arguments are required"):
+            # a misspelt required option (--ouput) is reported as the option it meant to be, not as a missing one
+            known = {o for a in self._actions for o in a.option_strings}
+            missing = [m.strip() for m in message.split(":", 1)[1].split(",")]
+            for arg in getattr(self, "_seen_args", ()):
+                name = arg.split("=", 1)[0]
+                if name.startswith("--") and name not in known:
+                    close = difflib.get_close_matches(name, missing, n=1)
+                    if close:
+                        message = f"unknown option {name}; did you mean {close[0]}?"
+                        break
         self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 

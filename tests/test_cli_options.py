@@ -62,6 +62,18 @@ def test_unknown_option_is_an_error_before_any_work(tmp_path, capsys):
     assert not (tmp_path / "out").exists()
 
 
+def test_misspelt_required_option_is_named_not_reported_missing(tmp_path, capsys):
+    for spelling in (["--ouput", str(tmp_path / "out")], [f"--ouput={tmp_path / 'out'}"]):
+        rc = main(["index", "--input", str(tmp_path / "*.npy"), *spelling])
+        err = capsys.readouterr().err
+        assert rc == 2 and "unknown option --ouput; did you mean --output?" in err and "required" not in err, err
+    # a truly missing option is still reported as missing, Beam options beside it are not blamed
+    rc = main(["index", "--input", str(tmp_path / "*.npy"), "--runner", "DirectRunner"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "the following arguments are required: --output" in err, err
+    assert not (tmp_path / "out").exists()
+
+
 def test_top_k_with_underscore_is_applied(tmp_path, capsys):
     d = tmp_path / "clips"
     d.mkdir()
