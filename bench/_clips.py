@@ -15,7 +15,6 @@ import os
 import pickle
 from pathlib import Path
 
-import numpy as np
 
 
 def _digest(*parts) -> str:

@@ -97,7 +97,6 @@ def cached_video_poses(est, path, cache: Path):
 
 def cached_motion(path, cache: Path):
     """`read_motion(path)` cached as npz (positions, fps, names, root, up axis)."""
-    from mocap_retrieval.transforms.motion import Motion
     from mocap_retrieval.transforms.readers import read_motion
 
     key = _digest(_file_key(path), "motion/1")

@@ -30,13 +30,12 @@ import posixpath
 import signal
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import apache_beam as beam
 from apache_beam.io.filesystems import FileSystems
 from apache_beam.options.pipeline_options import PipelineOptions, StandardOptions
 
-from mocap_retrieval.transforms.motion import Limits
 from mocap_retrieval.transforms.streaming import (
     COMMITTING, CommitWindows, GcsNotificationEvents, IndexFileEvents, PollFileSnapshots, SnapshotsToEvents,
     committed_stats, list_files, snapshot_events,
