@@ -10,7 +10,8 @@ bench measures the travel speed in body heights per second (transforms/locomotio
    where the camera is still: transforms/video/camera.py), per clip with the camera's verdict;
 3. with --rendered, the rendered HDM05 videos of travelling classes (jog, sneak, jump) beside
    the speed of the MoCap clip each was rendered from (their camera translates with the pelvis
-   over a static backdrop: see ../shared/tools/render_mocap_video.py);
+   over a static backdrop: see ../shared/tools/render_mocap_video.py); for 2. and 3. also an
+   exploratory camera cue (`stance_foot_speed`, not in the product);
 
 and then ranks the real development half A (never half B: nothing is chosen on it) with a term
 added to the distances of a query whose speed is known, against the clips whose speed is known:
@@ -69,6 +70,22 @@ def video_speed_of(est, path, cache):
     return video_speed(vp.image, vp.valid, vp.fps, frames)
 
 
+def stance_foot_speed(vp) -> float:
+    """Exploratory camera cue, not in the product: the 20th percentile over frames of the slower
+    foot's image speed (mean of ankle, heel and toe; 0.1 s windows), body heights per second. A
+    planted foot is still in the image of a still camera, and moves with a following one."""
+    from mocap_retrieval.transforms.locomotion import person_height
+
+    img = np.asarray(vp.image, np.float64)[..., :2]
+    h = person_height(vp.image, vp.valid)
+    feet = np.stack([img[:, [27, 29, 31]].mean(axis=1), img[:, [28, 30, 32]].mean(axis=1)], axis=1)
+    feet[~np.asarray(vp.valid, bool)] = np.nan
+    w = max(1, int(round(0.1 * vp.fps)))
+    v = np.linalg.norm(feet[w:] - feet[:-w], axis=2) / (w / vp.fps) / max(h, 1e-9)
+    ok = np.isfinite(v).all(axis=1)
+    return float(np.percentile(v[ok].min(axis=1), 20)) if ok.any() and h > 0 else float("nan")
+
+
 def _fmt(s) -> str:
     return "unknown" if s is None or not np.isfinite(s) else f"{s:.2f}"
 
@@ -110,13 +127,14 @@ def main(argv=None) -> int:
     classes = set(r["label"] for r in rows)
     queries, _ = rvq.real_queries(shared, classes)
     print("\n2. real labelled videos: camera verdict (background shift, body heights/s) and speed")
-    print("| half | class | video | camera | speed | why unknown |\n|---|---|---|---|---|---|")
+    print("| half | class | video | camera | speed | why unknown | stance foot |\n|---|---|---|---|---|---|---|")
     vs = {}
     for q in queries:
         s, why, cam = video_speed_of(est, q["path"], cache)
         vs[q["name"]] = s
+        vp, _ = cached_video_poses(est, q["path"], cache)
         print(f"| {q['half']} | {q['label']} | {q['name']} | {cam.verdict} ({_fmt(cam.speed)}, {cam.pairs} pairs) | "
-              f"{_fmt(s)} | {why} |")
+              f"{_fmt(s)} | {why} | {_fmt(stance_foot_speed(vp))} |")
 
     if args.rendered:
         import csv
@@ -125,7 +143,7 @@ def main(argv=None) -> int:
         row_of = {r["path"]: i for i, r in enumerate(rows)}
         print("\n3. rendered videos of travelling classes: camera verdict, speed of the video's image track "
               "(without the camera check) and of the MoCap clip it was rendered from")
-        print("| video | camera | image track | MoCap clip |\n|---|---|---|---|")
+        print("| video | camera | image track | MoCap clip | stance foot |\n|---|---|---|---|---|")
         from mocap_retrieval.transforms.locomotion import image_track_speed
 
         with open(root / "manifest.csv", newline="") as f:
@@ -137,7 +155,8 @@ def main(argv=None) -> int:
             raw, _ = image_track_speed(vp.image, vp.valid, vp.fps)
             src = r["source_clip"].replace("../../mocap/", "")
             mocap = cs[row_of[src]] if src in row_of else np.nan
-            print(f"| {r['path']} | {cam.verdict} ({_fmt(cam.speed)}) | {_fmt(raw)} | {_fmt(mocap)} |")
+            print(f"| {r['path']} | {cam.verdict} ({_fmt(cam.speed)}) | {_fmt(raw)} | {_fmt(mocap)} | "
+                  f"{_fmt(stance_foot_speed(vp))} |")
 
     print("\n4. the speed term on the real development half A (half B is not ranked here: nothing is chosen on it)")
     rvq.FUSE[0] = VIDEO_FUSION_WEIGHT
