@@ -286,10 +286,13 @@ def nested_fit(sigs, planes, data: Data, idx, cfg, grid, rounds):
 
 
 def run_final(data: Data, nested: bool, grid, rounds, log=print, full=False, mirror=False, paper=True,
-              use_metric=True, noise=None, only=None):
+              use_metric=True, noise=None, only=None, speed_terms=()):
     """mirror: also the default config with `mirror` toggled (RetrievalConfig.mirror), with
     DEFAULT_WEIGHTS and with the SAME nested weights per fold as the shipped setting (the weight
-    fit itself scores without mirror); paper=False skips the paper config."""
+    fit itself scores without mirror); paper=False skips the paper config. speed_terms: (e, w)
+    pairs: the learned metric + noise term with w x |log(s_q + e) - log(s_c + e)| added where
+    both clips' locomotion speeds are known (transforms/locomotion.py; measured, not shipped:
+    bench/real_video_speed.py)."""
     from mocap_retrieval.transforms.retrieval import DEFAULT_WEIGHTS, RETRIEVAL_CONFIGS
     from mocap_retrieval.transforms.signature import Signature
 
@@ -318,6 +321,15 @@ def run_final(data: Data, nested: bool, grid, rounds, log=print, full=False, mir
         variants = variants[1:]
     if mirror:
         variants[-1:-1] = [(tag, "DEFAULT_WEIGHTS", toggled), (tag, "nested fit (same W)", "nested-toggled")]
+    speeds = None
+    if speed_terms and noise is not None and use_metric:
+        from real_video_speed import index_speeds
+
+        speeds = index_speeds(data.shared, data.cache, data.rows)
+        at = next(i for i, v in enumerate(variants) if v[2] == "metric+noise") + 1
+        variants[at:at] = [(f"learned + noise + speed e {e:g} w {w:g}", "nested metric fit", ("speed", e, w))
+                           for e, w in speed_terms]
+    noise_d: dict = {}  # (protocol, fold) -> the metric + noise distances, shared by the speed rows
     fitted: dict = {}  # (protocol, fold) -> nested weights, shared by both mirror settings
     table = []
     for proto, folds_fn, pooled in (("(a) P1 HDM05 LOAO", folds_p1, False), ("(b) P2 cross-source LOPO", folds_p2, True)):
@@ -328,7 +340,7 @@ def run_final(data: Data, nested: bool, grid, rounds, log=print, full=False, mir
                 continue
             if cfg == "metric+noise" and (not use_metric or noise is None):
                 continue
-            if only is not None and cfg not in only:
+            if only is not None and cfg not in only and not isinstance(cfg, tuple):
                 continue
             if cfg == "metric" and not use_metric:
                 continue
@@ -341,8 +353,15 @@ def run_final(data: Data, nested: bool, grid, rounds, log=print, full=False, mir
                 fr, fo = FoldResult(), FoldResult()
                 if cfg == "metric":
                     d = metric_fold_distances(data, q, idx)
-                elif cfg == "metric+noise":
-                    d = metric_fold_distances(data, q, idx, noise=noise)
+                elif cfg == "metric+noise" or isinstance(cfg, tuple):
+                    if (proto, g) not in noise_d:
+                        noise_d[(proto, g)] = metric_fold_distances(data, q, idx, noise=noise)
+                    d = noise_d[(proto, g)]
+                    if isinstance(cfg, tuple):
+                        _, e, w = cfg
+                        sq, sc = speeds[q], speeds[idx]
+                        term = w * np.abs(np.log(sq[:, None] + e) - np.log(sc[None, :] + e))
+                        d = d + np.where(np.isfinite(term), term, 0.0)  # unknown speed: no term
                 elif isinstance(cfg, str):
                     use = toggled if cfg == "nested-toggled" else default
                     if (proto, g) not in fitted:
@@ -546,6 +565,9 @@ def main(argv=None):
                     help="also the metric with the index job's degraded-view noise term (metric.DEFAULT_NOISE)")
     ap.add_argument("--noise-weight", type=float, default=None, help="with --noise: that weight instead")
     ap.add_argument("--noise-only", action="store_true", help="with --noise: only the noise-term rows")
+    ap.add_argument("--speed-terms", default="",
+                    help="with --noise: also the metric + noise term with a locomotion-speed term, comma-separated "
+                         "e:w pairs (e.g. 0.3:0.5,1:1; bench/real_video_speed.py; not shipped)")
     ap.add_argument("--metric-dev", action="store_true",
                     help="the development-half grid that fixed the metric's hyper-parameters (split A only)")
     args = ap.parse_args(argv)
@@ -571,7 +593,8 @@ def main(argv=None):
     else:
         table = run_final(data, not args.no_nested, DEFAULT_GRID, args.rounds, full=args.full, mirror=args.mirror,
                           paper=not args.no_paper, use_metric=not args.no_metric, noise=_noise(args),
-                          only=("metric+noise",) if args.noise_only else None)
+                          only=("metric+noise",) if args.noise_only else None,
+                          speed_terms=[tuple(float(v) for v in it.split(":")) for it in filter(None, args.speed_terms.split(","))])
         print_table(table)
     print(f"\ntotal {time.perf_counter() - t:.0f} s")
 
