@@ -181,6 +181,32 @@ def test_canonical_distance_compiled_equals_numpy(monkeypatch):
 
 
 @needs_numba
+@pytest.mark.parametrize("layout", ["registered", "canonical"])
+def test_distances_of_some_clips_equal_those_of_a_copy(monkeypatch, layout):
+    """distances(..., clips=) (a shortlist read in place) gives bit for bit the values of the
+    same clips packed as a copy, on both paths, with the histogram term and the mirror."""
+    from mocap_retrieval.transforms.distance import PackedSignatures, distances, feature_scale
+
+    rng = np.random.default_rng(11)
+    rows = (lambda: 120) if layout == "canonical" else (lambda: int(rng.integers(1, 40)))
+    clips = [_random_sig(rng, rows(), layout=layout, dup_s=True) for _ in range(80)]
+    packed = PackedSignatures.from_signatures(clips)
+    w = rng.choice([0.0, 0.5, 1.0, 2.0], size=22)
+    kw = dict(weights=w, scale=feature_scale(packed))
+    kws = [dict(kw, window=7), dict(kw, window=2, histogram=False)] if layout == "registered" else \
+        [dict(kw, window=0, histogram=False, registration=False), dict(kw, histogram=True, registration=False, mirror=True)]
+    for some in (np.array([3]), np.sort(rng.choice(80, 17, replace=False)), np.arange(80)):
+        for q in (_random_sig(rng, rows(), layout=layout), clips[int(some[0])]):
+            for k in kws:
+                a, b = _both(lambda: (distances(q, packed, clips=some, **k), distances(q, packed.subset(some), **k)),
+                             monkeypatch)
+                for got, copy in (a, b):
+                    assert got.shape == (some.size,)
+                    np.testing.assert_array_equal(got, copy)
+                _same_ranking(a[1], b[0])
+
+
+@needs_numba
 def test_float32_precision_keeps_the_numpy_path(monkeypatch):
     from mocap_retrieval.transforms.distance import PackedSignatures
 

@@ -96,6 +96,40 @@ def test_small_shortlist_keeps_exact_distances(loaded):
             assert has[picked].sum() == 3 and (~has[picked]).sum() == 3
 
 
+@pytest.mark.parametrize("kernels", ["numba", "numpy"])
+@pytest.mark.parametrize("config", ["default", "paper"])
+def test_shortlist_distances_equal_those_of_the_subset_index(loaded, monkeypatch, config, kernels):
+    """Exact distances on a shortlist, scored in place (shortlist_distances), equal bit for bit
+    those of the shortlist copied into its own index (subset_index), for queries with and
+    without the primary signature and with exclusions."""
+    from mocap_retrieval.transforms import _kernels
+    from mocap_retrieval.transforms.retrieval import clip_distances
+    from mocap_retrieval.transforms.shortlist import shortlist_distances, subset_index
+
+    if kernels == "numba" and not _kernels.available():
+        pytest.skip("numba is not installed: only the numpy path exists")
+    monkeypatch.setenv(_kernels.ENV, kernels)
+    _, _, stored, queries = loaded
+    index = stored.index
+    keep = np.ones(index.n, dtype=bool)
+    keep[1::5] = False
+    checked = 0
+    for q in queries:
+        for sigs in (q.signatures, dict(q.signatures, canonical=None)):
+            try:
+                picked = shortlist(sigs, index, stored.coarse, config, 3, keep, min_per_group=3)
+            except ValueError:
+                continue
+            assert 0 < picked.size < index.n
+            want = np.full(index.n, np.inf)
+            want[picked] = clip_distances(sigs, subset_index(index, picked), config)
+            got = shortlist_distances(sigs, index, config, picked)
+            np.testing.assert_array_equal(got, want)
+            assert np.isfinite(got[picked]).all() and np.isinf(np.delete(got, picked)).all()
+            checked += 1
+    assert checked >= len(queries)
+
+
 def _run(index_dir, out, **kw):
     job = QueryJob(index=str(index_dir / "index"), queries=[str(index_dir / "clips" / "*")], output=str(out), **kw)
     run_query(job)

@@ -2,8 +2,8 @@
 
     enabled() -> bool          # the compiled path is used (numba importable and not switched off)
     pair_statistics(p, vel, acc, pairs) -> [P, 21]       (signature.py: _pair_statistics)
-    registered_costs(qw, qs, q_rank, q_run, xw, s, offsets, x_rank, x_run, window) -> (m1, m2)
-    canonical_l1(qw, xw3) -> [N]                          (distance.py: _canonical_core)
+    registered_costs(qw, qs, q_rank, q_run, xw, s, offsets, x_rank, x_run, window[, clips]) -> (m1, m2)
+    canonical_l1(qw, xw3[, clips]) -> [N]                 (distance.py: _canonical_core)
     parse_decimals(data) -> [n] float64 or None           (readers/bvh.py: _parse_chunk)
     bvh_forward_kinematics(values, parents, ...) -> [F, J, 3]   (readers/bvh.py: _fk_compiled)
 
@@ -341,17 +341,20 @@ if _numba is not None:
                 src += np.uint64(1)
 
     @_jit
-    def _registered_lanes_nb(qw, qs, q_rank, q_run, xw, s, offsets, x_rank, x_run, w, m1, m2):  # pragma: no cover
-        # (m1, m2) of distance._registered_core: for each clip, each query row's minimal cost
-        # over its window of clip rows (direction 1), each clip row's over its window of query
-        # rows (direction 2). The other side's rows are transposed (query: once; clip: per
-        # clip) so that one row is compared with 16 consecutive rows at once (_lanes16); the
-        # windows come from one forward walk per direction (_dir_windows).
+    def _registered_lanes_nb(qw, qs, q_rank, q_run, xw, s, offsets, x_rank, x_run, w, clips, m1, m2):  # pragma: no cover
+        # (m1, m2) of distance._registered_core: for each clip (of `clips`, indices into
+        # offsets; m1[i], m2[i] belong to clips[i]), each query row's minimal cost over its
+        # window of clip rows (direction 1), each clip row's over its window of query rows
+        # (direction 2). The other side's rows are transposed (query: once; clip: per clip) so
+        # that one row is compared with 16 consecutive rows at once (_lanes16); the windows
+        # come from one forward walk per direction (_dir_windows). A clip's values do not
+        # depend on which other clips are scored (a shortlist reads the shard's rows in place).
         P = qw.shape[0]
         L = qw.shape[1]
-        n = offsets.shape[0] - 1
+        n = clips.shape[0]
         max_r = 1
-        for k in range(n):
+        for i in range(n):
+            k = clips[i]
             max_r = max(max_r, offsets[k + 1] - offsets[k])
         pad = 16 * ((2 * w + 16) // 16)  # a window's last block may run past the last row
         sx = max_r + pad
@@ -366,15 +369,16 @@ if _numba is not None:
         hi1 = np.empty(P, dtype=np.int64)
         lo2 = np.empty(max_r, dtype=np.int64)
         hi2 = np.empty(max_r, dtype=np.int64)
-        for k in range(n):
+        for i in range(n):
+            k = clips[i]
             off = offsets[k]
             end = offsets[k + 1]
             R = end - off
             _transpose_rows(xw, off, R, xt, sx)
             _dir_windows(qs, q_rank, q_run, s, x_rank, x_run, off, end, w, lo1, hi1)
             _dir_windows(s[off:end], x_rank[off:end], x_run[off:end], qs, q_rank, q_run, 0, P, w, lo2, hi2)
-            m1[k] = _windows_sum(xt, sx, lo1, hi1, P, qw, 0, out) / P
-            m2[k] = _windows_sum(qt, sq, lo2, hi2, R, xw, off, out) / R
+            m1[i] = _windows_sum(xt, sx, lo1, hi1, P, qw, 0, out) / P
+            m2[i] = _windows_sum(qt, sq, lo2, hi2, R, xw, off, out) / R
         return m1, m2
 
     _POW10 = np.array([10.0 ** k for k in range(23)])  # exact doubles: 10^0 .. 10^22
@@ -525,6 +529,19 @@ if _numba is not None:
             out[k] = acc
         return out
 
+    @_jit_sum
+    def _canonical_rows_nb(q, x, clips, out):  # pragma: no cover - compiled
+        # _canonical_nb for the rows clips[i] of x only (out[i]), read in place: the same
+        # inner loop, so the same value per row as _canonical_nb on a copy of those rows
+        M = q.shape[0]
+        for i in range(clips.shape[0]):
+            k = clips[i]
+            acc = 0.0
+            for m in range(M):
+                acc += abs(x[k, m] - q[m])
+            out[i] = acc
+        return out
+
 
 def pair_statistics(p: np.ndarray, vel: np.ndarray, acc: np.ndarray, pairs: np.ndarray) -> np.ndarray:
     """[P, 21] statistics (see signature._pair_statistics) from float32 [3, J, F] arrays."""
@@ -556,15 +573,17 @@ def _slp_compile(dispatcher, args) -> None:
             _nconfig.SLP_VECTORIZE = old
 
 
-def registered_costs(qw, qs, q_rank, q_run, xw, s, offsets, x_rank, x_run, window: int):
-    """(m1 [N], m2 [N]) of distance._registered_core (want_args=False) for float64 rows."""
-    n = offsets.shape[0] - 1
+def registered_costs(qw, qs, q_rank, q_run, xw, s, offsets, x_rank, x_run, window: int, clips=None):
+    """(m1, m2) of distance._registered_core (want_args=False) for float64 rows: [N] for every
+    clip, or [len(clips)] for the clips (indices into offsets) in `clips`."""
+    clips = np.arange(offsets.shape[0] - 1, dtype=np.int64) if clips is None else np.ascontiguousarray(clips, dtype=np.int64)
+    n = clips.shape[0]
     f64 = np.float64
     args = (np.ascontiguousarray(qw, dtype=f64), np.ascontiguousarray(qs, dtype=f64),
             np.ascontiguousarray(q_rank, dtype=np.int64), np.ascontiguousarray(q_run, dtype=np.int64),
             np.ascontiguousarray(xw, dtype=f64), np.ascontiguousarray(s, dtype=f64),
             np.ascontiguousarray(offsets, dtype=np.int64), np.ascontiguousarray(x_rank, dtype=np.int64),
-            np.ascontiguousarray(x_run, dtype=np.int64), int(window), np.empty(n), np.empty(n))
+            np.ascontiguousarray(x_run, dtype=np.int64), int(window), clips, np.empty(n), np.empty(n))
     _slp_compile(_registered_lanes_nb, args)
     return _registered_lanes_nb(*args)
 
@@ -589,7 +608,12 @@ def bvh_forward_kinematics(values, parents, offsets, pos_cols, rot_slot, n_axes,
                       np.ascontiguousarray(sin, dtype=np.float64), out)
 
 
-def canonical_l1(q: np.ndarray, x: np.ndarray) -> np.ndarray:
-    """sum_m |x[k, m] - q[m]| for every k (float64 [N])."""
-    out = np.empty(x.shape[0])
-    return _canonical_nb(np.ascontiguousarray(q, dtype=np.float64), np.ascontiguousarray(x, dtype=np.float64), out)
+def canonical_l1(q: np.ndarray, x: np.ndarray, clips=None) -> np.ndarray:
+    """sum_m |x[k, m] - q[m]| for every k (float64 [N]), or for k in `clips` ([len(clips)],
+    the rows read in place, the same values as on a copy of them)."""
+    q = np.ascontiguousarray(q, dtype=np.float64)
+    x = np.ascontiguousarray(x, dtype=np.float64)
+    if clips is None:
+        return _canonical_nb(q, x, np.empty(x.shape[0]))
+    clips = np.ascontiguousarray(clips, dtype=np.int64)
+    return _canonical_rows_nb(q, x, clips, np.empty(clips.shape[0]))

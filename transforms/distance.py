@@ -413,8 +413,8 @@ def _tie_position(first: np.ndarray, stop: np.ndarray, rank: np.ndarray, run: np
     return first + ((2 * rank + 1) * (stop - first)) // (2 * run)
 
 
-def _registered_core(qw, qs, packed: PackedSignatures, xw, window: int, want_args: bool):
-    """Both registration directions for all clips.
+def _registered_core(qw, qs, packed: PackedSignatures, xw, window: int, want_args: bool, clips=None):
+    """Both registration directions for all clips (or, compiled path only, the clips in `clips`).
 
     Returns (m1 [N] mean over query rows of the minimal cost, m2 [N] mean over clip rows, and if
     want_args: c1 [P, N] global clip row chosen for each query row, c2 [R] query row chosen for
@@ -433,8 +433,10 @@ def _registered_core(qw, qs, packed: PackedSignatures, xw, window: int, want_arg
         x_rank, x_run = packed._runs()
         m1, m2 = _kernels.registered_costs(qw, qs, np.arange(P) - q_first_row,
                                            np.searchsorted(qs, qs, side="right") - q_first_row,
-                                           xw, s_all, offsets, x_rank, x_run, w)
+                                           xw, s_all, offsets, x_rank, x_run, w, clips)
         return m1, m2, None, None
+    if clips is not None:
+        raise ValueError("clips: compiled float64 path only (distances() scores a copy otherwise)")
     keys = packed._keys()
     qkeys = _float_keys(qs.astype(np.float32))
     width = 2 * w + 1
@@ -484,19 +486,20 @@ def _registered_core(qw, qs, packed: PackedSignatures, xw, window: int, want_arg
     return m1, m2, c1, c2
 
 
-def _canonical_core(qw, packed: PackedSignatures, xw) -> np.ndarray:
+def _canonical_core(qw, packed: PackedSignatures, xw, clips=None) -> np.ndarray:
     P = qw.shape[0]
     if packed.sizes[0] != P:
         raise ValueError(f"registration=False needs equal row counts: query {P}, index {int(packed.sizes[0])}")
     n = packed.n
-    out = np.empty(n)
     if qw.shape[1] == 0:
-        out[:] = 0.0
-        return out
+        return np.zeros(n if clips is None else len(clips))
+    out = np.empty(n)
     x3 = xw.reshape(n, P * qw.shape[1])
     q = qw.reshape(-1)
     if q.dtype == np.float64 and x3.dtype == np.float64 and _kernels.enabled():
-        return _kernels.canonical_l1(q, x3) * (2.0 / P)  # compiled: one pass, no temporaries
+        return _kernels.canonical_l1(q, x3, clips) * (2.0 / P)  # compiled: one pass, no temporaries
+    if clips is not None:
+        raise ValueError("clips: compiled float64 path only (distances() scores a copy otherwise)")
     for a, b in _chunks(n, q.size):
         out[a:b] = np.abs(x3[a:b] - q).sum(axis=1, dtype=np.float64)
     return out * (2.0 / P)
@@ -558,15 +561,26 @@ def distances(
     registration: bool = True,
     precision: str = "float64",
     mirror: bool = False,
+    clips: np.ndarray | None = None,
 ) -> np.ndarray:
     """D(query, clip k) for every clip of `packed`, float64 [N]. See the module docstring.
 
     precision: "float64" (default) or "float32" for the per-row costs (sums stay float64);
     float32 is about twice as fast on the registered path, relative error ~1e-6.
     mirror: canonical layout (registration=False) only: min over the query and its left/right
-    mirror (ignored for registered signatures, and where `mirror_permutation` is None)."""
+    mirror (ignored for registered signatures, and where `mirror_permutation` is None).
+    clips: positions in `packed` (e.g. a coarse shortlist): D for those only, [len(clips)],
+    exactly the values of `distances(query, packed.subset(clips), ...)`. The compiled float64
+    path reads their rows in place from the packed set's cached weighted rows (no per-query
+    copy of the rows and their weighting: the allocations of a copy were most of a shortlisted
+    query's time); otherwise such a copy is scored."""
     w, sigma, active, mult, w_hist = _split_weights(weights, scale, histogram)
     dtype = check_precision(precision)
+    if clips is not None:
+        clips = np.asarray(clips, dtype=np.int64).reshape(-1)
+        if dtype != np.float64 or not _kernels.enabled():
+            return distances(query, packed.subset(clips), weights=weights, scale=scale, window=window,
+                             histogram=histogram, registration=registration, precision=precision, mirror=mirror)
     qw, qs = _query_arrays(query, active, mult, dtype)
     xw = packed._weighted(active, mult, dtype)
     if registration:
@@ -574,22 +588,22 @@ def distances(
             raise ValueError("registration needs the registered layout (rows in ascending s)")
         if np.any(np.diff(qs) < 0):
             raise ValueError("registration needs the query's rows in ascending s")
-        m1, m2, _, _ = _registered_core(qw, qs, packed, xw, window, want_args=False)
+        m1, m2, _, _ = _registered_core(qw, qs, packed, xw, window, want_args=False, clips=clips)
         d = m1 + m2
     else:
-        d = _canonical_core(qw, packed, xw)
+        d = _canonical_core(qw, packed, xw, clips)
         perm = mirror_permutation(query) if mirror else None
         if perm is not None:
-            np.minimum(d, _canonical_core(qw[perm], packed, xw), out=d)
+            np.minimum(d, _canonical_core(qw[perm], packed, xw, clips), out=d)
     if w_hist > 0:
-        d = d + w_hist * _hist_term(query, packed)
+        d = d + w_hist * _hist_term(query, packed, clips)
     return d
 
 
-def _hist_term(query: Signature, packed: PackedSignatures) -> np.ndarray:
+def _hist_term(query: Signature, packed: PackedSignatures, clips=None) -> np.ndarray:
     if packed.histograms is None:
         raise ValueError("the packed signatures have no (consistent) histograms")
-    return histogram_distance(query.histogram, packed.histograms)
+    return histogram_distance(query.histogram, packed.histograms if clips is None else packed.histograms[clips])
 
 
 def feature_distances(

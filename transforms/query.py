@@ -153,16 +153,14 @@ def rank_candidates(stored, q: Query, config, k: int | None, exclude_self: bool,
             expand=VIDEO_EXPANSION if getattr(q, "video", False) and not small else 0)
     elif shortlist is not None and shortlist > 0:
         from .shortlist import shortlist as coarse_shortlist
-        from .shortlist import subset_index
+        from .shortlist import shortlist_distances
 
         picked = coarse_shortlist(q.signatures, stored.index, stored.coarse, config, int(shortlist), keep,
                                   min_per_group=k if k is not None else int(shortlist))
         if picked.size >= np.count_nonzero(keep):  # every candidate is in: score them as exact search does
             d = clip_distances(q.signatures, stored.index, config)
         else:  # (the same distances, up to the last bit: the batched arithmetic depends on the batch)
-            d = np.full(len(stored), np.inf)
-            if picked.size:
-                d[picked] = clip_distances(q.signatures, subset_index(stored.index, picked), config)
+            d = shortlist_distances(q.signatures, stored.index, config, picked) if picked.size else np.full(len(stored), np.inf)
     else:
         d = clip_distances(q.signatures, stored.index, config)
     keep &= np.isfinite(d)

@@ -16,11 +16,11 @@ import numpy as np
 
 from ..schemas.signatures import coarse_bins
 from .coarse import coarse_segment
-from .distance import histogram_distance
+from .distance import distances, histogram_distance
 from .retrieval import RetrievalIndex, scoring_groups
 from .signature import Signature
 
-__all__ = ["CoarseIndex", "shortlist", "subset_index"]
+__all__ = ["CoarseIndex", "shortlist", "shortlist_distances", "subset_index"]
 
 
 def _query_segment(sig: Signature, config: str) -> np.ndarray:
@@ -115,6 +115,29 @@ def shortlist(query_signatures: Mapping[str, object], index, coarse: CoarseIndex
                              None if g.whole else g.rows)
         picked.append(g.members[g.rows[_smallest(d, share)]])
     return np.unique(np.concatenate(picked)) if picked else np.zeros(0, np.int64)
+
+
+def shortlist_distances(query_signatures: Mapping[str, object], index, config, positions: np.ndarray) -> np.ndarray:
+    """Exact distances of the clips at `positions` (ascending; e.g. a `shortlist`), float64
+    [index.n], +inf elsewhere and where no signature pair is comparable: the values of
+    `retrieval.clip_distances` on `subset_index(index, positions)`, scored in place (each
+    group's clips are `distance.distances(..., clips=...)` of the index's own packed set, whose
+    weighted rows are cached once per index, not copied per query).
+
+    Args:
+      query_signatures: {config: Signature or None} of the query.
+      index: the RetrievalIndex (a whole table or one shard).
+      config: retrieval configuration (name or RetrievalConfig).
+      positions: index positions to score (ascending, unique)."""
+    chosen = np.zeros(index.n, dtype=bool)
+    chosen[np.asarray(positions, dtype=np.int64)] = True
+    out = np.full(index.n, np.inf)
+    # the groups of the subset index are those of the whole index restricted to `positions`
+    for g in scoring_groups(query_signatures, index, config, chosen):
+        d = distances(g.query, index.packed[g.config], scale=index.scales[g.config],
+                      clips=None if g.whole else g.rows, **g.kwargs)
+        out[g.positions] = d if g.factor == 1.0 else g.factor * d
+    return out
 
 
 def subset_index(index, positions: np.ndarray):
