@@ -74,7 +74,7 @@ def _traced_score_fn(trace_dir: str, profile: bool = False):
             return super().process(unit, queries)
 
         def _score(self, spec, batch, queries):
-            t0, c0 = time.time(), time.process_time()
+            t0, r0 = time.time(), resource.getrusage(resource.RUSAGE_THREAD)
             prof = None
             done = getattr(self, "_profiled", 0)
             if profile and done < 2:  # the process's first two units, profiled
@@ -86,8 +86,10 @@ def _traced_score_fn(trace_dir: str, profile: bool = False):
             if prof is not None:
                 prof.disable()
                 prof.dump_stats(os.path.join(trace_dir, f"unit-{done + 1}-{os.getpid()}.prof"))
+            r1 = resource.getrusage(resource.RUSAGE_THREAD)  # this thread's: not the runner's gRPC threads
+            user, system = r1.ru_utime - r0.ru_utime, r1.ru_stime - r0.ru_stime
             with open(os.path.join(trace_dir, f"worker-{os.getpid()}.txt"), "a") as f:
-                f.write(f"{t0:.3f} {time.time():.3f} {time.process_time() - c0:.3f} {spec.start} {batch} {len(out)}\n")
+                f.write(f"{t0:.3f} {time.time():.3f} {user + system:.3f} {spec.start} {batch} {len(out)} {system:.3f}\n")
             yield from out
 
     return _Traced
@@ -107,9 +109,9 @@ def _print_trace(trace_dir: str, t_start: float, t_end: float) -> None:
         if units:
             print(f"    {name}: {len(units)} units, {got}first starts at +{units[0][0] - t_start:.1f} s, last ends at "
                   f"+{max(u[1] for u in units) - t_start:.1f} s (pipeline done at +{t_end - t_start:.1f} s), "
-                  f"scoring CPU {sum(u[2] for u in units):.1f} s", flush=True)
-            print("      units (shard start row/batch: CPU s, queries): " + ", ".join(
-                f"{int(u[3])}/{int(u[4])}: {u[2]:.1f} s, {int(u[5])}" for u in units), flush=True)
+                  f"scoring CPU {sum(u[2] for u in units):.1f} s (of it system {sum(u[6] for u in units):.1f} s)", flush=True)
+            print("      units (shard start row/batch: CPU s (system), queries): " + ", ".join(
+                f"{int(u[3])}/{int(u[4])}: {u[2]:.1f} s ({u[6]:.1f}), {int(u[5])}" for u in units), flush=True)
 
 
 def _print_unit_profiles(trace_dir: str, top: int = 6) -> None:
@@ -126,6 +128,35 @@ def _print_unit_profiles(trace_dir: str, top: int = 6) -> None:
         diff = sorted(((a.get(k, 0) - b.get(k, 0), k) for k in set(a) | set(b)), reverse=True)[:top]
         print(f"    {os.path.basename(first)[7:-5]}: first unit minus second, self seconds: "
               + ", ".join(f"{k} +{d:.2f}" for d, k in diff), flush=True)
+
+
+_WARM = r"""
+import pickle, sys
+from mocap_retrieval.transforms.query import rank_candidates
+from mocap_retrieval.transforms.store import StoredIndex, read_shard, shard_specs
+path, qpath, K = sys.argv[1], sys.argv[2], int(sys.argv[3])
+with open(sys.argv[4], "rb") as f:
+    norm = pickle.load(f)
+with open(qpath, "rb") as f:
+    queries = pickle.load(f)[:3]
+stored = StoredIndex(read_shard(shard_specs([path], 2 * K)[0], configs=["canonical", "generic"]), norm)
+for q in queries:
+    rank_candidates(stored, q, "default", 10, False, False, K, None)
+"""
+
+
+def warm_kernel_cache(path, qpath, norm, K) -> float:
+    """Fills numba's on-disk cache in a separate process (the first run after an install or an
+    edit of _kernels.py compiles for seconds, inside whichever timed run comes first; a nightly
+    job finds the cache filled): a few queries ranked against a small shard. Wall seconds."""
+    import subprocess
+
+    npath = qpath + ".normalization"
+    with open(npath, "wb") as f:
+        pickle.dump(norm, f)
+    t = time.perf_counter()
+    subprocess.run([sys.executable, "-c", _WARM, path, qpath, str(K), npath], check=True, capture_output=True)
+    return time.perf_counter() - t
 
 
 def run(path, qpath, n_queries, norm, shard_size, K, workers, batches, out, trace_dir=None, profile=False):
@@ -205,6 +236,8 @@ def main(argv=None) -> int:
         with open(qpath, "wb") as f:
             pickle.dump(qs, f)
         n_shards = len(shard_specs([path], shard_size))
+        print(f"numba cache filled in a separate process ({warm_kernel_cache(path, qpath, norm, DEFAULT_SHORTLIST):.1f} s)",
+              flush=True)
         print(f"{args.queries} queries x {args.clips} clips, {n_shards} shards of <= {shard_size}, K = {DEFAULT_SHORTLIST}; "
               f"wall seconds, best of {args.repeats}", flush=True)
         empty = {}

@@ -130,6 +130,30 @@ def test_shortlist_distances_equal_those_of_the_subset_index(loaded, monkeypatch
     assert checked >= len(queries)
 
 
+def test_a_stored_signature_with_nan_is_left_out_of_its_configuration(loaded):
+    """A table row whose features hold NaN (an older table) is no member of that configuration;
+    every other clip packs exactly as before (the packing keeps one flat copy when all rows are
+    valid and filters otherwise: both give the same arrays)."""
+    import pyarrow as pa
+
+    table, norm, stored, _ = loaded
+    col = table.column("generic_features")
+    values = col.to_pylist()
+    bad = 2
+    values[bad] = [float("nan")] + values[bad][1:]
+    broken = StoredIndex(table.set_column(table.column_names.index("generic_features"), "generic_features",
+                                          pa.array(values, type=col.type)), norm)
+    ids = list(stored.clip_ids)
+    bad_id = table.column("clip_id")[bad].as_py()
+    a, b = stored.index, broken.index
+    assert bad_id in [ids[i] for i in a.members["generic"]] and b.members["generic"].size == a.members["generic"].size - 1
+    assert [ids[i] for i in b.members["generic"]] == [ids[i] for i in a.members["generic"] if ids[i] != bad_id]
+    keep = np.flatnonzero(np.array([ids[i] != bad_id for i in a.members["generic"]]))
+    np.testing.assert_array_equal(b.packed["generic"].features, a.packed["generic"].subset(keep).features)
+    np.testing.assert_array_equal(b.packed["generic"].offsets, a.packed["generic"].subset(keep).offsets)
+    np.testing.assert_array_equal(b.packed["canonical"].features, a.packed["canonical"].features)
+
+
 def _run(index_dir, out, **kw):
     job = QueryJob(index=str(index_dir / "index"), queries=[str(index_dir / "clips" / "*")], output=str(out), **kw)
     run_query(job)

@@ -584,8 +584,16 @@ def registered_costs(qw, qs, q_rank, q_run, xw, s, offsets, x_rank, x_run, windo
             np.ascontiguousarray(xw, dtype=f64), np.ascontiguousarray(s, dtype=f64),
             np.ascontiguousarray(offsets, dtype=np.int64), np.ascontiguousarray(x_rank, dtype=np.int64),
             np.ascontiguousarray(x_run, dtype=np.int64), int(window), clips, np.empty(n), np.empty(n))
-    _slp_compile(_registered_lanes_nb, args)
+    # numba's typeof of the 13 arguments (to look the signature up) cost ~0.3 ms, a tenth of a
+    # shortlisted query: this cheap key remembers what _slp_compile has already seen
+    key = tuple((a.dtype.str, a.ndim, a.flags.writeable) if isinstance(a, np.ndarray) else type(a) for a in args)
+    if key not in _REGISTERED_SEEN:
+        _slp_compile(_registered_lanes_nb, args)
+        _REGISTERED_SEEN.add(key)
     return _registered_lanes_nb(*args)
+
+
+_REGISTERED_SEEN: set = set()
 
 
 def parse_decimals(data: bytes) -> np.ndarray | None:

@@ -295,8 +295,15 @@ class PackedSignatures:
             for k in [k for k in list(self._cache) if isinstance(k, tuple) and k[0] == "w"]:
                 self._cache.pop(k, None)  # keep one weighting: an index serves one configuration at a time
             # C order: features[:, active] comes out column-major, which made every per-clip
-            # reshape / row access of the scoring a strided copy
-            hit = np.ascontiguousarray((self.features[:, active].astype(np.float64) * mult).astype(dtype, copy=False))
+            # reshape / row access of the scoring a strided copy. Filled a block of rows at a
+            # time: the whole-array temporaries (a float32 and a float64 copy, 2.5x the result)
+            # were fresh memory for every shard, slow on a VM (first touch) and contended
+            # between workers; the same elementwise products, so the same values.
+            hit = np.empty((self.features.shape[0], active.size), dtype=dtype)
+            step = 1 << 14
+            for a in range(0, hit.shape[0], step):
+                b = min(hit.shape[0], a + step)
+                hit[a:b] = (self.features[a:b, active].astype(np.float64) * mult).astype(dtype, copy=False)
             self._cache[key] = hit
         return hit
 

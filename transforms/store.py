@@ -139,21 +139,25 @@ def _packed(table: pa.Table, config: str) -> tuple[PackedSignatures | None, np.n
         return None, np.zeros(0, np.int64)
     rows_col = table.column(f"{config}_rows")
     valid = pc.is_valid(rows_col).to_numpy(zero_copy_only=False).copy()
-    feat_col = table.column(f"{config}_features").combine_chunks()
-    if len(feat_col):
-        flat = pc.list_flatten(feat_col).to_numpy(zero_copy_only=False)
-        bad = ~np.isfinite(flat)
-        if bad.any():  # a row of an older table with NaN/inf: left out of this config, never in every distance
-            rows_bad = np.unique(pc.list_parent_indices(feat_col).to_numpy(zero_copy_only=False)[bad])
-            valid[rows_bad] = False
-            log.warning("%d %s signature(s) with non-finite values left out (re-run index --incremental)", rows_bad.size, config)
+    feat_col = table.column(f"{config}_features")
+    # (one flattened copy of the features, kept when every row is valid: each copy of a shard's
+    # features is fresh memory, slow on a VM and contended between workers)
+    flat = pc.list_flatten(feat_col).to_numpy(zero_copy_only=False) if len(feat_col) else np.zeros(0, np.float32)
+    if not np.isfinite(flat).all():  # a row of an older table with NaN/inf: left out of this config, never in every distance
+        combined = feat_col.combine_chunks()
+        rows_bad = np.unique(pc.list_parent_indices(combined).to_numpy(zero_copy_only=False)[~np.isfinite(flat)])
+        valid[rows_bad] = False
+        log.warning("%d %s signature(s) with non-finite values left out (re-run index --incremental)", rows_bad.size, config)
     members = np.flatnonzero(valid).astype(np.int64)
     if members.size == 0:
         return None, members
-    sub = table.select([f"{config}_rows", f"{config}_features", f"{config}_histogram"]).filter(pa.array(valid))
+    sub = table.select([f"{config}_rows", f"{config}_features", f"{config}_histogram"])
+    if members.size < table.num_rows:
+        sub, flat = sub.filter(pa.array(valid)), None
     sizes = sub.column(f"{config}_rows").to_numpy(zero_copy_only=False).astype(np.int64)
-    feats = pc.list_flatten(sub.column(f"{config}_features")).to_numpy(zero_copy_only=False).astype(np.float32, copy=False)
-    feats = feats.reshape(-1, N_FEATURES)
+    if flat is None:
+        flat = pc.list_flatten(sub.column(f"{config}_features")).to_numpy(zero_copy_only=False)
+    feats = flat.astype(np.float32, copy=False).reshape(-1, N_FEATURES)
     offsets = np.zeros(sizes.size + 1, np.int64)
     np.cumsum(sizes, out=offsets[1:])
     hist_col = sub.column(f"{config}_histogram")
