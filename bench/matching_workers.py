@@ -26,7 +26,14 @@ started and the last one ended (seconds after the pipeline was started) and thei
 run's line); `--profile-units` adds, per process, the functions its first unit spends more
 self time in than its second (cProfile of both: what a worker process pays once).
 
+With `--contention SHARDS` the pipelines are not run: instead one process scores SHARDS shards
+against every query alone, then two such processes at once (the scoring calls the DoFn makes,
+no Beam), and a fresh process first-touches 256 MiB alone and two at once, with numpy's
+huge-page advice (madvise) on and off; user and system CPU seconds apart, --repeats times.
+Whether the same work costs more CPU when both vCPUs run it, and in user or in system time.
+
     python bench/matching_workers.py [--clips 10000] [--queries 200] [--batches 4] [--trace] [--cache DIR]
+    python bench/matching_workers.py --queries 1000 --contention 3 --repeats 2
 """
 
 from __future__ import annotations
@@ -61,12 +68,13 @@ def empty_pipeline(workers: int) -> float:
     return time.perf_counter() - t
 
 
-def _traced_score_fn(trace_dir: str, profile: bool = False):
+def _traced_score_fn(trace_dir: str, profile: bool = False, huge_pages: bool = False):
     """The query job's shard DoFn, writing one line per work unit (start, end, CPU seconds) to
     a file per worker process (made here so that it is pickled by value)."""
     from mocap_retrieval.transforms import query
 
     class _Traced(query._ScoreShardFn):
+        numpy_huge_pages = huge_pages
         def process(self, unit, queries):
             if not self._pending:  # when the bundle's first unit (with the side input) arrived
                 with open(os.path.join(trace_dir, f"arrive-{os.getpid()}.txt"), "a") as f:
@@ -159,7 +167,86 @@ def warm_kernel_cache(path, qpath, norm, K) -> float:
     return time.perf_counter() - t
 
 
-def run(path, qpath, n_queries, norm, shard_size, K, workers, batches, out, trace_dir=None, profile=False):
+_UNIT = r"""
+import os, pickle, resource, sys
+import numpy as np
+if sys.argv[5] == "off":  # numpy's madvise(MADV_HUGEPAGE) of large arrays
+    np._core.multiarray._set_madvise_hugepage(False)
+from mocap_retrieval.transforms.query import rank_candidates
+from mocap_retrieval.transforms.store import StoredIndex, read_shard, shard_specs
+path, qpath, shard_size, shards = sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4])
+with open(qpath, "rb") as f:
+    queries = pickle.load(f)
+with open(qpath + ".normalization", "rb") as f:
+    norm = pickle.load(f)
+r0 = resource.getrusage(resource.RUSAGE_SELF)
+for spec in shard_specs([path], shard_size)[:shards]:
+    stored = StoredIndex(read_shard(spec, configs=["canonical", "generic"]), norm)
+    for q in queries:
+        rank_candidates(stored, q, "default", 10, False, False, int(sys.argv[6]), None)
+    del stored
+r1 = resource.getrusage(resource.RUSAGE_SELF)
+print(r1.ru_utime - r0.ru_utime, r1.ru_stime - r0.ru_stime, r1.ru_minflt - r0.ru_minflt)
+"""
+
+_TOUCH = r"""
+import resource, sys
+import numpy as np
+if sys.argv[1] == "off":
+    np._core.multiarray._set_madvise_hugepage(False)
+r0 = resource.getrusage(resource.RUSAGE_SELF)
+x = np.ones(256 << 17)  # 256 MiB, touched for the first time by this process
+r1 = resource.getrusage(resource.RUSAGE_SELF)
+print(r1.ru_utime - r0.ru_utime, r1.ru_stime - r0.ru_stime, r1.ru_minflt - r0.ru_minflt)
+"""
+
+
+def _children(script: str, args: list[str], copies: int) -> list[tuple[float, float, int]]:
+    """(user s, system s, minor faults) of `copies` processes of `script` started at once."""
+    import subprocess
+
+    procs = [subprocess.Popen([sys.executable, "-c", script, *args], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
+                              text=True) for _ in range(copies)]
+    out = []
+    for proc in procs:
+        got, _ = proc.communicate()
+        if proc.returncode:
+            raise SystemExit(f"contention child failed (exit {proc.returncode})")
+        u, st, flt = got.split()
+        out.append((float(u), float(st), int(flt)))
+    return out
+
+
+def contention(path, qpath, shard_size, K, shards: int, repeats: int) -> None:
+    """Is the same scoring work dearer when both vCPUs run it? One process scoring `shards`
+    shards against every query alone, then two such processes at once (no Beam: the DoFn's
+    own calls), user and system CPU seconds apart; then a fresh process first touching 256 MiB
+    alone and two at once, with numpy's huge-page advice on and off. Alternated `repeats`
+    times; every run printed with the load."""
+    print(f"contention: {shards} shard(s) x every query per process, then 256 MiB first touched; user / system CPU s, "
+          "minor faults", flush=True)
+    for r in range(repeats):
+        for huge in ("on", "off"):
+            solo = _children(_UNIT, [path, qpath, str(shard_size), str(shards), huge, str(K)], 1)
+            pair = _children(_UNIT, [path, qpath, str(shard_size), str(shards), huge, str(K)], 2)
+            print(f"  scoring, huge pages {huge:3s} (load {load_average()}): alone " + _fmt(solo) + "; two at once "
+                  + ", ".join(_fmt([p]) for p in pair) + f"; CPU two/alone {_ratio(pair, solo):.2f}x", flush=True)
+        for huge in ("on", "off"):
+            solo, pair = _children(_TOUCH, [huge], 1), _children(_TOUCH, [huge], 2)
+            print(f"  first touch of 256 MiB, huge pages {huge:3s} (load {load_average()}): alone " + _fmt(solo)
+                  + "; two at once " + ", ".join(_fmt([p]) for p in pair), flush=True)
+
+
+def _fmt(runs) -> str:
+    u, st, flt = runs[0]
+    return f"{u:.2f} / {st:.2f} s ({flt} faults)"
+
+
+def _ratio(pair, solo) -> float:
+    return sum(u + st for u, st, _ in pair) / 2 / max(1e-9, sum(u + st for u, st, _ in solo))
+
+
+def run(path, qpath, n_queries, norm, shard_size, K, workers, batches, out, trace_dir=None, profile=False, huge_pages=False):
     """(wall s, worker CPU s, {counter: value}); the result rows go to `out` as a sorted list;
     with `trace_dir`, per-worker unit times are printed."""
     import apache_beam as beam
@@ -180,7 +267,7 @@ def run(path, qpath, n_queries, norm, shard_size, K, workers, batches, out, trac
     if trace_dir:
         for name in os.listdir(trace_dir):
             os.remove(os.path.join(trace_dir, name))
-        query._ScoreShardFn = _traced_score_fn(trace_dir, profile)
+        query._ScoreShardFn = _traced_score_fn(trace_dir, profile, huge_pages)
     try:
         (queries_from_file(p, qpath, n_queries)
          | RankQueries(IndexTable.from_files([path], normalization=norm), config="default", top_k=10, shard_size=shard_size,
@@ -213,10 +300,17 @@ def main(argv=None) -> int:
     ap.add_argument("--shard-size", type=int, default=None)
     ap.add_argument("--batches", type=int, action="append", default=[], help="also run with B query batches per shard forced")
     ap.add_argument("--repeats", type=int, default=1)
+    ap.add_argument("--keep-table", action="store_true",
+                    help="keep the replicated table in the cache (~75 kB per clip) and reuse it in later runs of the same --clips")
     ap.add_argument("--trace", action="store_true",
                     help="per worker process: work units, when the first started, when the last ended, scoring CPU seconds")
     ap.add_argument("--profile-units", action="store_true",
                     help="with --trace: cProfile each worker process's first two units, print what the first costs more")
+    ap.add_argument("--numpy-huge-pages", action="store_true",
+                    help="with --trace: the scoring workers leave numpy's huge-page advice on (as before it was turned off)")
+    ap.add_argument("--contention", type=int, default=0, metavar="SHARDS",
+                    help="instead of the pipelines: SHARDS shards x every query scored in one process alone and in two "
+                         "at once (no Beam), and a fresh 256 MiB first touch, user and system CPU apart (--repeats times)")
     args = ap.parse_args(argv)
     from mocap_retrieval.transforms.coarse import DEFAULT_SHORTLIST
     from mocap_retrieval.transforms.query import auto_query_batches
@@ -231,18 +325,33 @@ def main(argv=None) -> int:
     shard_size = args.shard_size or max(1000, args.clips // 8)
     with tempfile.TemporaryDirectory(prefix="mocap-workers-", dir=str(cache_dir(args.cache))) as tmp:
         path = os.path.join(tmp, "signatures-0.parquet")
-        write_replicated(table, args.clips, path)
+        if args.keep_table:  # the replicated table kept in the cache, keyed by N and the real index's generation
+            import hashlib
+
+            with open(os.path.join(index_dir, "_table.json"), "rb") as f:
+                key = hashlib.sha1(f.read() + f"{args.clips}".encode()).hexdigest()[:12]
+            path = str(cache_dir(args.cache) / f"matching-workers-{args.clips}-{key}.parquet")
+        if not os.path.exists(path):
+            t_write = time.perf_counter()
+            write_replicated(table, args.clips, path + ".part")
+            os.replace(path + ".part", path)
+            print(f"replicated table of {args.clips} clips written ({time.perf_counter() - t_write:.0f} s, "
+                  f"{os.path.getsize(path) / 2**30:.1f} GiB)", flush=True)
         qpath = os.path.join(tmp, "queries.pickle")
         with open(qpath, "wb") as f:
             pickle.dump(qs, f)
         n_shards = len(shard_specs([path], shard_size))
         print(f"numba cache filled in a separate process ({warm_kernel_cache(path, qpath, norm, DEFAULT_SHORTLIST):.1f} s)",
               flush=True)
+        if args.contention:
+            contention(path, qpath, shard_size, DEFAULT_SHORTLIST, args.contention, args.repeats)
+            print(f"load average at end: {load_average()}; whole bench {time.perf_counter() - t_all:.0f} s")
+            return 0
         print(f"{args.queries} queries x {args.clips} clips, {n_shards} shards of <= {shard_size}, K = {DEFAULT_SHORTLIST}; "
-              f"wall seconds, best of {args.repeats}", flush=True)
+              f"wall seconds; {args.repeats} repeat(s), each 1 then 2 workers, every one reported", flush=True)
         empty = {}
         variants = [(None, "auto units")] + [(b, f"{b} query batches") for b in args.batches]
-        times, rows = {}, {}
+        times, cpus, rows, same = {}, {}, {}, True
         for _ in range(args.repeats):
             for batches, label in variants:
                 for w in (1, 2):
@@ -255,21 +364,26 @@ def main(argv=None) -> int:
                         trace_dir = os.path.join(tmp, "trace")
                         os.makedirs(trace_dir, exist_ok=True)
                     dt, cpu, counters = run(path, qpath, args.queries, norm, shard_size, DEFAULT_SHORTLIST, w, batches, out,
-                                            trace_dir, args.profile_units)
+                                            trace_dir, args.profile_units, args.numpy_huge_pages)
                     with open(out, "rb") as f:
                         rows[(label, w)] = pickle.load(f)
-                    times[(label, w)] = min(times.get((label, w), float("inf")), dt)
+                    same = same and rows[(label, w)] == rows.setdefault("first", rows[(label, w)])
+                    times.setdefault((label, w), []).append(dt)
+                    cpus.setdefault((label, w), []).append(cpu)
                     b = batches or auto_query_batches(n_shards, w)
                     print(f"  {label:18s} workers={w}: {dt:6.1f} s wall, {cpu:6.1f} s worker CPU, {b} batch(es), "
                           f"{counters.get('work_units', 0)} units, {counters.get('shards', 0)} shard reads, "
                           f"{len(rows[(label, w)])} result rows (load {load_average()})", flush=True)
-        first = rows[(variants[0][1], 1)]
-        same = all(r == first for r in rows.values())
+        first = rows["first"]
         for _, label in variants:
-            t1, t2 = times[(label, 1)], times[(label, 2)]
-            print(f"{label:18s}: 1 worker {t1:6.1f} s, 2 workers {t2:6.1f} s -> 2-worker speed-up {t1 / t2:.2f}x "
-                  f"(target >= 1.85x: {'met' if t1 / t2 >= 1.85 else 'NOT met'}); beyond the empty pipeline's "
-                  f"{empty[1]:.1f} / {empty[2]:.1f} s: {(t1 - empty[1]) / max(1e-9, t2 - empty[2]):.2f}x")
+            met = 0
+            for r, (t1, t2, c1, c2) in enumerate(zip(times[(label, 1)], times[(label, 2)], cpus[(label, 1)], cpus[(label, 2)])):
+                met += t1 / t2 >= 1.85
+                print(f"{label:18s} repeat {r + 1}: 1 worker {t1:6.1f} s, 2 workers {t2:6.1f} s -> 2-worker speed-up "
+                      f"{t1 / t2:.2f}x (target >= 1.85x: {'met' if t1 / t2 >= 1.85 else 'NOT met'}); worker CPU {c1:.1f} vs "
+                      f"{c2:.1f} s ({c2 / max(1e-9, c1):.2f}x); beyond the empty pipeline's {empty[1]:.1f} / {empty[2]:.1f} s: "
+                      f"{(t1 - empty[1]) / max(1e-9, t2 - empty[2]):.2f}x")
+            print(f"{label:18s}: target met in {met} of {len(times[(label, 1)])} repeat(s)")
         print(f"rankings identical across every run: {same} ({len(first)} rows)")
     print(f"load average at end: {load_average()}; whole bench {time.perf_counter() - t_all:.0f} s")
     return 0 if same else 1

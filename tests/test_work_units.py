@@ -259,3 +259,25 @@ def test_shard_read_is_the_exact_slice_across_row_groups(index_dir, tmp_path, mo
                 cols = [c for c in store._columns(configs or store.config_names()) if c in full.column_names]
                 want = full.select(cols).slice(spec.start, spec.rows)
                 assert got.equals(want) and got.schema.equals(want.schema, check_metadata=True), (size, spec)
+
+
+def test_a_scoring_worker_turns_numpy_huge_pages_off(index_dir):
+    """setup() switches numpy's huge-page advice off in the worker process (where memory comes
+    from, see _ScoreShardFn.numpy_huge_pages); a subclass may leave it on."""
+    from mocap_retrieval.transforms.query import _ScoreShardFn, _set_numpy_huge_pages
+
+    table = IndexTable(str(index_dir / "index"))
+    before = _set_numpy_huge_pages(True)
+    if before is None:
+        pytest.skip("this numpy has no huge-page switch")
+    try:
+        _ScoreShardFn(table.normalization, "default", 3, False, False).setup()
+        assert _set_numpy_huge_pages(True) is False
+
+        class KeepsThem(_ScoreShardFn):
+            numpy_huge_pages = True
+
+        KeepsThem(table.normalization, "default", 3, False, False).setup()
+        assert _set_numpy_huge_pages(True) is True
+    finally:
+        _set_numpy_huge_pages(before)

@@ -340,6 +340,14 @@ class _ScoreShardFn(beam.DoFn):
     copy (`_SHARDS`). Only the columns of the configuration are read (its primary and
     fallback signatures: the paper columns alone are half a shard's bytes)."""
 
+    # numpy advises the kernel to back large arrays with huge pages (madvise); on a VM whose
+    # huge pages need compaction, a fresh worker's first touch of its shard cost it seconds of
+    # system time, and more when both vCPUs fault at once (`bench/matching_workers.py
+    # --contention`: 256 MiB first touched by two processes at once 1.09 s each with huge pages,
+    # 0.1 s with 4 KiB pages, alone or not). numpy has one switch per process: a scoring
+    # worker turns it off (only where memory comes from, never a value).
+    numpy_huge_pages = False
+
     def __init__(self, normalization, config, top_k, exclude_self, exclude_same_performer, shortlist=None, metric=None,
                  query_batches: int = 1):
         self.shortlist = shortlist
@@ -379,6 +387,10 @@ class _ScoreShardFn(beam.DoFn):
         self._held = (spec, holder)
         return holder.value
 
+    def setup(self):
+        if not self.numpy_huge_pages:
+            _set_numpy_huge_pages(False)
+
     def start_bundle(self):
         self._pending = []
 
@@ -408,6 +420,19 @@ class _ScoreShardFn(beam.DoFn):
             except ValueError:
                 cands = None  # the query has no comparable signature; reported once, below
             yield ((q.query_id, q.query_path), cands)
+
+
+def _set_numpy_huge_pages(enabled: bool) -> bool | None:
+    """numpy's madvise(MADV_HUGEPAGE) of large arrays on or off (its NUMPY_MADVISE_HUGEPAGE
+    switch, which is read only at import); the previous setting, None where numpy has none."""
+    try:
+        from numpy._core.multiarray import _set_madvise_hugepage
+    except ImportError:  # pragma: no cover - numpy < 2 or another platform
+        try:
+            from numpy.core.multiarray import _set_madvise_hugepage
+        except ImportError:
+            return None
+    return bool(_set_madvise_hugepage(bool(enabled)))
 
 
 class _MergeTopK(beam.CombineFn):
