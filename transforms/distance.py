@@ -420,8 +420,8 @@ def _tie_position(first: np.ndarray, stop: np.ndarray, rank: np.ndarray, run: np
     return first + ((2 * rank + 1) * (stop - first)) // (2 * run)
 
 
-def _registered_core(qw, qs, packed: PackedSignatures, xw, window: int, want_args: bool, clips=None):
-    """Both registration directions for all clips (or, compiled path only, the clips in `clips`).
+def _registered_core(qw, qs, packed: PackedSignatures, xw, window: int, want_args: bool):
+    """Both registration directions for all clips.
 
     Returns (m1 [N] mean over query rows of the minimal cost, m2 [N] mean over clip rows, and if
     want_args: c1 [P, N] global clip row chosen for each query row, c2 [R] query row chosen for
@@ -440,10 +440,8 @@ def _registered_core(qw, qs, packed: PackedSignatures, xw, window: int, want_arg
         x_rank, x_run = packed._runs()
         m1, m2 = _kernels.registered_costs(qw, qs, np.arange(P) - q_first_row,
                                            np.searchsorted(qs, qs, side="right") - q_first_row,
-                                           xw, s_all, offsets, x_rank, x_run, w, clips)
+                                           xw, s_all, offsets, x_rank, x_run, w)
         return m1, m2, None, None
-    if clips is not None:
-        raise ValueError("clips: compiled float64 path only (distances() scores a copy otherwise)")
     keys = packed._keys()
     qkeys = _float_keys(qs.astype(np.float32))
     width = 2 * w + 1
@@ -493,20 +491,19 @@ def _registered_core(qw, qs, packed: PackedSignatures, xw, window: int, want_arg
     return m1, m2, c1, c2
 
 
-def _canonical_core(qw, packed: PackedSignatures, xw, clips=None) -> np.ndarray:
+def _canonical_core(qw, packed: PackedSignatures, xw) -> np.ndarray:
     P = qw.shape[0]
     if packed.sizes[0] != P:
         raise ValueError(f"registration=False needs equal row counts: query {P}, index {int(packed.sizes[0])}")
     n = packed.n
-    if qw.shape[1] == 0:
-        return np.zeros(n if clips is None else len(clips))
     out = np.empty(n)
+    if qw.shape[1] == 0:
+        out[:] = 0.0
+        return out
     x3 = xw.reshape(n, P * qw.shape[1])
     q = qw.reshape(-1)
     if q.dtype == np.float64 and x3.dtype == np.float64 and _kernels.enabled():
-        return _kernels.canonical_l1(q, x3, clips) * (2.0 / P)  # compiled: one pass, no temporaries
-    if clips is not None:
-        raise ValueError("clips: compiled float64 path only (distances() scores a copy otherwise)")
+        return _kernels.canonical_l1(q, x3) * (2.0 / P)  # compiled: one pass, no temporaries
     for a, b in _chunks(n, q.size):
         out[a:b] = np.abs(x3[a:b] - q).sum(axis=1, dtype=np.float64)
     return out * (2.0 / P)
@@ -578,9 +575,10 @@ def distances(
     mirror (ignored for registered signatures, and where `mirror_permutation` is None).
     clips: positions in `packed` (e.g. a coarse shortlist): D for those only, [len(clips)],
     exactly the values of `distances(query, packed.subset(clips), ...)`. The compiled float64
-    path reads their rows in place from the packed set's cached weighted rows (no per-query
-    copy of the rows and their weighting: the allocations of a copy were most of a shortlisted
-    query's time); otherwise such a copy is scored."""
+    path reads those clips' float32 rows in place and weights them on the fly (no per-query
+    copy of the rows, and no weighted float64 copy of the whole set, which a shard scored by
+    few queries would not amortise: the copies were most of a shortlisted query's time, and
+    fresh memory); otherwise such a copy is scored."""
     w, sigma, active, mult, w_hist = _split_weights(weights, scale, histogram)
     dtype = check_precision(precision)
     if clips is not None:
@@ -588,6 +586,7 @@ def distances(
         if dtype != np.float64 or not _kernels.enabled():
             return distances(query, packed.subset(clips), weights=weights, scale=scale, window=window,
                              histogram=histogram, registration=registration, precision=precision, mirror=mirror)
+        return _distances_at(query, packed, clips, w_hist, active, mult, window, registration, mirror)
     qw, qs = _query_arrays(query, active, mult, dtype)
     xw = packed._weighted(active, mult, dtype)
     if registration:
@@ -595,13 +594,45 @@ def distances(
             raise ValueError("registration needs the registered layout (rows in ascending s)")
         if np.any(np.diff(qs) < 0):
             raise ValueError("registration needs the query's rows in ascending s")
-        m1, m2, _, _ = _registered_core(qw, qs, packed, xw, window, want_args=False, clips=clips)
+        m1, m2, _, _ = _registered_core(qw, qs, packed, xw, window, want_args=False)
         d = m1 + m2
     else:
-        d = _canonical_core(qw, packed, xw, clips)
+        d = _canonical_core(qw, packed, xw)
         perm = mirror_permutation(query) if mirror else None
         if perm is not None:
-            np.minimum(d, _canonical_core(qw[perm], packed, xw, clips), out=d)
+            np.minimum(d, _canonical_core(qw[perm], packed, xw), out=d)
+    if w_hist > 0:
+        d = d + w_hist * _hist_term(query, packed)
+    return d
+
+
+def _distances_at(query, packed: PackedSignatures, clips, w_hist, active, mult, window, registration, mirror):
+    """`distances(..., clips=)` on the compiled float64 path (the same steps as distances())."""
+    qw, qs = _query_arrays(query, active, mult)
+    if registration:
+        if packed.layout != "registered":
+            raise ValueError("registration needs the registered layout (rows in ascending s)")
+        if np.any(np.diff(qs) < 0):
+            raise ValueError("registration needs the query's rows in ascending s")
+        if int(window) < 0:
+            raise ValueError("window must be >= 0")
+        q_first = np.searchsorted(qs, qs, side="left")
+        P = qw.shape[0]
+        m1, m2 = _kernels.registered_costs_at(qw, qs, np.arange(P) - q_first, np.searchsorted(qs, qs, side="right") - q_first,
+                                              packed.features, active, mult, packed.offsets, int(window), clips)
+        d = m1 + m2
+    else:
+        P = qw.shape[0]
+        if packed.sizes[0] != P:
+            raise ValueError(f"registration=False needs equal row counts: query {P}, index {int(packed.sizes[0])}")
+        if qw.shape[1] == 0:
+            d = np.zeros(clips.size)
+        else:
+            d = _kernels.canonical_l1_at(qw.reshape(-1), packed.features, active, mult, P, clips) * (2.0 / P)
+            perm = mirror_permutation(query) if mirror else None
+            if perm is not None:
+                np.minimum(d, _kernels.canonical_l1_at(qw[perm].reshape(-1), packed.features, active, mult, P, clips)
+                           * (2.0 / P), out=d)
     if w_hist > 0:
         d = d + w_hist * _hist_term(query, packed, clips)
     return d
