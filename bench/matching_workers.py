@@ -34,6 +34,11 @@ Whether the same work costs more CPU when both vCPUs run it, and in user or in s
 
     python bench/matching_workers.py [--clips 10000] [--queries 200] [--batches 4] [--trace] [--cache DIR]
     python bench/matching_workers.py --queries 1000 --contention 3 --repeats 2
+    python bench/matching_workers.py --queries 1000 --compare-with /work/main/.venv/bin/python --repeats 2
+
+`--compare-with PYTHON` scores the same shards x queries (the DoFn's calls, no Beam) with this
+checkout and with another installation's Python, alternately: results compared exactly, CPU
+seconds of each side by side.
 """
 
 from __future__ import annotations
@@ -189,6 +194,39 @@ r1 = resource.getrusage(resource.RUSAGE_SELF)
 print(r1.ru_utime - r0.ru_utime, r1.ru_stime - r0.ru_stime, r1.ru_minflt - r0.ru_minflt)
 """
 
+# One scoring process's results and CPU seconds, for --compare-with (any installed version:
+# only rank_candidates, read_shard and StoredIndex, whose signatures have not changed)
+_RESULTS = _UNIT.replace("    for q in queries:\n        rank_candidates(", "    for q in queries:\n        got.append(rank_candidates(") \
+    .replace(", int(sys.argv[6]), None)\n", ", int(sys.argv[6]), None))\n") \
+    .replace("r0 = resource.getrusage", "got = []\nr0 = resource.getrusage") \
+    .replace("print(r1.ru_utime", "pickle.dump(got, open(sys.argv[7], 'wb'))\nprint(r1.ru_utime")
+
+
+def compare_with(python: str, path, qpath, shard_size, K, shards: int, repeats: int, tmp: str) -> bool:
+    """The same scoring (shards x every query, the DoFn's calls) by this checkout and by another
+    installation's Python (e.g. the main branch's venv), alternated `repeats` times: results
+    compared exactly (distances, ids, order), CPU seconds side by side."""
+    import subprocess
+
+    outs = {}
+    for r in range(repeats):
+        for name, exe in (("this", sys.executable), ("other", python)):
+            out = os.path.join(tmp, f"results-{name}.pickle")
+            got = subprocess.run([exe, "-c", _RESULTS, path, qpath, str(shard_size), str(shards), "off", str(K), out],
+                                 capture_output=True, text=True, cwd=tmp)
+            if got.returncode:
+                raise SystemExit(f"{exe}: scoring failed: {got.stderr.strip().splitlines()[-1:]}")
+            u, st, _ = got.stdout.split()
+            with open(out, "rb") as f:
+                outs[name] = pickle.load(f)
+            print(f"  repeat {r + 1} {name:5s} ({exe}): {float(u):.2f} user + {float(st):.2f} system CPU s "
+                  f"(load {load_average()})", flush=True)
+    same = outs["this"] == outs["other"]
+    print(f"results identical to {python}'s: {same} ({len(outs['this'])} query x shard lists, "
+          f"{sum(len(c or ()) for c in outs['this'])} rows)")
+    return same
+
+
 _TOUCH = r"""
 import resource, sys
 import numpy as np
@@ -308,6 +346,10 @@ def main(argv=None) -> int:
                     help="with --trace: cProfile each worker process's first two units, print what the first costs more")
     ap.add_argument("--numpy-huge-pages", action="store_true",
                     help="with --trace: the scoring workers leave numpy's huge-page advice on (as before it was turned off)")
+    ap.add_argument("--compare-with", metavar="PYTHON",
+                    help="instead of the pipelines: score --contention SHARDS (default 2) shards x every query with this "
+                         "checkout and with PYTHON (another installation, e.g. /work/main/.venv/bin/python): results "
+                         "compared exactly, CPU seconds side by side (--repeats times)")
     ap.add_argument("--contention", type=int, default=0, metavar="SHARDS",
                     help="instead of the pipelines: SHARDS shards x every query scored in one process alone and in two "
                          "at once (no Beam), and a fresh 256 MiB first touch, user and system CPU apart (--repeats times)")
@@ -343,6 +385,11 @@ def main(argv=None) -> int:
         n_shards = len(shard_specs([path], shard_size))
         print(f"numba cache filled in a separate process ({warm_kernel_cache(path, qpath, norm, DEFAULT_SHORTLIST):.1f} s)",
               flush=True)
+        if args.compare_with:
+            same = compare_with(args.compare_with, path, qpath, shard_size, DEFAULT_SHORTLIST, args.contention or 2,
+                                args.repeats, tmp)
+            print(f"load average at end: {load_average()}; whole bench {time.perf_counter() - t_all:.0f} s")
+            return 0 if same else 1
         if args.contention:
             contention(path, qpath, shard_size, DEFAULT_SHORTLIST, args.contention, args.repeats)
             print(f"load average at end: {load_average()}; whole bench {time.perf_counter() - t_all:.0f} s")
