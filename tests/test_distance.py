@@ -462,3 +462,21 @@ def test_retrieval_config_mirror_through_rank():
     assert np.all(d_on <= d_off + 1e-12)
     assert d_on[-1] == pytest.approx(0.0, abs=1e-4) and d_off[-1] > 0.1
     assert on.primary_kwargs()["mirror"] and not on.fallback_kwargs().get("mirror", False)
+
+
+def test_weighted_rows_built_in_blocks_equal_the_whole_array_product():
+    """PackedSignatures._weighted fills its rows a block at a time (no whole-set temporaries):
+    the same values as the one-shot product, across block boundaries."""
+    from mocap_retrieval.transforms.distance import PackedSignatures
+
+    rng = np.random.default_rng(5)
+    rows = 40_000  # more than one block
+    f = rng.normal(size=(rows, 22)).astype(np.float32)
+    f[:, 0] = np.sort(f[:, 0])
+    p = PackedSignatures(f, np.array([0, rows]), None, "registered")
+    active = np.array([1, 4, 5, 9, 21])
+    mult = rng.uniform(0.1, 3.0, size=active.size)
+    got = p._weighted(active, mult)
+    assert got.flags.c_contiguous and got.dtype == np.float64
+    np.testing.assert_array_equal(got, f[:, active].astype(np.float64) * mult)
+    np.testing.assert_array_equal(p._weighted(active, mult, np.float32), (f[:, active].astype(np.float64) * mult).astype(np.float32))
