@@ -3,9 +3,7 @@
     enabled() -> bool          # the compiled path is used (numba importable and not switched off)
     pair_statistics(p, vel, acc, pairs) -> [P, 21]       (signature.py: _pair_statistics)
     registered_costs(qw, qs, q_rank, q_run, xw, s, offsets, x_rank, x_run, window) -> (m1, m2)
-    registered_costs_at(qw, qs, q_rank, q_run, features, active, mult, offsets, window, clips)
     canonical_l1(qw, xw3) -> [N]                          (distance.py: _canonical_core)
-    canonical_l1_at(qw, features, active, mult, rows, clips) -> [len(clips)]   (the same, a shortlist)
     parse_decimals(data) -> [n] float64 or None           (readers/bvh.py: _parse_chunk)
     bvh_forward_kinematics(values, parents, ...) -> [F, J, 3]   (readers/bvh.py: _fk_compiled)
 
@@ -343,20 +341,17 @@ if _numba is not None:
                 src += np.uint64(1)
 
     @_jit
-    def _registered_lanes_nb(qw, qs, q_rank, q_run, xw, s, offsets, x_rank, x_run, w, clips, m1, m2):  # pragma: no cover
-        # (m1, m2) of distance._registered_core: for each clip (of `clips`, indices into
-        # offsets; m1[i], m2[i] belong to clips[i]), each query row's minimal cost over its
-        # window of clip rows (direction 1), each clip row's over its window of query rows
-        # (direction 2). The other side's rows are transposed (query: once; clip: per clip) so
-        # that one row is compared with 16 consecutive rows at once (_lanes16); the windows
-        # come from one forward walk per direction (_dir_windows). A clip's values do not
-        # depend on which other clips are scored (a shortlist reads the shard's rows in place).
+    def _registered_lanes_nb(qw, qs, q_rank, q_run, xw, s, offsets, x_rank, x_run, w, m1, m2):  # pragma: no cover
+        # (m1, m2) of distance._registered_core: for each clip, each query row's minimal cost
+        # over its window of clip rows (direction 1), each clip row's over its window of query
+        # rows (direction 2). The other side's rows are transposed (query: once; clip: per
+        # clip) so that one row is compared with 16 consecutive rows at once (_lanes16); the
+        # windows come from one forward walk per direction (_dir_windows).
         P = qw.shape[0]
         L = qw.shape[1]
-        n = clips.shape[0]
+        n = offsets.shape[0] - 1
         max_r = 1
-        for i in range(n):
-            k = clips[i]
+        for k in range(n):
             max_r = max(max_r, offsets[k + 1] - offsets[k])
         pad = 16 * ((2 * w + 16) // 16)  # a window's last block may run past the last row
         sx = max_r + pad
@@ -371,77 +366,15 @@ if _numba is not None:
         hi1 = np.empty(P, dtype=np.int64)
         lo2 = np.empty(max_r, dtype=np.int64)
         hi2 = np.empty(max_r, dtype=np.int64)
-        for i in range(n):
-            k = clips[i]
+        for k in range(n):
             off = offsets[k]
             end = offsets[k + 1]
             R = end - off
             _transpose_rows(xw, off, R, xt, sx)
             _dir_windows(qs, q_rank, q_run, s, x_rank, x_run, off, end, w, lo1, hi1)
             _dir_windows(s[off:end], x_rank[off:end], x_run[off:end], qs, q_rank, q_run, 0, P, w, lo2, hi2)
-            m1[i] = _windows_sum(xt, sx, lo1, hi1, P, qw, 0, out) / P
-            m2[i] = _windows_sum(qt, sq, lo2, hi2, R, xw, off, out) / R
-        return m1, m2
-
-    @_jit
-    def _clip_rows(feat, active, mult, off, R, xc, sc, rank, run):  # pragma: no cover - compiled
-        # One clip's rows as distance.PackedSignatures derives them for the whole set, made
-        # where they are needed: xc[r] = float64(features[off + r, active]) * mult (_weighted),
-        # sc = float64 s (_s64), rank / run = the row's rank inside its run of equal s and that
-        # run's length (_runs: float32 equality of s, which keys compare, -0 == 0)
-        for r in range(R):
-            for l in range(active.shape[0]):
-                xc[r, l] = np.float64(feat[off + r, active[l]]) * mult[l]
-            sc[r] = np.float64(feat[off + r, 0])
-        a = 0
-        while a < R:
-            b = a + 1
-            while b < R and feat[off + b, 0] == feat[off + a, 0]:
-                b += 1
-            for r in range(a, b):
-                rank[r] = r - a
-                run[r] = b - a
-            a = b
-
-    @_jit
-    def _registered_rows_nb(qw, qs, q_rank, q_run, feat, active, mult, offsets, w, clips, m1, m2):  # pragma: no cover
-        # _registered_lanes_nb for the clips in `clips` straight from the float32 features (no
-        # weighted float64 copy, s, keys or runs of the whole set: a shortlist of a few hundred
-        # clips of a shard needs them for those clips only). The same values (_clip_rows).
-        P = qw.shape[0]
-        L = qw.shape[1]
-        n = clips.shape[0]
-        max_r = 1
-        for i in range(n):
-            k = clips[i]
-            max_r = max(max_r, offsets[k + 1] - offsets[k])
-        pad = 16 * ((2 * w + 16) // 16)
-        sx = max_r + pad
-        sq = P + pad
-        xt = np.zeros(L * sx)
-        qt = np.zeros(L * sq)
-        for l in range(L):
-            for i in range(P):
-                qt[l * sq + i] = qw[i, l]
-        out = np.empty(32)
-        lo1 = np.empty(P, dtype=np.int64)
-        hi1 = np.empty(P, dtype=np.int64)
-        lo2 = np.empty(max_r, dtype=np.int64)
-        hi2 = np.empty(max_r, dtype=np.int64)
-        xc = np.empty((max_r, L))
-        sc = np.empty(max_r)
-        rank = np.empty(max_r, dtype=np.int64)
-        run = np.empty(max_r, dtype=np.int64)
-        for i in range(n):
-            k = clips[i]
-            off = offsets[k]
-            R = offsets[k + 1] - off
-            _clip_rows(feat, active, mult, off, R, xc, sc, rank, run)
-            _transpose_rows(xc, 0, R, xt, sx)
-            _dir_windows(qs, q_rank, q_run, sc, rank, run, 0, R, w, lo1, hi1)
-            _dir_windows(sc[:R], rank[:R], run[:R], qs, q_rank, q_run, 0, P, w, lo2, hi2)
-            m1[i] = _windows_sum(xt, sx, lo1, hi1, P, qw, 0, out) / P
-            m2[i] = _windows_sum(qt, sq, lo2, hi2, R, xc, 0, out) / R
+            m1[k] = _windows_sum(xt, sx, lo1, hi1, P, qw, 0, out) / P
+            m2[k] = _windows_sum(qt, sq, lo2, hi2, R, xw, off, out) / R
         return m1, m2
 
     _POW10 = np.array([10.0 ** k for k in range(23)])  # exact doubles: 10^0 .. 10^22
@@ -592,19 +525,6 @@ if _numba is not None:
             out[k] = acc
         return out
 
-    @_jit
-    def _weigh_clips(feat, active, mult, P, clips, x):  # pragma: no cover - compiled
-        # x[i, p * L + l] = float64(features[clips[i] * P + p, active[l]]) * mult[l]: the rows
-        # of the canonical x3 (distance._canonical_core) of those clips only, as _weighted
-        # makes them for the whole set; _canonical_nb then sums them (the same compiled loop,
-        # so the same values)
-        L = active.shape[0]
-        for i in range(clips.shape[0]):
-            off = clips[i] * P
-            for p in range(P):
-                for l in range(L):
-                    x[i, p * L + l] = np.float64(feat[off + p, active[l]]) * mult[l]
-
 
 def pair_statistics(p: np.ndarray, vel: np.ndarray, acc: np.ndarray, pairs: np.ndarray) -> np.ndarray:
     """[P, 21] statistics (see signature._pair_statistics) from float32 [3, J, F] arrays."""
@@ -638,15 +558,14 @@ def _slp_compile(dispatcher, args) -> None:
 
 def registered_costs(qw, qs, q_rank, q_run, xw, s, offsets, x_rank, x_run, window: int):
     """(m1 [N], m2 [N]) of distance._registered_core (want_args=False) for float64 rows."""
-    clips = np.arange(offsets.shape[0] - 1, dtype=np.int64)
-    n = clips.shape[0]
+    n = offsets.shape[0] - 1
     f64 = np.float64
     args = (np.ascontiguousarray(qw, dtype=f64), np.ascontiguousarray(qs, dtype=f64),
             np.ascontiguousarray(q_rank, dtype=np.int64), np.ascontiguousarray(q_run, dtype=np.int64),
             np.ascontiguousarray(xw, dtype=f64), np.ascontiguousarray(s, dtype=f64),
             np.ascontiguousarray(offsets, dtype=np.int64), np.ascontiguousarray(x_rank, dtype=np.int64),
-            np.ascontiguousarray(x_run, dtype=np.int64), int(window), clips, np.empty(n), np.empty(n))
-    # numba's typeof of the 13 arguments (to look the signature up) cost ~0.3 ms, a tenth of a
+            np.ascontiguousarray(x_run, dtype=np.int64), int(window), np.empty(n), np.empty(n))
+    # numba's typeof of the 12 arguments (to look the signature up) cost ~0.3 ms, a tenth of a
     # shortlisted query: this cheap key remembers what _slp_compile has already seen
     key = tuple((a.dtype.str, a.ndim, a.flags.writeable) if isinstance(a, np.ndarray) else type(a) for a in args)
     if key not in _REGISTERED_SEEN:
@@ -655,7 +574,7 @@ def registered_costs(qw, qs, q_rank, q_run, xw, s, offsets, x_rank, x_run, windo
     return _registered_lanes_nb(*args)
 
 
-_REGISTERED_SEEN: set = set()
+_REGISTERED_SEEN: set = set()  # also transforms/_shortlist_kernels.py's
 
 
 def parse_decimals(data: bytes) -> np.ndarray | None:
@@ -682,33 +601,3 @@ def canonical_l1(q: np.ndarray, x: np.ndarray) -> np.ndarray:
     """sum_m |x[k, m] - q[m]| for every k (float64 [N])."""
     out = np.empty(x.shape[0])
     return _canonical_nb(np.ascontiguousarray(q, dtype=np.float64), np.ascontiguousarray(x, dtype=np.float64), out)
-
-
-def canonical_l1_at(q, features, active, mult, rows: int, clips) -> np.ndarray:
-    """canonical_l1 of the clips in `clips` ([len(clips)]) from the float32 features [N * rows,
-    22] (clip k = rows k * rows ..), weighted on the fly: features[:, active] * mult, the values
-    of distance.PackedSignatures._weighted, without that copy of the whole set."""
-    clips = np.ascontiguousarray(clips, dtype=np.int64)
-    active = np.ascontiguousarray(active, dtype=np.int64)
-    x = np.empty((clips.shape[0], int(rows) * active.shape[0]))  # the shortlist's rows only (a few MB)
-    _weigh_clips(np.ascontiguousarray(features, dtype=np.float32), active, np.ascontiguousarray(mult, dtype=np.float64),
-                 int(rows), clips, x)
-    return canonical_l1(q, x)
-
-
-def registered_costs_at(qw, qs, q_rank, q_run, features, active, mult, offsets, window: int, clips):
-    """registered_costs of the clips in `clips` ([len(clips)] each) from the float32 features,
-    weighted on the fly (the same values, no whole-set copies: see _registered_rows_nb)."""
-    clips = np.ascontiguousarray(clips, dtype=np.int64)
-    n = clips.shape[0]
-    f64 = np.float64
-    args = (np.ascontiguousarray(qw, dtype=f64), np.ascontiguousarray(qs, dtype=f64),
-            np.ascontiguousarray(q_rank, dtype=np.int64), np.ascontiguousarray(q_run, dtype=np.int64),
-            np.ascontiguousarray(features, dtype=np.float32), np.ascontiguousarray(active, dtype=np.int64),
-            np.ascontiguousarray(mult, dtype=f64), np.ascontiguousarray(offsets, dtype=np.int64), int(window), clips,
-            np.empty(n), np.empty(n))
-    key = ("at",) + tuple((a.dtype.str, a.ndim, a.flags.writeable) if isinstance(a, np.ndarray) else type(a) for a in args)
-    if key not in _REGISTERED_SEEN:
-        _slp_compile(_registered_rows_nb, args)
-        _REGISTERED_SEEN.add(key)
-    return _registered_rows_nb(*args)

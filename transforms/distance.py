@@ -295,10 +295,8 @@ class PackedSignatures:
             for k in [k for k in list(self._cache) if isinstance(k, tuple) and k[0] == "w"]:
                 self._cache.pop(k, None)  # keep one weighting: an index serves one configuration at a time
             # C order: features[:, active] comes out column-major, which made every per-clip
-            # reshape / row access of the scoring a strided copy. Filled a block of rows at a
-            # time: the whole-array temporaries (a float32 and a float64 copy, 2.5x the result)
-            # were fresh memory for every shard, slow on a VM (first touch) and contended
-            # between workers; the same elementwise products, so the same values.
+            # reshape / row access of the scoring a strided copy. A block of rows at a time:
+            # whole-set temporaries (2.5x the result) were fresh memory, slow on a VM.
             hit = np.empty((self.features.shape[0], active.size), dtype=dtype)
             step = 1 << 14
             for a in range(0, hit.shape[0], step):
@@ -573,12 +571,9 @@ def distances(
     float32 is about twice as fast on the registered path, relative error ~1e-6.
     mirror: canonical layout (registration=False) only: min over the query and its left/right
     mirror (ignored for registered signatures, and where `mirror_permutation` is None).
-    clips: positions in `packed` (e.g. a coarse shortlist): D for those only, [len(clips)],
-    exactly the values of `distances(query, packed.subset(clips), ...)`. The compiled float64
-    path reads those clips' float32 rows in place and weights them on the fly (no per-query
-    copy of the rows, and no weighted float64 copy of the whole set, which a shard scored by
-    few queries would not amortise: the copies were most of a shortlisted query's time, and
-    fresh memory); otherwise such a copy is scored."""
+    clips: positions in `packed` (e.g. a shortlist): D of those only, [len(clips)], exactly
+    `distances(query, packed.subset(clips), ...)`; the compiled float64 path reads their float32
+    rows in place, weighted on the fly (such copies were most of a shortlisted query's time)."""
     w, sigma, active, mult, w_hist = _split_weights(weights, scale, histogram)
     dtype = check_precision(precision)
     if clips is not None:
@@ -586,53 +581,32 @@ def distances(
         if dtype != np.float64 or not _kernels.enabled():
             return distances(query, packed.subset(clips), weights=weights, scale=scale, window=window,
                              histogram=histogram, registration=registration, precision=precision, mirror=mirror)
-        return _distances_at(query, packed, clips, w_hist, active, mult, window, registration, mirror)
     qw, qs = _query_arrays(query, active, mult, dtype)
-    xw = packed._weighted(active, mult, dtype)
+    xw = packed._weighted(active, mult, dtype) if clips is None else None
     if registration:
         if packed.layout != "registered":
             raise ValueError("registration needs the registered layout (rows in ascending s)")
         if np.any(np.diff(qs) < 0):
             raise ValueError("registration needs the query's rows in ascending s")
-        m1, m2, _, _ = _registered_core(qw, qs, packed, xw, window, want_args=False)
+        if clips is None:
+            m1, m2, _, _ = _registered_core(qw, qs, packed, xw, window, want_args=False)
+        else:
+            from ._shortlist_kernels import registered_at  # numba's: the compiled path only
+
+            m1, m2 = registered_at(qw, qs, packed, active, mult, window, clips)
         d = m1 + m2
     else:
-        d = _canonical_core(qw, packed, xw)
+        def core(q):
+            if clips is None:
+                return _canonical_core(q, packed, xw)
+            from ._shortlist_kernels import canonical_at  # numba's: the compiled path only
+
+            return canonical_at(q, packed, active, mult, clips)
+
+        d = core(qw)
         perm = mirror_permutation(query) if mirror else None
         if perm is not None:
-            np.minimum(d, _canonical_core(qw[perm], packed, xw), out=d)
-    if w_hist > 0:
-        d = d + w_hist * _hist_term(query, packed)
-    return d
-
-
-def _distances_at(query, packed: PackedSignatures, clips, w_hist, active, mult, window, registration, mirror):
-    """`distances(..., clips=)` on the compiled float64 path (the same steps as distances())."""
-    qw, qs = _query_arrays(query, active, mult)
-    if registration:
-        if packed.layout != "registered":
-            raise ValueError("registration needs the registered layout (rows in ascending s)")
-        if np.any(np.diff(qs) < 0):
-            raise ValueError("registration needs the query's rows in ascending s")
-        if int(window) < 0:
-            raise ValueError("window must be >= 0")
-        q_first = np.searchsorted(qs, qs, side="left")
-        P = qw.shape[0]
-        m1, m2 = _kernels.registered_costs_at(qw, qs, np.arange(P) - q_first, np.searchsorted(qs, qs, side="right") - q_first,
-                                              packed.features, active, mult, packed.offsets, int(window), clips)
-        d = m1 + m2
-    else:
-        P = qw.shape[0]
-        if packed.sizes[0] != P:
-            raise ValueError(f"registration=False needs equal row counts: query {P}, index {int(packed.sizes[0])}")
-        if qw.shape[1] == 0:
-            d = np.zeros(clips.size)
-        else:
-            d = _kernels.canonical_l1_at(qw.reshape(-1), packed.features, active, mult, P, clips) * (2.0 / P)
-            perm = mirror_permutation(query) if mirror else None
-            if perm is not None:
-                np.minimum(d, _kernels.canonical_l1_at(qw[perm].reshape(-1), packed.features, active, mult, P, clips)
-                           * (2.0 / P), out=d)
+            np.minimum(d, core(qw[perm]), out=d)
     if w_hist > 0:
         d = d + w_hist * _hist_term(query, packed, clips)
     return d
