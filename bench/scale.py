@@ -384,7 +384,7 @@ fn = _ScoreShardFn(norm, "default", 10, False, False, shortlist=200)  # the quer
 fn.start_bundle()
 for i in pick:
     fn.process((specs[i], 0), qs)
-assert len(list(fn.finish_bundle())) == len(pick) * len(qs)
+assert len(list(fn.finish_bundle())) == len(qs)  # one merged list per query and bundle
 # VmHWM, not ru_maxrss: Linux carries the parent's ru_maxrss over fork + exec
 hwm = [int(l.split()[1]) for l in open("/proc/self/status") if l.startswith("VmHWM:")][0]
 print(json.dumps({"maxrss_mb": hwm / 1024, "shards": len(specs),

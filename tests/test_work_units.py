@@ -210,7 +210,7 @@ def test_one_shard_in_memory_at_a_time(index_dir, monkeypatch):
     fn.start_bundle()
     for s in specs:
         fn.process((s, 0), queries)
-    assert len(list(fn.finish_bundle())) == 3 * len(specs)
+    assert len(list(fn.finish_bundle())) == 3  # one merged list per query and bundle
     assert alive_at_read == [0] * len(specs)
     gc.collect()
     assert all(r() is None for r in loaded)  # nothing kept after the bundle

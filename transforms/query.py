@@ -402,10 +402,18 @@ class _ScoreShardFn(beam.DoFn):
 
         pending, self._pending = self._pending, []
         pending.sort(key=lambda uq: (uq[0][0].path, uq[0][0].start, uq[0][0].stop, uq[0][1]))
+        # One list per query and bundle: a query's lists from the bundle's shards merged here as
+        # the join merges them (top K of a total order: the same result), so the shuffle after
+        # the last unit carries one per query and worker, not one per shard (40,000 lists for
+        # 1,000 queries x 40 shards; the 2-worker run's tail after its last unit was 7.9 s)
+        merge, got = _MergeTopK(self.top_k), {}
         for (spec, batch), queries in pending:
-            for kv in self._score(spec, batch, queries):
-                yield GlobalWindows.windowed_value(kv)
+            for key, cands in self._score(spec, batch, queries):
+                prev = got.get(key)
+                got[key] = cands if prev is None else prev if cands is None else merge.merge_accumulators([prev, cands])
         self._held = None
+        for kv in got.items():
+            yield GlobalWindows.windowed_value(kv)
 
     def _score(self, spec, batch, queries):
         todo = [q for q in queries if query_batch(q, self.query_batches) == batch]
