@@ -96,6 +96,64 @@ def test_small_shortlist_keeps_exact_distances(loaded):
             assert has[picked].sum() == 3 and (~has[picked]).sum() == 3
 
 
+@pytest.mark.parametrize("kernels", ["numba", "numpy"])
+@pytest.mark.parametrize("config", ["default", "paper"])
+def test_shortlist_distances_equal_those_of_the_subset_index(loaded, monkeypatch, config, kernels):
+    """Exact distances on a shortlist, scored in place (shortlist_distances), equal bit for bit
+    those of the shortlist copied into its own index (subset_index), for queries with and
+    without the primary signature and with exclusions."""
+    from mocap_retrieval.transforms import _kernels
+    from mocap_retrieval.transforms.retrieval import clip_distances
+    from mocap_retrieval.transforms.shortlist import shortlist_distances, subset_index
+
+    if kernels == "numba" and not _kernels.available():
+        pytest.skip("numba is not installed: only the numpy path exists")
+    monkeypatch.setenv(_kernels.ENV, kernels)
+    _, _, stored, queries = loaded
+    index = stored.index
+    keep = np.ones(index.n, dtype=bool)
+    keep[1::5] = False
+    checked = 0
+    for q in queries:
+        for sigs in (q.signatures, dict(q.signatures, canonical=None)):
+            try:
+                picked = shortlist(sigs, index, stored.coarse, config, 3, keep, min_per_group=3)
+            except ValueError:
+                continue
+            assert 0 < picked.size < index.n
+            want = np.full(index.n, np.inf)
+            want[picked] = clip_distances(sigs, subset_index(index, picked), config)
+            got = shortlist_distances(sigs, index, config, picked)
+            np.testing.assert_array_equal(got, want)
+            assert np.isfinite(got[picked]).all() and np.isinf(np.delete(got, picked)).all()
+            checked += 1
+    assert checked >= len(queries)
+
+
+def test_a_stored_signature_with_nan_is_left_out_of_its_configuration(loaded):
+    """A table row whose features hold NaN (an older table) is no member of that configuration;
+    every other clip packs exactly as before (the packing keeps one flat copy when all rows are
+    valid and filters otherwise: both give the same arrays)."""
+    import pyarrow as pa
+
+    table, norm, stored, _ = loaded
+    col = table.column("generic_features")
+    values = col.to_pylist()
+    bad = 2
+    values[bad] = [float("nan")] + values[bad][1:]
+    broken = StoredIndex(table.set_column(table.column_names.index("generic_features"), "generic_features",
+                                          pa.array(values, type=col.type)), norm)
+    ids = list(stored.clip_ids)
+    bad_id = table.column("clip_id")[bad].as_py()
+    a, b = stored.index, broken.index
+    assert bad_id in [ids[i] for i in a.members["generic"]] and b.members["generic"].size == a.members["generic"].size - 1
+    assert [ids[i] for i in b.members["generic"]] == [ids[i] for i in a.members["generic"] if ids[i] != bad_id]
+    keep = np.flatnonzero(np.array([ids[i] != bad_id for i in a.members["generic"]]))
+    np.testing.assert_array_equal(b.packed["generic"].features, a.packed["generic"].subset(keep).features)
+    np.testing.assert_array_equal(b.packed["generic"].offsets, a.packed["generic"].subset(keep).offsets)
+    np.testing.assert_array_equal(b.packed["canonical"].features, a.packed["canonical"].features)
+
+
 def _run(index_dir, out, **kw):
     job = QueryJob(index=str(index_dir / "index"), queries=[str(index_dir / "clips" / "*")], output=str(out), **kw)
     run_query(job)

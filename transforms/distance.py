@@ -295,8 +295,13 @@ class PackedSignatures:
             for k in [k for k in list(self._cache) if isinstance(k, tuple) and k[0] == "w"]:
                 self._cache.pop(k, None)  # keep one weighting: an index serves one configuration at a time
             # C order: features[:, active] comes out column-major, which made every per-clip
-            # reshape / row access of the scoring a strided copy
-            hit = np.ascontiguousarray((self.features[:, active].astype(np.float64) * mult).astype(dtype, copy=False))
+            # reshape / row access of the scoring a strided copy. A block of rows at a time:
+            # whole-set temporaries (2.5x the result) were fresh memory, slow on a VM.
+            hit = np.empty((self.features.shape[0], active.size), dtype=dtype)
+            step = 1 << 14
+            for a in range(0, hit.shape[0], step):
+                b = min(hit.shape[0], a + step)
+                hit[a:b] = (self.features[a:b, active].astype(np.float64) * mult).astype(dtype, copy=False)
             self._cache[key] = hit
         return hit
 
@@ -558,38 +563,59 @@ def distances(
     registration: bool = True,
     precision: str = "float64",
     mirror: bool = False,
+    clips: np.ndarray | None = None,
 ) -> np.ndarray:
     """D(query, clip k) for every clip of `packed`, float64 [N]. See the module docstring.
 
     precision: "float64" (default) or "float32" for the per-row costs (sums stay float64);
     float32 is about twice as fast on the registered path, relative error ~1e-6.
     mirror: canonical layout (registration=False) only: min over the query and its left/right
-    mirror (ignored for registered signatures, and where `mirror_permutation` is None)."""
+    mirror (ignored for registered signatures, and where `mirror_permutation` is None).
+    clips: positions in `packed` (e.g. a shortlist): D of those only, [len(clips)], exactly
+    `distances(query, packed.subset(clips), ...)`; the compiled float64 path reads their float32
+    rows in place, weighted on the fly (such copies were most of a shortlisted query's time)."""
     w, sigma, active, mult, w_hist = _split_weights(weights, scale, histogram)
     dtype = check_precision(precision)
+    if clips is not None:
+        clips = np.asarray(clips, dtype=np.int64).reshape(-1)
+        if dtype != np.float64 or not _kernels.enabled():
+            return distances(query, packed.subset(clips), weights=weights, scale=scale, window=window,
+                             histogram=histogram, registration=registration, precision=precision, mirror=mirror)
     qw, qs = _query_arrays(query, active, mult, dtype)
-    xw = packed._weighted(active, mult, dtype)
+    xw = packed._weighted(active, mult, dtype) if clips is None else None
     if registration:
         if packed.layout != "registered":
             raise ValueError("registration needs the registered layout (rows in ascending s)")
         if np.any(np.diff(qs) < 0):
             raise ValueError("registration needs the query's rows in ascending s")
-        m1, m2, _, _ = _registered_core(qw, qs, packed, xw, window, want_args=False)
+        if clips is None:
+            m1, m2, _, _ = _registered_core(qw, qs, packed, xw, window, want_args=False)
+        else:
+            from ._shortlist_kernels import registered_at  # numba's: the compiled path only
+
+            m1, m2 = registered_at(qw, qs, packed, active, mult, window, clips)
         d = m1 + m2
     else:
-        d = _canonical_core(qw, packed, xw)
+        def core(q):
+            if clips is None:
+                return _canonical_core(q, packed, xw)
+            from ._shortlist_kernels import canonical_at  # numba's: the compiled path only
+
+            return canonical_at(q, packed, active, mult, clips)
+
+        d = core(qw)
         perm = mirror_permutation(query) if mirror else None
         if perm is not None:
-            np.minimum(d, _canonical_core(qw[perm], packed, xw), out=d)
+            np.minimum(d, core(qw[perm]), out=d)
     if w_hist > 0:
-        d = d + w_hist * _hist_term(query, packed)
+        d = d + w_hist * _hist_term(query, packed, clips)
     return d
 
 
-def _hist_term(query: Signature, packed: PackedSignatures) -> np.ndarray:
+def _hist_term(query: Signature, packed: PackedSignatures, clips=None) -> np.ndarray:
     if packed.histograms is None:
         raise ValueError("the packed signatures have no (consistent) histograms")
-    return histogram_distance(query.histogram, packed.histograms)
+    return histogram_distance(query.histogram, packed.histograms if clips is None else packed.histograms[clips])
 
 
 def feature_distances(

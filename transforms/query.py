@@ -153,16 +153,14 @@ def rank_candidates(stored, q: Query, config, k: int | None, exclude_self: bool,
             expand=VIDEO_EXPANSION if getattr(q, "video", False) and not small else 0)
     elif shortlist is not None and shortlist > 0:
         from .shortlist import shortlist as coarse_shortlist
-        from .shortlist import subset_index
+        from .shortlist import shortlist_distances
 
         picked = coarse_shortlist(q.signatures, stored.index, stored.coarse, config, int(shortlist), keep,
                                   min_per_group=k if k is not None else int(shortlist))
         if picked.size >= np.count_nonzero(keep):  # every candidate is in: score them as exact search does
             d = clip_distances(q.signatures, stored.index, config)
         else:  # (the same distances, up to the last bit: the batched arithmetic depends on the batch)
-            d = np.full(len(stored), np.inf)
-            if picked.size:
-                d[picked] = clip_distances(q.signatures, subset_index(stored.index, picked), config)
+            d = shortlist_distances(q.signatures, stored.index, config, picked) if picked.size else np.full(len(stored), np.inf)
     else:
         d = clip_distances(q.signatures, stored.index, config)
     keep &= np.isfinite(d)
@@ -342,6 +340,14 @@ class _ScoreShardFn(beam.DoFn):
     copy (`_SHARDS`). Only the columns of the configuration are read (its primary and
     fallback signatures: the paper columns alone are half a shard's bytes)."""
 
+    # numpy advises the kernel to back large arrays with huge pages (madvise); on a VM whose
+    # huge pages need compaction, a fresh worker's first touch of its shard cost it seconds of
+    # system time, and more when both vCPUs fault at once (`bench/matching_workers.py
+    # --contention`: 256 MiB first touched by two processes at once 1.09 s each with huge pages,
+    # 0.1 s with 4 KiB pages, alone or not). numpy has one switch per process: a scoring
+    # worker turns it off (only where memory comes from, never a value).
+    numpy_huge_pages = False
+
     def __init__(self, normalization, config, top_k, exclude_self, exclude_same_performer, shortlist=None, metric=None,
                  query_batches: int = 1):
         self.shortlist = shortlist
@@ -381,6 +387,10 @@ class _ScoreShardFn(beam.DoFn):
         self._held = (spec, holder)
         return holder.value
 
+    def setup(self):
+        if not self.numpy_huge_pages:
+            _set_numpy_huge_pages(False)
+
     def start_bundle(self):
         self._pending = []
 
@@ -392,10 +402,18 @@ class _ScoreShardFn(beam.DoFn):
 
         pending, self._pending = self._pending, []
         pending.sort(key=lambda uq: (uq[0][0].path, uq[0][0].start, uq[0][0].stop, uq[0][1]))
+        # One list per query and bundle: a query's lists from the bundle's shards merged here as
+        # the join merges them (top K of a total order: the same result), so the shuffle after
+        # the last unit carries one per query and worker, not one per shard (40,000 lists for
+        # 1,000 queries x 40 shards; the 2-worker run's tail after its last unit was 7.9 s)
+        merge, got = _MergeTopK(self.top_k), {}
         for (spec, batch), queries in pending:
-            for kv in self._score(spec, batch, queries):
-                yield GlobalWindows.windowed_value(kv)
+            for key, cands in self._score(spec, batch, queries):
+                prev = got.get(key)
+                got[key] = cands if prev is None else prev if cands is None else merge.merge_accumulators([prev, cands])
         self._held = None
+        for kv in got.items():
+            yield GlobalWindows.windowed_value(kv)
 
     def _score(self, spec, batch, queries):
         todo = [q for q in queries if query_batch(q, self.query_batches) == batch]
@@ -410,6 +428,19 @@ class _ScoreShardFn(beam.DoFn):
             except ValueError:
                 cands = None  # the query has no comparable signature; reported once, below
             yield ((q.query_id, q.query_path), cands)
+
+
+def _set_numpy_huge_pages(enabled: bool) -> bool | None:
+    """numpy's madvise(MADV_HUGEPAGE) of large arrays on or off (its NUMPY_MADVISE_HUGEPAGE
+    switch, which is read only at import); the previous setting, None where numpy has none."""
+    try:
+        from numpy._core.multiarray import _set_madvise_hugepage
+    except ImportError:  # pragma: no cover - numpy < 2 or another platform
+        try:
+            from numpy.core.multiarray import _set_madvise_hugepage
+        except ImportError:
+            return None
+    return bool(_set_madvise_hugepage(bool(enabled)))
 
 
 class _MergeTopK(beam.CombineFn):
