@@ -24,8 +24,7 @@ def test_match_and_index_modules_import_no_heavy_module():
     assert not [m for m in HEAVY if m in mods]
 
 
-def test_computing_a_signature_loads_scipy_where_it_is_used():
-    mods = _loaded_after(
+_SIGN = (
         "import numpy as np\n"
         "from mocap_retrieval.transforms.motion import Motion\n"
         "from mocap_retrieval.transforms.signature import compute_signatures\n"
@@ -33,5 +32,22 @@ def test_computing_a_signature_loads_scipy_where_it_is_used():
         "m = Motion(positions=x, fps=30.0, joint_names=tuple(f'j{i}' for i in range(6)), root=0)\n"
         "sigs = compute_signatures(m, ('paper', 'generic'))\n"
         "assert not any(isinstance(v, Exception) for v in sigs.values()), sigs\n")
+
+
+def test_computing_a_signature_loads_scipy_where_it_is_used():
+    mods = _loaded_after("import os\nos.environ['MOCAP_RETRIEVAL_KERNELS'] = 'numpy'\n" + _SIGN)
     assert "scipy.ndimage" in mods and "scipy.sparse.csgraph" in mods
     assert "cv2" not in mods and "onnxruntime" not in mods
+
+
+def test_the_compiled_path_needs_no_scipy_csgraph():
+    """The compiled shape function (transforms/_graph_kernels.py) replaces scipy's MST and
+    shortest paths: a worker on the compiled path never imports scipy.sparse.csgraph."""
+    from mocap_retrieval.transforms import _kernels
+
+    if not _kernels.available():
+        import pytest
+
+        pytest.skip("numba is not installed: only the scipy path exists")
+    mods = _loaded_after("import os\nos.environ['MOCAP_RETRIEVAL_KERNELS'] = 'numba'\n" + _SIGN)
+    assert "scipy.sparse.csgraph" not in mods

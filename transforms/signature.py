@@ -211,11 +211,19 @@ def _pair_statistics_numpy(p, vel, acc, pairs, chunk_elements: int) -> np.ndarra
 
 def _shape_function(weights: np.ndarray, pairs: np.ndarray, n_points: int, floor: float) -> np.ndarray:
     """s(i, j) = (tree path length between i and j) / (total tree length), on the MMST."""
-    from scipy.sparse.csgraph import minimum_spanning_tree, shortest_path  # here: see prepare_positions
-
     graph = np.zeros((n_points, n_points))
     w = np.maximum(weights, floor)  # floor: zero weight means "no edge" to scipy
     graph[pairs[:, 0], pairs[:, 1]] = w
+    if _kernels.enabled():  # compiled: scipy's tree and path sums bit for bit (_graph_kernels.py)
+        from ._graph_kernels import tree_paths
+
+        tree_w, lengths = tree_paths(graph, pairs[:, 0], pairs[:, 1])
+        total = float(np.sum(tree_w))  # the tree's CSR data in scipy's order: tree.sum()
+        if not total > 0:
+            raise MotionError("no_motion", "motion graph has zero total tree weight")
+        return lengths / total
+    from scipy.sparse.csgraph import minimum_spanning_tree, shortest_path  # here: see prepare_positions
+
     tree = minimum_spanning_tree(graph)
     total = float(tree.sum())
     if not total > 0:
