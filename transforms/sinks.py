@@ -58,8 +58,19 @@ def _parquet_bytes(rows: list[dict], spec: TableSpec) -> bytes:
 
     table = pa.Table.from_pylist([{k: r.get(k) for k in spec.schema.names} for r in rows], schema=spec.schema)
     buf = io.BytesIO()
-    pq.write_table(table, buf)
+    # Float lists (signatures, ~10^4 distinct values a row) gain nothing from dictionary encoding
+    # or min/max statistics and cost most of the write (0.12 -> 0.03 s per 200 signature rows);
+    # the table read back is the same (tests/test_sinks_encoding.py).
+    plain = _float_list_columns(spec.schema)
+    keep = [n for n in spec.schema.names if n not in plain]
+    pq.write_table(table, buf, use_dictionary=keep if plain else True, write_statistics=keep if plain else True)
     return buf.getvalue()
+
+
+def _float_list_columns(schema) -> set[str]:
+    import pyarrow as pa
+
+    return {f.name for f in schema if pa.types.is_list(f.type) and pa.types.is_floating(f.type.value_type)}
 
 
 def _write_tmp(tmp_dir: str, spec: TableSpec, rows: list[dict]) -> dict:
