@@ -113,6 +113,35 @@ def fit_normalization(index: RetrievalIndex, configs: Iterable[str | RetrievalCo
     return norm
 
 
+_SUM_ROWS = 4096  # rows of float64 per step of _column_sums (~700 kB: stays in cache)
+
+
+def _column_sums(x32: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(x.sum(axis=0), (x * x).sum(axis=0)) of x = x32.astype(float64), bit for bit, without the
+    full float64 copies (two arrays the size of the table's features, most of the commit's time
+    in page faults): numpy sums axis 0 of a C-ordered array row after row, so carrying the
+    running sum in as the first row of each step continues the same sequence of additions."""
+    rows, cols = x32.shape
+    s1, s2 = np.zeros(cols), np.zeros(cols)
+    if rows == 0:
+        return s1, s2
+    step = min(_SUM_ROWS, rows)
+    buf = np.empty((step + 1, cols))
+    sq = np.empty((step + 1, cols))
+    for start in range(0, rows, step):
+        n = min(step, rows - start)
+        buf[1:n + 1] = x32[start:start + n]  # float32 -> float64: exact
+        np.multiply(buf[1:n + 1], buf[1:n + 1], out=sq[1:n + 1])
+        if start == 0:
+            s1 = buf[1:n + 1].sum(axis=0)
+            s2 = sq[1:n + 1].sum(axis=0)
+        else:
+            buf[0], sq[0] = s1, s2
+            s1 = buf[:n + 1].sum(axis=0)
+            s2 = sq[:n + 1].sum(axis=0)
+    return s1, s2
+
+
 def normalization_from_tables(signature_files: Sequence[str], open_file=None, configs=None,
                               max_calibration_clips: int = MAX_CALIBRATION_CLIPS) -> dict:
     """`fit_normalization` for a stored signature table of any size: per-feature scales stream
@@ -128,33 +157,40 @@ def normalization_from_tables(signature_files: Sequence[str], open_file=None, co
     pairs = sorted({(c.signature, c.fallback) for c in cfgs if c.fallback})
     sums: dict = {}
     samples: dict = {pair: [] for pair in pairs}
+    # Only the columns read below (not the coarse vectors, provenance strings, ...).
+    wanted = {"clip_id", "source_path", "signature_version"} | {
+        f"{c}_{part}" for c in config_names() for part in ("rows", "features", "histogram")}
     for path in signature_files:
         with open_file(path) as f:
-            table = pq.ParquetFile(f, pre_buffer=False).read(use_threads=False)  # no Arrow pool threads left at exit
+            pf = pq.ParquetFile(f, pre_buffer=False)
+            table = pf.read(columns=[n for n in pf.schema_arrow.names if n in wanted],
+                            use_threads=False)  # no Arrow pool threads left at exit
         for c in config_names():
             col = f"{c}_features"
             if col not in table.column_names:
                 continue
-            flat = pc.list_flatten(table.column(col)).to_numpy(zero_copy_only=False).astype(np.float64)
+            flat = pc.list_flatten(table.column(col)).to_numpy(zero_copy_only=False)
             if flat.size == 0:
                 continue
             x = flat.reshape(-1, N_FEATURES)
             s = sums.setdefault(c, [np.zeros(N_FEATURES), np.zeros(N_FEATURES), 0, 0])
-            s[0] += x.sum(axis=0)
-            s[1] += (x * x).sum(axis=0)
+            s1, s2 = _column_sums(x)
+            s[0] += s1
+            s[1] += s2
             s[2] += x.shape[0]
             s[3] += int(pc.sum(pc.is_valid(table.column(f"{c}_rows"))).as_py() or 0)
         for primary, fallback in pairs:
             if f"{primary}_rows" not in table.column_names or f"{fallback}_rows" not in table.column_names:
                 continue
-            both = table.filter(pc.and_(pc.is_valid(table.column(f"{primary}_rows")),
-                                        pc.is_valid(table.column(f"{fallback}_rows"))))
-            both = both.sort_by([("clip_id", "ascending"), ("source_path", "ascending")]).slice(0, max_calibration_clips)
-            # only what the calibration reads (RetrievalIndex.from_rows): the other columns'
-            # lists (the paper signature's above all) cost most of the commit as Python objects
+            # only what the calibration reads (RetrievalIndex.from_rows), selected before the
+            # filter and sort so that these copy only those columns: the other columns' lists
+            # (the paper signature's above all) cost most of the commit as Python objects
             keep = {"clip_id", "source_path", "signature_version"} | {
                 f"{c}_{part}" for c in (primary, fallback) for part in ("rows", "features", "histogram")}
-            both = both.select([n for n in both.column_names if n in keep])
+            both = table.select([n for n in table.column_names if n in keep])
+            both = both.filter(pc.and_(pc.is_valid(both.column(f"{primary}_rows")),
+                                       pc.is_valid(both.column(f"{fallback}_rows"))))
+            both = both.sort_by([("clip_id", "ascending"), ("source_path", "ascending")]).slice(0, max_calibration_clips)
             sample = samples[(primary, fallback)]
             sample.extend(both.to_pylist())
             sample.sort(key=lambda r: (r["clip_id"], r["source_path"]))
