@@ -473,3 +473,18 @@ def test_gap_rule():
     with pytest.raises(MotionError) as ei:
         fill_gaps(np.full((5, 2, 3), np.nan), 30, ["x", "y"])
     assert ei.value.kind == "empty"
+
+
+def test_trc_empty_cell_check_agrees_with_the_regex():
+    """The quick check that skips the blank-cell regex says yes exactly where it matches."""
+    import itertools
+
+    from mocap_retrieval.transforms.readers.trc import _EMPTY_CELL, _has_empty_cell
+
+    alphabet = ("\t", "\n", "1", "-2.5")
+    texts = ["".join(t) for n in range(0, 6) for t in itertools.product(alphabet, repeat=n)]
+    for text in texts:
+        assert _has_empty_cell(text) == bool(_EMPTY_CELL.search(text)), repr(text)
+    for f in TRC_FILES[:20]:
+        body = f.read_text(encoding="utf-8", errors="replace")
+        assert _has_empty_cell(body) == bool(_EMPTY_CELL.search(body))

@@ -16,7 +16,7 @@ Choices:
 - Marker names: the non-empty cells of line 4 from column 3 on; missing/short name rows give
   "p<i>". The marker count is NumMarkers (or, when absent, what the column header implies).
 - Numbers: one vectorised parse (`np.loadtxt` on the whole data section after turning blank
-  cells into "nan" with one regex). Rows with fewer cells are padded with NaN (missing
+  cells into "nan" with one regex, run only when a blank cell is there). Rows with fewer cells are padded with NaN (missing
   trailing markers); extra cells are ignored. The Frame# column is ignored (row order is used).
   Infinite values -> "parse_error". Then `gaps.fill_gaps` (option `marker_gaps="keep"` keeps NaN).
 - Fewer data rows than NumFrames -> "truncated"; more rows -> all are used, with a note.
@@ -43,6 +43,13 @@ from .gaps import fill_gaps
 __all__ = ["read_trc", "parse_trc"]
 
 _EMPTY_CELL = re.compile(r"(?<![^\t\n])(?![^\t\n])")  # zero-width: a cell with nothing in it
+
+
+def _has_empty_cell(body: str) -> bool:
+    """Whether _EMPTY_CELL matches anywhere in `body`: a position whose neighbours are both a
+    tab, a newline or the text's start / end, i.e. one of these substrings or ends."""
+    return (any(pair in body for pair in ("\t\t", "\t\n", "\n\t", "\n\n"))
+            or body[:1] in ("", "\t", "\n") or body[-1:] in ("\t", "\n"))
 
 
 def _num(v: str | None) -> float | None:
@@ -106,7 +113,9 @@ def parse_trc(data: bytes, name: str, limits) -> tuple[np.ndarray, list[str], fl
         counts = [ln.count("\t") + 1 for ln in body_lines]
         if min(counts) < width:
             body_lines = [ln + "\t" * (width - c) if c < width else ln for ln, c in zip(body_lines, counts)]
-        body = _EMPTY_CELL.sub("nan", "\n".join(body_lines))
+        body = "\n".join(body_lines)
+        if _has_empty_cell(body):  # the regex scans every position: most of the read when run always
+            body = _EMPTY_CELL.sub("nan", body)
     else:
         body = "\n".join(body_lines)
     try:
