@@ -33,6 +33,8 @@ import re
 
 import numpy as np
 
+from .._kernels import enabled as _compiled
+from .._kernels import parse_decimals
 from ..motion import Motion, MotionError
 from .base import ReadContext
 from .kinematics import euler_matrices, matmul_t
@@ -263,10 +265,16 @@ def _amc_fast(body: bytes, sizes: dict[str, int], limits):
         keep[pos] = False
         pos += 1 + sizes[n]
     numbers = list(itertools.compress(tokens, itertools.cycle(keep)))
-    try:
-        values = np.array(numbers, dtype=np.float64)
-    except ValueError:
-        raise MotionError("parse_error", "non-numeric AMC value") from None
+    values = None
+    if _compiled():  # plain decimals in one compiled pass (exactly float()'s values), else numpy's parse
+        values = parse_decimals(b" ".join(numbers))
+        if values is not None and values.size != len(numbers):
+            values = None
+    if values is None:
+        try:
+            values = np.array(numbers, dtype=np.float64)
+        except ValueError:
+            raise MotionError("parse_error", "non-numeric AMC value") from None
     return layout, values.reshape(frames, period - len(layout))
 
 
@@ -410,29 +418,11 @@ def read_amc(data: bytes, ctx: ReadContext) -> Motion:
         else:
             rot_axes += d[1]
             rot_vals.append(channel("root", k) * to_rad)
-    m_root = euler_matrices(np.stack(rot_vals[::-1], axis=1) if rot_vals else np.zeros((frames, 0)), rot_axes[::-1])
-    world = [_conjugate(c_root, m_root)]
-    positions = np.empty((3, len(sk.bones) + 1, frames))
-    positions[:, 0] = root_t.T
-    ignored = set()
-    for i, b in enumerate(sk.bones, start=1):
-        c = c_bones[i - 1]
-        axes, vals = "", []
-        for k, d in enumerate(b.dof):
-            if d in _ROT_DOFS:
-                axes += d[1]
-                vals.append(channel(b.name, k) * to_rad)
-            else:
-                ignored.add(d)
-        parent_world = world[b.parent + 1]
-        if axes:
-            m = euler_matrices(np.stack(vals[::-1], axis=1), axes[::-1])
-            w = matmul_t(parent_world, _conjugate(c, m))
-        else:
-            w = parent_world  # a fixed bone inherits its parent's rotation
-        world.append(w)
-        bone_vec = b.direction * b.length
-        positions[:, i] = positions[:, b.parent + 1] + np.einsum("ijn,j->in", w, bone_vec)
+    ignored: set = set()
+    if _compiled():
+        positions = _fk_compiled(sk, c_root, c_bones, channel, to_rad, root_t, rot_axes, rot_vals, ignored)
+    else:
+        positions = _fk_numpy(sk, c_root, c_bones, channel, to_rad, root_t, rot_axes, rot_vals, ignored)
     if ignored:
         notes.append(f"ignored non-rotational dofs {sorted(ignored)}")
     if missing:
@@ -453,3 +443,75 @@ def read_amc(data: bytes, ctx: ReadContext) -> Motion:
         unit_scale=scale,
         notes=tuple(notes),
     )
+
+
+def _fk_numpy(sk, c_root, c_bones, channel, to_rad, root_t, rot_axes, rot_vals, ignored) -> np.ndarray:
+    """Positions [3, J, F] in ASF units: the vectorised FK of the module doc ([3, 3, F] stacks)."""
+    frames = root_t.shape[0]
+    m_root = euler_matrices(np.stack(rot_vals[::-1], axis=1) if rot_vals else np.zeros((frames, 0)), rot_axes[::-1])
+    world = [_conjugate(c_root, m_root)]
+    positions = np.empty((3, len(sk.bones) + 1, frames))
+    positions[:, 0] = root_t.T
+    for i, b in enumerate(sk.bones, start=1):
+        c = c_bones[i - 1]
+        axes, vals = "", []
+        for k, d in enumerate(b.dof):
+            if d in _ROT_DOFS:
+                axes += d[1]
+                vals.append(channel(b.name, k) * to_rad)
+            else:
+                ignored.add(d)
+        parent_world = world[b.parent + 1]
+        if axes:
+            m = euler_matrices(np.stack(vals[::-1], axis=1), axes[::-1])
+            w = matmul_t(parent_world, _conjugate(c, m))
+        else:
+            w = parent_world  # a fixed bone inherits its parent's rotation
+        world.append(w)
+        bone_vec = b.direction * b.length
+        positions[:, i] = positions[:, b.parent + 1] + np.einsum("ijn,j->in", w, bone_vec)
+    return positions
+
+
+def _fk_compiled(sk, c_root, c_bones, channel, to_rad, root_t, rot_axes, rot_vals, ignored) -> np.ndarray:
+    """_fk_numpy's positions bit for bit, frame by frame in a compiled kernel
+    (transforms/_reader_kernels.py): the angles' cos / sin come from numpy on the same arrays
+    euler_matrices would give them (same stacking, same layout), the products in einsum's order."""
+    from .._reader_kernels import amc_forward_kinematics
+
+    frames = root_t.shape[0]
+    J = len(sk.bones) + 1
+    parents = np.empty(J, dtype=np.int64)
+    rot_slot = np.full(J, -1, dtype=np.int64)
+    c = np.empty((J, 9))
+    c_t = np.empty((J, 9))
+    bone_vec = np.zeros((J, 3))
+    slots = [(rot_axes[::-1], np.stack(rot_vals[::-1], axis=1) if rot_vals else None)]  # the root: slot 0
+    parents[0], rot_slot[0] = -1, 0
+    c[0], c_t[0] = c_root.reshape(9), c_root.T.reshape(9)
+    for i, b in enumerate(sk.bones, start=1):
+        axes, vals = "", []
+        for k, d in enumerate(b.dof):
+            if d in _ROT_DOFS:
+                axes += d[1]
+                vals.append(channel(b.name, k) * to_rad)
+            else:
+                ignored.add(d)
+        parents[i] = b.parent + 1
+        cb = c_bones[i - 1]
+        c[i], c_t[i] = cb.reshape(9), cb.T.reshape(9)
+        bone_vec[i] = b.direction * b.length
+        if axes:
+            rot_slot[i] = len(slots)
+            slots.append((axes[::-1], np.stack(vals[::-1], axis=1)))
+    cos = np.zeros((len(slots), 3, frames))
+    sin = np.zeros((len(slots), 3, frames))
+    n_axes = np.zeros(len(slots), dtype=np.int64)
+    codes = np.zeros((len(slots), 3), dtype=np.int64)
+    for r, (order, angles) in enumerate(slots):
+        n_axes[r] = len(order)
+        for k, axis in enumerate(order):
+            a = np.asarray(angles[:, k], dtype=np.float64).reshape(-1)  # as kinematics.axis_rotations
+            cos[r, k], sin[r, k] = np.cos(a), np.sin(a)
+            codes[r, k] = "xyz".index(axis.lower())
+    return amc_forward_kinematics(parents, rot_slot, n_axes, codes, cos, sin, c, c_t, bone_vec, root_t)
