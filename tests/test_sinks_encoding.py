@@ -78,3 +78,18 @@ def test_signature_and_error_rows_read_back_identical_real(mocap_dir):
                "signature_version": "v", "time_indexed": NOW} for i in range(3)]
     spec = TableSpec("errors", schema_with_metadata(ERROR_SCHEMA, "errors", signature_version="x"), ("source_path",))
     _same_read_back([{k: r.get(k) for k in spec.schema.names} for r in errors], spec)
+
+
+def test_content_hash_with_a_precomputed_data_hash_is_the_same():
+    """The index hashes a plain file once (its container sha256) and hands that hash to
+    content_hash; the result equals hashing afresh, and the given hash is left unchanged."""
+    import hashlib
+
+    from mocap_retrieval.transforms.rows import content_hash
+
+    data = bytes(range(256)) * 300
+    h = hashlib.sha256(data)
+    before = h.hexdigest()
+    for deps in ([], [b"asf bytes"], [b"a", b"b"]):
+        assert content_hash(data, deps, data_hash=h) == content_hash(data, deps)
+    assert h.hexdigest() == before == content_hash(data)

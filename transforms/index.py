@@ -329,6 +329,7 @@ class _IndexClipFn(beam.DoFn):
         task = item
         prov = _provenance(task)
         member_opener = None
+        data_hash = None  # sha256 of `data` when already computed (a plain file's is its container's)
         stage = "archive" if task.member is not None else "read"  # as when members were read at expansion
         try:
             if task.member is not None:
@@ -337,7 +338,8 @@ class _IndexClipFn(beam.DoFn):
                 data = task.data
             else:
                 data = _read_file(task.source_path, self.limits.max_file_bytes)
-                task = dataclasses.replace(task, container=dataclasses.replace(task.container, sha256=hashlib.sha256(data).hexdigest()))
+                data_hash = hashlib.sha256(data)
+                task = dataclasses.replace(task, container=dataclasses.replace(task.container, sha256=data_hash.hexdigest()))
                 prov = _provenance(task)
         except MotionError as exc:
             yield self._error(prov, stage, exc)
@@ -356,7 +358,7 @@ class _IndexClipFn(beam.DoFn):
             return
         prov = dataclasses.replace(
             prov,
-            content_hash=content_hash(data, [b for _, b, _ in opener.read]),
+            content_hash=content_hash(data, [b for _, b, _ in opener.read], data_hash=data_hash),
             dependencies=tuple(d for _, _, d in opener.read),
         )
         try:

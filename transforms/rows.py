@@ -170,8 +170,9 @@ def lookup_label(labels: dict[str, LabelInfo] | None, source_path: str) -> Label
     return labels.get(posixpath.basename(source_path.replace("\\", "/")), LabelInfo())
 
 
-def content_hash(data: bytes, dependency_bytes: list[bytes] = ()) -> str:
-    h = hashlib.sha256(data)
+def content_hash(data: bytes, dependency_bytes: list[bytes] = (), data_hash=None) -> str:
+    """data_hash: hashlib.sha256(data) when the caller has it already (not changed here)."""
+    h = data_hash.copy() if data_hash is not None else hashlib.sha256(data)
     for dep in dependency_bytes:
         h.update(b"\0dep\0")
         h.update(hashlib.sha256(dep).digest())
