@@ -1,4 +1,4 @@
-"""The sink writes float-list columns without dictionary encoding and statistics (a write-speed
+"""(And the content hash of the index rows, last test.) The sink writes float-list columns without dictionary encoding and statistics (a write-speed
 choice, transforms/sinks.py): the table read back is the same as with pyarrow's defaults,
 values, nulls, schema and metadata, for signature rows of synthetic and real clips and for
 error rows."""
