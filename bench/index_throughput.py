@@ -7,12 +7,15 @@
    printed with each: the worker processes' CPU seconds and the load average, and once the wall
    time of an empty pipeline at each worker count (the runner's fixed start-up cost).
 
-    python bench/index_throughput.py [--shared ../shared] [--clips 200] [--pipeline-only]
+    python bench/index_throughput.py [--shared ../shared] [--clips 200] [--pipeline-only] [--repeats 2]
 
 The pipeline's fixed start-up (runner, worker processes, imports, numba's first kernel load, the
 commit) is a large share of 200 clips' wall time; `--clips 600` (every CMU BVH, HDM05 ASF/AMC and
 DeepMimic file plus TRC files: what a nightly re-index of an archive looks like) measures the
-pipeline rather than its start-up. Report which workload each number is on.
+pipeline rather than its start-up. Report which workload each number is on. "Today" is the
+numpy path of the same code (MOCAP_RETRIEVAL_KERNELS=numpy), so work both paths share (reading,
+the commit, Parquet writing) counts on both sides; cutting it raises the ratio by shrinking the
+compiled run's time more, in proportion, than the numpy run's.
 """
 
 from __future__ import annotations
@@ -135,7 +138,7 @@ def warm_kernel_cache(files: list[str]) -> float:
     return time.perf_counter() - t
 
 
-def bench_pipeline(files: list[str], workers: list[int], kernels=("auto",)) -> None:
+def bench_pipeline(files: list[str], workers: list[int], kernels=("auto",), repeats: int = 1) -> None:
     from apache_beam.options.pipeline_options import PipelineOptions
 
     from mocap_retrieval.pipelines.index import IndexJob, run_index
@@ -151,33 +154,42 @@ def bench_pipeline(files: list[str], workers: list[int], kernels=("auto",)) -> N
             if f.endswith(".amc"):
                 for asf in glob.glob(os.path.join(os.path.dirname(f), "*.asf")):
                     os.symlink(asf, sub / os.path.basename(asf))
-        results, cpus = {}, {}
         print(f"pipeline  numba cache filled in a separate process ({warm_kernel_cache(files):.1f} s)", flush=True)
         print(f"pipeline  load average {load_average()}; empty pipeline (start-up): "
               + ", ".join(f"workers={n} {empty_pipeline_seconds(n):.1f} s" for n in workers), flush=True)
-        for n in workers:
-            for k in kernels:  # MOCAP_RETRIEVAL_KERNELS, inherited by the worker processes
-                os.environ["MOCAP_RETRIEVAL_KERNELS"] = k
-                opts = PipelineOptions(["--direct_running_mode=multi_processing", f"--direct_num_workers={n}"])
-                out = Path(tmp) / f"out{n}-{k}"
-                cpu, main, t = _children_cpu(), time.process_time(), time.perf_counter()
-                summary = run_index(IndexJob(inputs=[str(src / "**")], output=str(out)), opts)
-                dt, cpu, main = time.perf_counter() - t, _children_cpu() - cpu, time.process_time() - main
-                results[(n, k)] = dt
-                cpus[(n, k)] = cpu + main
-                print(f"pipeline  DirectRunner multi_processing workers={n} kernels={k:5s} {summary['signatures'] / dt:8.1f} clips/s  "
-                      f"({summary['signatures']} clips, {dt:.1f} s wall, {cpu:.1f} s worker CPU + {main:.1f} s main process CPU, "
-                      f"load {load_average()})", flush=True)
-        os.environ["MOCAP_RETRIEVAL_KERNELS"] = "auto"
-        for k in kernels:
-            if (1, k) in results and (2, k) in results:
-                print(f"pipeline  kernels={k}: 2-worker speed-up {results[(1, k)] / results[(2, k)]:.2f}x")
-        if "numpy" in kernels and "auto" in kernels:
+        ratios = {n: [] for n in workers}
+        for rep in range(repeats):
+            results, cpus = {}, {}
+            tag = f" (repeat {rep + 1} of {repeats})" if repeats > 1 else ""
             for n in workers:
-                print(f"pipeline  workers={n}: compiled vs numpy path {results[(n, 'numpy')] / results[(n, 'auto')]:.2f}x clips/s "
-                      f"(target >= 3x: {'met' if results[(n, 'numpy')] / results[(n, 'auto')] >= 3 else 'NOT met'}); "
-                      f"CPU seconds (workers + main process) {cpus[(n, 'numpy')]:.1f} vs {cpus[(n, 'auto')]:.1f}: "
-                      f"{cpus[(n, 'numpy')] / cpus[(n, 'auto')]:.2f}x (less sensitive to other jobs)")
+                for k in kernels:  # MOCAP_RETRIEVAL_KERNELS, inherited by the worker processes
+                    os.environ["MOCAP_RETRIEVAL_KERNELS"] = k
+                    opts = PipelineOptions(["--direct_running_mode=multi_processing", f"--direct_num_workers={n}"])
+                    out = Path(tmp) / f"out{n}-{k}-{rep}"
+                    cpu, main, t = _children_cpu(), time.process_time(), time.perf_counter()
+                    summary = run_index(IndexJob(inputs=[str(src / "**")], output=str(out)), opts)
+                    dt, cpu, main = time.perf_counter() - t, _children_cpu() - cpu, time.process_time() - main
+                    results[(n, k)] = dt
+                    cpus[(n, k)] = cpu + main
+                    print(f"pipeline  DirectRunner multi_processing workers={n} kernels={k:5s} {summary['signatures'] / dt:8.1f} clips/s  "
+                          f"({summary['signatures']} clips, {dt:.1f} s wall, {cpu:.1f} s worker CPU + {main:.1f} s main process CPU, "
+                          f"load {load_average()}){tag}", flush=True)
+                    shutil.rmtree(out, ignore_errors=True)
+            os.environ["MOCAP_RETRIEVAL_KERNELS"] = "auto"
+            for k in kernels:
+                if (1, k) in results and (2, k) in results:
+                    print(f"pipeline  kernels={k}: 2-worker speed-up {results[(1, k)] / results[(2, k)]:.2f}x{tag}")
+            if "numpy" in kernels and "auto" in kernels:
+                for n in workers:
+                    ratio = results[(n, 'numpy')] / results[(n, 'auto')]
+                    ratios[n].append(ratio)
+                    print(f"pipeline  workers={n}: compiled vs numpy path {ratio:.2f}x clips/s "
+                          f"(target >= 3x: {'met' if ratio >= 3 else 'NOT met'}); "
+                          f"CPU seconds (workers + main process) {cpus[(n, 'numpy')]:.1f} vs {cpus[(n, 'auto')]:.1f}: "
+                          f"{cpus[(n, 'numpy')] / cpus[(n, 'auto')]:.2f}x (less sensitive to other jobs){tag}")
+        if repeats > 1 and all(ratios.values()):
+            print("pipeline  lowest compiled vs numpy ratio over the repeats: "
+                  + ", ".join(f"workers={n} {min(r):.2f}x" for n, r in ratios.items()))
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 
@@ -190,6 +202,8 @@ def main() -> int:
     ap.add_argument("--kernels", default="numpy,auto",
                     help="MOCAP_RETRIEVAL_KERNELS values compared in the pipeline runs (default %(default)s)")
     ap.add_argument("--pipeline-only", action="store_true", help="only the index pipeline runs")
+    ap.add_argument("--repeats", type=int, default=1,
+                    help="run the side-by-side pipeline comparison this many times (each repeat prints its ratios)")
     args = ap.parse_args()
     mocap = Path(args.shared) / "data" / "mocap"
     if not mocap.is_dir():
@@ -200,7 +214,7 @@ def main() -> int:
     if not args.pipeline_only:
         bench_parse(files, args.peer_clips)
         bench_signature(files)
-    bench_pipeline(files, [1, 2], tuple(args.kernels.split(",")))
+    bench_pipeline(files, [1, 2], tuple(args.kernels.split(",")), max(1, args.repeats))
     return 0
 
 
