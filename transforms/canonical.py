@@ -13,6 +13,7 @@ are compared through the generic, registered signature instead.
 
 from __future__ import annotations
 
+import functools
 import re
 
 import numpy as np
@@ -73,6 +74,7 @@ FAMILIES: dict[str, tuple] = {
 }  # fmt: skip
 
 
+@functools.lru_cache(maxsize=4096)  # the same few hundred names, twice per clip: the index's hot path
 def _norm(name: str) -> str:
     return re.sub(r"[^0-9a-z]", "", name.lower())
 
