@@ -63,3 +63,17 @@ def test_pair_statistics_same_on_both_preparations(monkeypatch):
     got = signature._pair_statistics(x, 120.0, pairs, 1 << 20)
     want = _kernels.pair_statistics(*_numpy(x, 1.0 / 120.0), pairs)
     assert got.tobytes() == want.tobytes()
+
+
+@needs_numba
+def test_one_frame_fails_alike_on_both_paths(monkeypatch):
+    """A single frame (possible after resampling a very short clip) gets numpy's error on both."""
+    x = np.zeros((1, 4, 3))
+    pairs = np.stack(np.triu_indices(4, k=1), axis=1).astype(np.int32)
+    errors = []
+    for mode in ("numpy", "numba"):
+        monkeypatch.setenv(_kernels.ENV, mode)
+        with pytest.raises(ValueError) as info:
+            signature._pair_statistics(x, 30.0, pairs, 1 << 20)
+        errors.append(str(info.value))
+    assert errors[0] == errors[1]

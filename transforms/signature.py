@@ -161,15 +161,17 @@ def _pair_statistics(x: np.ndarray, fps: float, pairs: np.ndarray, chunk_element
     # operation runs on contiguous [pairs, F] planes (several times faster than [F, pairs, 3]
     # with np.cross / np.linalg.norm). Curves in float32 (positions are float32 to begin with),
     # moments accumulated in float64.
-    if _kernels.enabled():  # compiled: the same float32 arithmetic per pair and frame (see _kernels.py)
+    if _kernels.enabled() and x.shape[0] >= 2:  # compiled: the same float32 arithmetic per pair and frame (see _kernels.py)
         from ._signature_kernels import derivatives
 
         p, vel, acc = derivatives(x, dt)  # the three lines below, bit for bit, in one pass
         return _kernels.pair_statistics(p, vel, acc, pairs)
     p = np.ascontiguousarray(np.transpose(x, (2, 1, 0)))
-    vel = np.gradient(p, dt, axis=2)
+    vel = np.gradient(p, dt, axis=2)  # one frame: numpy's error, on both paths
     acc = np.gradient(vel, dt, axis=2)
     p, vel, acc = p.astype(np.float32), vel.astype(np.float32), acc.astype(np.float32)
+    if _kernels.enabled():
+        return _kernels.pair_statistics(p, vel, acc, pairs)
     return _pair_statistics_numpy(p, vel, acc, pairs, chunk_elements)
 
 
