@@ -142,3 +142,24 @@ def test_shape_function_same_array_on_real_clips(monkeypatch, mocap_dir):
             np.testing.assert_array_equal(got, want)
             checked += 1
     assert checked == 2 * len(files)
+
+
+def test_everything_runs_without_numba():
+    """With numba not importable the new kernel modules import and the numpy path (scipy's
+    tree, np.gradient, the einsum FK) computes signatures of a synthetic clip."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys; sys.modules['numba'] = None\n"
+        "import numpy as np\n"
+        "from mocap_retrieval.transforms import _kernels, _graph_kernels, _reader_kernels, _signature_kernels\n"
+        "assert not _kernels.available() and not _kernels.enabled()\n"
+        "from mocap_retrieval.transforms.motion import Motion\n"
+        "from mocap_retrieval.transforms.signature import compute_signatures\n"
+        "x = np.cumsum(np.random.default_rng(0).normal(size=(90, 6, 3)) * 0.01, axis=0).astype(np.float32)\n"
+        "sigs = compute_signatures(Motion(x, 30.0, tuple(f'j{i}' for i in range(6)), root=0), ('paper', 'generic'))\n"
+        "assert all(v.rows == 15 for v in sigs.values()), sigs\n"
+        "print('ok')\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0 and out.stdout.strip().endswith("ok"), out.stderr[-2000:]
