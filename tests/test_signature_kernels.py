@@ -77,3 +77,24 @@ def test_one_frame_fails_alike_on_both_paths(monkeypatch):
             signature._pair_statistics(x, 30.0, pairs, 1 << 20)
         errors.append(str(info.value))
     assert errors[0] == errors[1]
+
+
+@needs_numba
+@pytest.mark.parametrize("bins", [1, 7, 20, 64])
+def test_unit_histogram_same_counts_as_numpy(bins):
+    from mocap_retrieval.transforms._signature_kernels import unit_histogram
+
+    rng = np.random.default_rng(bins)
+    edges = np.linspace(0.0, 1.0, bins + 1)
+    cases = [
+        rng.random(500),
+        np.concatenate([edges, np.nextafter(edges, -1), np.nextafter(edges, 2)]),  # on and beside every edge
+        np.array([0.0, 1.0, -0.0, -1e-300, 1 + 1e-16, np.inf, -np.inf, np.nan, 0.5]),
+        np.round(rng.random(300), 2) / 1.0000001,  # many ties
+        np.array([]),
+        rng.integers(0, bins + 1, 200) / bins,  # exact multiples of the bin width
+    ]
+    for a in cases:
+        want, _ = np.histogram(a, bins=bins, range=(0.0, 1.0))
+        got = unit_histogram(a, bins)
+        assert got.dtype == want.dtype and np.array_equal(got, want), a

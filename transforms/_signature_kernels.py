@@ -2,12 +2,16 @@
 second time derivatives in the component-first float32 layout _pair_statistics uses.
 
     derivatives(x, dt) -> (p, vel, acc)   float32 [3, J, F] each, from float64 x [F, J, 3]
+    unit_histogram(s, bins) -> counts      np.histogram(s, bins, range=(0, 1))[0]
 
 Bit for bit what signature._pair_statistics computes with numpy (checked in
 tests/test_signature_kernels.py): np.gradient(., dt, axis=2) twice on the float64 array
 (interior (f[i+1] - f[i-1]) / (2 dt), ends (f[1] - f[0]) / dt and (f[-1] - f[-2]) / dt,
 acceleration from the float64 velocity), then each cast to float32; one pass, no [3, J, F]
-float64 temporaries. Selection follows _kernels.enabled(); cached like _kernels.
+float64 temporaries. The shape distribution's histogram: numpy's equal-bin algorithm (the
+same index arithmetic, the same +-1 corrections against np.linspace's edges, values outside
+[0, 1], NaN and inf left out), without its per-call Python overhead (~0.1 ms).
+Selection follows _kernels.enabled(); cached like _kernels.
 """
 
 from __future__ import annotations
@@ -16,7 +20,7 @@ import numpy as np
 
 from . import _kernels
 
-__all__ = ["derivatives"]
+__all__ = ["derivatives", "unit_histogram"]
 
 if _kernels.available():
 
@@ -39,6 +43,40 @@ if _kernels.available():
                     p[c, j, i] = np.float32(x[i, j, c])
                     vel[c, j, i] = np.float32(v[i])
                     acc[c, j, i] = np.float32(a[i])
+
+
+    @_kernels._jit
+    def _unit_histogram_nb(a, edges, nbins, out):  # pragma: no cover - compiled
+        # numpy.histogram's uniform-bin path with range (0.0, 1.0): first_edge 0, last_edge 1
+        for k in range(nbins):
+            out[k] = 0
+        for x in a:
+            if x >= 0.0 and x <= 1.0:
+                i = int(((x - 0.0) / 1.0) * nbins)
+                if i == nbins:
+                    i -= 1
+                if x < edges[i]:
+                    i -= 1
+                if x >= edges[i + 1] and i != nbins - 1:
+                    i += 1
+                out[i] += 1
+        return out
+
+
+_EDGES: dict = {}
+
+
+def unit_histogram(s: np.ndarray, bins: int) -> np.ndarray:
+    """np.histogram(s, bins=bins, range=(0.0, 1.0))[0], the same counts (np.intp).
+
+    Args:
+        s: float64 values.
+        bins: number of equal bins on [0, 1].
+    """
+    if bins not in _EDGES:
+        _EDGES[bins] = np.linspace(0.0, 1.0, bins + 1, endpoint=True, dtype=np.float64)
+    return _unit_histogram_nb(np.ascontiguousarray(s, dtype=np.float64), _EDGES[bins], int(bins),
+                              np.empty(bins, dtype=np.intp))
 
 
 def derivatives(x: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

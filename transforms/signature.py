@@ -261,7 +261,12 @@ def _signature_from_points(
         # Ascending s; ties (common, see module doc) by mean then std of the pair distance.
         order = np.lexsort((stats[:, _D_STD - 1], stats[:, _D_MEAN - 1], np.round(s, 9)))
         feats, pairs = feats[order], pairs[order]
-    hist, _ = np.histogram(s, bins=config.histogram_bins, range=(0.0, 1.0))
+    if _kernels.enabled():  # the same counts without np.histogram's per-call overhead
+        from ._signature_kernels import unit_histogram
+
+        hist = unit_histogram(s, config.histogram_bins)
+    else:
+        hist, _ = np.histogram(s, bins=config.histogram_bins, range=(0.0, 1.0))
     hist = hist.astype(np.float64) / max(hist.sum(), 1)
     return Signature(
         features=feats.astype(np.float32),
