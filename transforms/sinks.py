@@ -61,10 +61,15 @@ def _parquet_bytes(rows: list[dict], spec: TableSpec) -> bytes:
     # Float lists (signatures, ~10^4 distinct values a row) gain nothing from dictionary encoding
     # or min/max statistics and cost most of the write (0.12 -> 0.03 s per 200 signature rows);
     # the table read back is the same (tests/test_sinks_encoding.py).
-    plain = _float_list_columns(spec.schema)
-    keep = [n for n in spec.schema.names if n not in plain]
-    pq.write_table(table, buf, use_dictionary=keep if plain else True, write_statistics=keep if plain else True)
+    pq.write_table(table, buf, **_write_options(spec.schema))
     return buf.getvalue()
+
+
+def _write_options(schema) -> dict:
+    """pq.write_table options: dictionary encoding and statistics on all but the float lists."""
+    plain = _float_list_columns(schema)
+    keep = [n for n in schema.names if n not in plain]
+    return {"use_dictionary": keep if plain else True, "write_statistics": keep if plain else True}
 
 
 def _float_list_columns(schema) -> set[str]:
