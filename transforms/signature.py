@@ -161,11 +161,16 @@ def _pair_statistics(x: np.ndarray, fps: float, pairs: np.ndarray, chunk_element
     # operation runs on contiguous [pairs, F] planes (several times faster than [F, pairs, 3]
     # with np.cross / np.linalg.norm). Curves in float32 (positions are float32 to begin with),
     # moments accumulated in float64.
+    if _kernels.enabled() and x.shape[0] >= 2:  # compiled: the same float32 arithmetic per pair and frame (see _kernels.py)
+        from ._signature_kernels import derivatives
+
+        p, vel, acc = derivatives(x, dt)  # the three lines below, bit for bit, in one pass
+        return _kernels.pair_statistics(p, vel, acc, pairs)
     p = np.ascontiguousarray(np.transpose(x, (2, 1, 0)))
-    vel = np.gradient(p, dt, axis=2)
+    vel = np.gradient(p, dt, axis=2)  # one frame: numpy's error, on both paths
     acc = np.gradient(vel, dt, axis=2)
     p, vel, acc = p.astype(np.float32), vel.astype(np.float32), acc.astype(np.float32)
-    if _kernels.enabled():  # compiled: the same float32 arithmetic per pair and frame (see _kernels.py)
+    if _kernels.enabled():
         return _kernels.pair_statistics(p, vel, acc, pairs)
     return _pair_statistics_numpy(p, vel, acc, pairs, chunk_elements)
 
@@ -211,11 +216,19 @@ def _pair_statistics_numpy(p, vel, acc, pairs, chunk_elements: int) -> np.ndarra
 
 def _shape_function(weights: np.ndarray, pairs: np.ndarray, n_points: int, floor: float) -> np.ndarray:
     """s(i, j) = (tree path length between i and j) / (total tree length), on the MMST."""
-    from scipy.sparse.csgraph import minimum_spanning_tree, shortest_path  # here: see prepare_positions
-
     graph = np.zeros((n_points, n_points))
     w = np.maximum(weights, floor)  # floor: zero weight means "no edge" to scipy
     graph[pairs[:, 0], pairs[:, 1]] = w
+    if _kernels.enabled():  # compiled: scipy's tree and path sums bit for bit (_graph_kernels.py)
+        from ._graph_kernels import tree_paths
+
+        tree_w, lengths = tree_paths(graph, pairs[:, 0], pairs[:, 1])
+        total = float(np.sum(tree_w))  # the tree's CSR data in scipy's order: tree.sum()
+        if not total > 0:
+            raise MotionError("no_motion", "motion graph has zero total tree weight")
+        return lengths / total
+    from scipy.sparse.csgraph import minimum_spanning_tree, shortest_path  # here: see prepare_positions
+
     tree = minimum_spanning_tree(graph)
     total = float(tree.sum())
     if not total > 0:
@@ -248,7 +261,12 @@ def _signature_from_points(
         # Ascending s; ties (common, see module doc) by mean then std of the pair distance.
         order = np.lexsort((stats[:, _D_STD - 1], stats[:, _D_MEAN - 1], np.round(s, 9)))
         feats, pairs = feats[order], pairs[order]
-    hist, _ = np.histogram(s, bins=config.histogram_bins, range=(0.0, 1.0))
+    if _kernels.enabled():  # the same counts without np.histogram's per-call overhead
+        from ._signature_kernels import unit_histogram
+
+        hist = unit_histogram(s, config.histogram_bins)
+    else:
+        hist, _ = np.histogram(s, bins=config.histogram_bins, range=(0.0, 1.0))
     hist = hist.astype(np.float64) / max(hist.sum(), 1)
     return Signature(
         features=feats.astype(np.float32),
