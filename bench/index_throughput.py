@@ -15,7 +15,11 @@ DeepMimic file plus TRC files: what a nightly re-index of an archive looks like)
 pipeline rather than its start-up. Report which workload each number is on. "Today" is the
 numpy path of the same code (MOCAP_RETRIEVAL_KERNELS=numpy), so work both paths share (reading,
 the commit, Parquet writing) counts on both sides; cutting it raises the ratio by shrinking the
-compiled run's time more, in proportion, than the numpy run's.
+compiled run's time more, in proportion, than the numpy run's. `--today PYTHON` adds the
+issue's own baseline to every repeat: the same pipeline on the same files run by another
+installation (a venv of a checkout of the code as issue 12 found it: `git worktree add
+../today12 1727c31`, the main the kernels work started from), timed inside its process as this
+one's runs are; its ratios print beside the numpy path's.
 """
 
 from __future__ import annotations
@@ -138,7 +142,35 @@ def warm_kernel_cache(files: list[str]) -> float:
     return time.perf_counter() - t
 
 
-def bench_pipeline(files: list[str], workers: list[int], kernels=("auto",), repeats: int = 1) -> None:
+_RUN_OTHER = """
+import json, resource, sys, time
+from apache_beam.options.pipeline_options import PipelineOptions
+from mocap_retrieval.pipelines.index import IndexJob, run_index
+src, out, n = sys.argv[1], sys.argv[2], int(sys.argv[3])
+opts = PipelineOptions(["--direct_running_mode=multi_processing", f"--direct_num_workers={n}"])
+def children():
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
+cpu, main, t = children(), time.process_time(), time.perf_counter()
+summary = run_index(IndexJob(inputs=[src], output=out), opts)
+dt, cpu, main = time.perf_counter() - t, children() - cpu, time.process_time() - main
+print(json.dumps({"seconds": dt, "signatures": summary["signatures"], "worker_cpu": cpu, "main_cpu": main}))
+"""
+
+
+def run_other_installation(python: str, src: str, out: str, workers: int) -> dict:
+    """The same index pipeline run by another installation's interpreter (e.g. a checkout of the
+    code as issue 12 found it), timed inside that process exactly as this one times its own runs
+    (from run_index's call to its return: the interpreter's start and imports are not counted)."""
+    import json
+    import subprocess
+
+    env = {k: v for k, v in os.environ.items() if k != "MOCAP_RETRIEVAL_KERNELS"}
+    done = subprocess.run([python, "-c", _RUN_OTHER, src, out, str(workers)], check=True, capture_output=True, text=True, env=env)
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def bench_pipeline(files: list[str], workers: list[int], kernels=("auto",), repeats: int = 1, today: str | None = None) -> None:
     from apache_beam.options.pipeline_options import PipelineOptions
 
     from mocap_retrieval.pipelines.index import IndexJob, run_index
@@ -158,6 +190,7 @@ def bench_pipeline(files: list[str], workers: list[int], kernels=("auto",), repe
         print(f"pipeline  load average {load_average()}; empty pipeline (start-up): "
               + ", ".join(f"workers={n} {empty_pipeline_seconds(n):.1f} s" for n in workers), flush=True)
         ratios = {n: [] for n in workers}
+        today_ratios = {n: [] for n in workers}
         for rep in range(repeats):
             results, cpus = {}, {}
             tag = f" (repeat {rep + 1} of {repeats})" if repeats > 1 else ""
@@ -175,7 +208,22 @@ def bench_pipeline(files: list[str], workers: list[int], kernels=("auto",), repe
                           f"({summary['signatures']} clips, {dt:.1f} s wall, {cpu:.1f} s worker CPU + {main:.1f} s main process CPU, "
                           f"load {load_average()}){tag}", flush=True)
                     shutil.rmtree(out, ignore_errors=True)
+                if today:
+                    out = Path(tmp) / f"out{n}-today-{rep}"
+                    got = run_other_installation(today, str(src / "**"), str(out), n)
+                    results[(n, "today")], cpus[(n, "today")] = got["seconds"], got["worker_cpu"] + got["main_cpu"]
+                    print(f"pipeline  DirectRunner multi_processing workers={n} {'today':13s} {got['signatures'] / got['seconds']:8.1f} clips/s  "
+                          f"({got['signatures']} clips, {got['seconds']:.1f} s wall, {got['worker_cpu']:.1f} s worker CPU + "
+                          f"{got['main_cpu']:.1f} s main process CPU, load {load_average()}; {today}){tag}", flush=True)
+                    shutil.rmtree(out, ignore_errors=True)
             os.environ["MOCAP_RETRIEVAL_KERNELS"] = "auto"
+            if today and "auto" in kernels:
+                for n in workers:
+                    ratio = results[(n, "today")] / results[(n, "auto")]
+                    today_ratios[n].append(ratio)
+                    print(f"pipeline  workers={n}: compiled vs the installation given as today {ratio:.2f}x clips/s "
+                          f"(target >= 3x: {'met' if ratio >= 3 else 'NOT met'}); CPU seconds {cpus[(n, 'today')]:.1f} vs "
+                          f"{cpus[(n, 'auto')]:.1f}: {cpus[(n, 'today')] / cpus[(n, 'auto')]:.2f}x{tag}")
             for k in kernels:
                 if (1, k) in results and (2, k) in results:
                     print(f"pipeline  kernels={k}: 2-worker speed-up {results[(1, k)] / results[(2, k)]:.2f}x{tag}")
@@ -190,6 +238,9 @@ def bench_pipeline(files: list[str], workers: list[int], kernels=("auto",), repe
         if repeats > 1 and all(ratios.values()):
             print("pipeline  lowest compiled vs numpy ratio over the repeats: "
                   + ", ".join(f"workers={n} {min(r):.2f}x" for n, r in ratios.items()))
+        if repeats > 1 and today and all(today_ratios.values()):
+            print("pipeline  lowest compiled vs today ratio over the repeats: "
+                  + ", ".join(f"workers={n} {min(r):.2f}x" for n, r in today_ratios.items()))
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 
@@ -204,7 +255,12 @@ def main() -> int:
     ap.add_argument("--pipeline-only", action="store_true", help="only the index pipeline runs")
     ap.add_argument("--repeats", type=int, default=1,
                     help="run the side-by-side pipeline comparison this many times (each repeat prints its ratios)")
+    ap.add_argument("--today", metavar="PYTHON", default=None,
+                    help="also run the pipeline with this interpreter of another installation (e.g. a venv of a checkout of "
+                         "the code as issue 12 found it, 1727c31) and print compiled-vs-it ratios beside the numpy-path ones")
     args = ap.parse_args()
+    if args.today and not os.access(args.today, os.X_OK):
+        ap.error(f"--today {args.today}: not an executable interpreter (give e.g. /path/to/checkout/.venv/bin/python)")
     mocap = Path(args.shared) / "data" / "mocap"
     if not mocap.is_dir():
         print(f"no shared data at {mocap}", file=sys.stderr)
@@ -214,7 +270,7 @@ def main() -> int:
     if not args.pipeline_only:
         bench_parse(files, args.peer_clips)
         bench_signature(files)
-    bench_pipeline(files, [1, 2], tuple(args.kernels.split(",")), max(1, args.repeats))
+    bench_pipeline(files, [1, 2], tuple(args.kernels.split(",")), max(1, args.repeats), args.today)
     return 0
 
 

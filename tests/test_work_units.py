@@ -255,10 +255,28 @@ def test_shard_read_is_the_exact_slice_across_row_groups(index_dir, tmp_path, mo
         assert sum(s.rows for s in specs) == full.num_rows
         for spec in specs:
             for configs in (None, ["canonical", "generic"]):
-                got = store.read_shard(spec, configs=configs)
                 cols = [c for c in store._columns(configs or store.config_names()) if c in full.column_names]
                 want = full.select(cols).slice(spec.start, spec.rows)
-                assert got.equals(want) and got.schema.equals(want.schema, check_metadata=True), (size, spec)
+                # a worker memory-maps a local file (store.open_shard_file): the same table either way
+                for opener in (store._open, store.open_shard_file):
+                    got = store.read_shard(spec, opener, configs=configs)
+                    assert got.equals(want) and got.schema.equals(want.schema, check_metadata=True), (size, spec, opener)
+
+
+def test_a_worker_memory_maps_local_shards_and_names_a_missing_one(tmp_path):
+    """open_shard_file: a local path is memory-mapped (no copy of the column chunks' bytes), a
+    missing one raises FileNotFoundError, which the scoring DoFn turns into its one-line
+    "generation deleted while it ran" error."""
+    import pyarrow as pa
+
+    from mocap_retrieval.transforms import store
+
+    path = tmp_path / "t.parquet"
+    path.write_bytes(b"PAR1")
+    with store.open_shard_file(str(path)) as f:
+        assert isinstance(f, pa.MemoryMappedFile) and f.read(4) == b"PAR1"
+    with pytest.raises(FileNotFoundError):
+        store.open_shard_file(str(tmp_path / "gone.parquet"))
 
 
 def test_a_scoring_worker_turns_numpy_huge_pages_off(index_dir):
@@ -266,13 +284,17 @@ def test_a_scoring_worker_turns_numpy_huge_pages_off(index_dir):
     from, see _ScoreShardFn.numpy_huge_pages); a subclass may leave it on."""
     from mocap_retrieval.transforms.query import _ScoreShardFn, _set_numpy_huge_pages
 
+    import pyarrow as pa
+
     table = IndexTable(str(index_dir / "index"))
     before = _set_numpy_huge_pages(True)
     if before is None:
         pytest.skip("this numpy has no huge-page switch")
+    pool = pa.default_memory_pool()
     try:
         _ScoreShardFn(table.normalization, "default", 3, False, False).setup()
         assert _set_numpy_huge_pages(True) is False
+        assert pa.default_memory_pool().backend_name == "system"  # Arrow's buffers too
 
         class KeepsThem(_ScoreShardFn):
             numpy_huge_pages = True
@@ -281,3 +303,4 @@ def test_a_scoring_worker_turns_numpy_huge_pages_off(index_dir):
         assert _set_numpy_huge_pages(True) is True
     finally:
         _set_numpy_huge_pages(before)
+        pa.set_memory_pool(pool)

@@ -43,6 +43,8 @@ from .retrieval import clip_distances, resolve_config
 from .index import ERROR, SIGNATURE, IndexMotionFiles
 from .index_table import IndexTable, load_stored
 from .motion import DEPTH_SMOOTHED_NOTE, MotionError
+from ._worker_memory import set_numpy_huge_pages as _set_numpy_huge_pages  # noqa: F401  (tests)
+from ._worker_memory import use_small_pages
 from .rows import Provenance, error_row, signature_from_row
 
 __all__ = ["Query", "QueriesFromFiles", "MotionsToQueries", "RankQueries", "RESULT", "query_from_row"]
@@ -340,12 +342,10 @@ class _ScoreShardFn(beam.DoFn):
     copy (`_SHARDS`). Only the columns of the configuration are read (its primary and
     fallback signatures: the paper columns alone are half a shard's bytes)."""
 
-    # numpy advises the kernel to back large arrays with huge pages (madvise); on a VM whose
-    # huge pages need compaction, a fresh worker's first touch of its shard cost it seconds of
-    # system time, and more when both vCPUs fault at once (`bench/matching_workers.py
-    # --contention`: 256 MiB first touched by two processes at once 1.09 s each with huge pages,
-    # 0.1 s with 4 KiB pages, alone or not). numpy has one switch per process: a scoring
-    # worker turns it off (only where memory comes from, never a value).
+    # Large arrays and Arrow buffers from ordinary pages (transforms/_worker_memory.py): numpy's
+    # huge-page advice and Arrow's mimalloc made a fresh worker's first shard cost seconds of
+    # system time on a VM, more when both vCPUs fault at once. One switch per process, set in
+    # setup() (only where memory comes from, never a value); a subclass may keep them.
     numpy_huge_pages = False
 
     def __init__(self, normalization, config, top_k, exclude_self, exclude_same_performer, shortlist=None, metric=None,
@@ -363,9 +363,7 @@ class _ScoreShardFn(beam.DoFn):
         self._pending = []
 
     def _stored(self, spec):
-        from apache_beam.io.filesystems import FileSystems
-
-        from .store import StoredIndex, read_shard
+        from .store import StoredIndex, open_shard_file, read_shard
 
         if self._held is not None and self._held[0] == spec:
             return self._held[1].value
@@ -375,7 +373,7 @@ class _ScoreShardFn(beam.DoFn):
             holder = _SHARDS.get(tag)
         if holder is None:
             try:
-                shard = read_shard(spec, FileSystems.open, self.configs)
+                shard = read_shard(spec, open_shard_file, self.configs)
             except FileNotFoundError as exc:
                 # Shards of two generations cannot be merged into one ranking: no retry here.
                 raise IOError(f"{spec.path}: the index generation this sharded query started on was deleted while it ran "
@@ -389,7 +387,7 @@ class _ScoreShardFn(beam.DoFn):
 
     def setup(self):
         if not self.numpy_huge_pages:
-            _set_numpy_huge_pages(False)
+            use_small_pages()
 
     def start_bundle(self):
         self._pending = []
@@ -428,19 +426,6 @@ class _ScoreShardFn(beam.DoFn):
             except ValueError:
                 cands = None  # the query has no comparable signature; reported once, below
             yield ((q.query_id, q.query_path), cands)
-
-
-def _set_numpy_huge_pages(enabled: bool) -> bool | None:
-    """numpy's madvise(MADV_HUGEPAGE) of large arrays on or off (its NUMPY_MADVISE_HUGEPAGE
-    switch, which is read only at import); the previous setting, None where numpy has none."""
-    try:
-        from numpy._core.multiarray import _set_madvise_hugepage
-    except ImportError:  # pragma: no cover - numpy < 2 or another platform
-        try:
-            from numpy.core.multiarray import _set_madvise_hugepage
-        except ImportError:
-            return None
-    return bool(_set_madvise_hugepage(bool(enabled)))
 
 
 class _MergeTopK(beam.CombineFn):

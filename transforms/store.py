@@ -22,7 +22,7 @@ from .distance import PackedSignatures
 from .retrieval import RetrievalIndex
 from .signature import N_FEATURES
 
-__all__ = ["ShardSpec", "shard_specs", "read_shard", "read_tables", "StoredIndex", "META_COLUMNS", "stored_coarse"]
+__all__ = ["ShardSpec", "shard_specs", "read_shard", "open_shard_file", "read_tables", "StoredIndex", "META_COLUMNS", "stored_coarse"]
 
 log = logging.getLogger(__name__)
 
@@ -32,6 +32,20 @@ COARSE_COLUMN = "coarse_vector"
 
 def _open(path: str):
     return open(path, "rb")
+
+
+def open_shard_file(path: str):
+    """A table file opened for `read_shard` in a worker: a local file memory-mapped (Parquet reads
+    its column chunks in place, no fresh copy of their bytes: a worker's first touch of fresh
+    memory is slow on a VM, seconds per shard, and slower when both vCPUs do it at once: see
+    README, "Matching on 2 workers"), any other through Beam's FileSystems (GCS, S3, ...)."""
+    if "://" not in path:
+        import pyarrow as pa
+
+        return pa.memory_map(path, "r")
+    from apache_beam.io.filesystems import FileSystems
+
+    return FileSystems.open(path)
 
 
 class TableFileError(IOError):
