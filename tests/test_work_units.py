@@ -282,7 +282,8 @@ def test_a_worker_memory_maps_local_shards_and_names_a_missing_one(tmp_path):
 def test_a_scoring_worker_turns_numpy_huge_pages_off(index_dir):
     """setup() switches numpy's huge-page advice off in the worker process (where memory comes
     from, see _ScoreShardFn.numpy_huge_pages); a subclass may leave it on."""
-    from mocap_retrieval.transforms.query import _ScoreShardFn, _set_numpy_huge_pages
+    from mocap_retrieval.transforms._worker_memory import set_numpy_huge_pages as _set_numpy_huge_pages
+    from mocap_retrieval.transforms.query import _ScoreShardFn
 
     import pyarrow as pa
 

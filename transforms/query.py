@@ -43,7 +43,6 @@ from .retrieval import clip_distances, resolve_config
 from .index import ERROR, SIGNATURE, IndexMotionFiles
 from .index_table import IndexTable, load_stored
 from .motion import DEPTH_SMOOTHED_NOTE, MotionError
-from ._worker_memory import set_numpy_huge_pages as _set_numpy_huge_pages  # noqa: F401  (tests)
 from ._worker_memory import use_small_pages
 from .rows import Provenance, error_row, signature_from_row
 
