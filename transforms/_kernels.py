@@ -341,19 +341,13 @@ if _numba is not None:
                 src += np.uint64(1)
 
     @_jit
-    def _registered_lanes_nb(qw, qs, q_rank, q_run, xw, s, offsets, x_rank, x_run, w, m1, m2):  # pragma: no cover
-        # (m1, m2) of distance._registered_core: for each clip, each query row's minimal cost
-        # over its window of clip rows (direction 1), each clip row's over its window of query
-        # rows (direction 2). The other side's rows are transposed (query: once; clip: per
-        # clip) so that one row is compared with 16 consecutive rows at once (_lanes16); the
-        # windows come from one forward walk per direction (_dir_windows).
+    def _lane_scratch(qw, w, max_r):  # pragma: no cover - compiled
+        # The window search's buffers for clips of at most max_r rows: strides sx / sq of the
+        # transposed clip / query rows (padded: a window's last block may run past the last row),
+        # the query transposed once, and the window bounds of both directions.
         P = qw.shape[0]
         L = qw.shape[1]
-        n = offsets.shape[0] - 1
-        max_r = 1
-        for k in range(n):
-            max_r = max(max_r, offsets[k + 1] - offsets[k])
-        pad = 16 * ((2 * w + 16) // 16)  # a window's last block may run past the last row
+        pad = 16 * ((2 * w + 16) // 16)
         sx = max_r + pad
         sq = P + pad
         xt = np.zeros(L * sx)
@@ -361,11 +355,22 @@ if _numba is not None:
         for l in range(L):
             for i in range(P):
                 qt[l * sq + i] = qw[i, l]
-        out = np.empty(32)
-        lo1 = np.empty(P, dtype=np.int64)
-        hi1 = np.empty(P, dtype=np.int64)
-        lo2 = np.empty(max_r, dtype=np.int64)
-        hi2 = np.empty(max_r, dtype=np.int64)
+        return (sx, sq, xt, qt, np.empty(32), np.empty(P, dtype=np.int64), np.empty(P, dtype=np.int64),
+                np.empty(max_r, dtype=np.int64), np.empty(max_r, dtype=np.int64))
+
+    @_jit
+    def _registered_lanes_nb(qw, qs, q_rank, q_run, xw, s, offsets, x_rank, x_run, w, m1, m2):  # pragma: no cover
+        # (m1, m2) of distance._registered_core: for each clip, each query row's minimal cost
+        # over its window of clip rows (direction 1), each clip row's over its window of query
+        # rows (direction 2). The other side's rows are transposed (query: once; clip: per
+        # clip) so that one row is compared with 16 consecutive rows at once (_lanes16); the
+        # windows come from one forward walk per direction (_dir_windows).
+        P = qw.shape[0]
+        n = offsets.shape[0] - 1
+        max_r = 1
+        for k in range(n):
+            max_r = max(max_r, offsets[k + 1] - offsets[k])
+        sx, sq, xt, qt, out, lo1, hi1, lo2, hi2 = _lane_scratch(qw, w, max_r)
         for k in range(n):
             off = offsets[k]
             end = offsets[k + 1]

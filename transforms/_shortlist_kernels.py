@@ -17,7 +17,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from ._kernels import _REGISTERED_SEEN, _canonical_nb, _dir_windows, _jit, _slp_compile, _transpose_rows, _windows_sum
+from ._kernels import (_REGISTERED_SEEN, _canonical_nb, _dir_windows, _jit, _lane_scratch, _slp_compile, _transpose_rows,
+                       _windows_sum)
 
 __all__ = ["registered_at", "canonical_at", "registered_costs_at", "canonical_l1_at"]
 
@@ -54,19 +55,7 @@ def _registered_rows_nb(qw, qs, q_rank, q_run, feat, active, mult, offsets, w, c
     for i in range(n):
         k = clips[i]
         max_r = max(max_r, offsets[k + 1] - offsets[k])
-    pad = 16 * ((2 * w + 16) // 16)
-    sx = max_r + pad
-    sq = P + pad
-    xt = np.zeros(L * sx)
-    qt = np.zeros(L * sq)
-    for l in range(L):
-        for i in range(P):
-            qt[l * sq + i] = qw[i, l]
-    out = np.empty(32)
-    lo1 = np.empty(P, dtype=np.int64)
-    hi1 = np.empty(P, dtype=np.int64)
-    lo2 = np.empty(max_r, dtype=np.int64)
-    hi2 = np.empty(max_r, dtype=np.int64)
+    sx, sq, xt, qt, out, lo1, hi1, lo2, hi2 = _lane_scratch(qw, w, max_r)
     xc = np.empty((max_r, L))
     sc = np.empty(max_r)
     rank = np.empty(max_r, dtype=np.int64)

@@ -445,6 +445,19 @@ def read_amc(data: bytes, ctx: ReadContext) -> Motion:
     )
 
 
+def _bone_rotations(b, channel, to_rad, ignored) -> tuple[str, list]:
+    """A bone's rotation axes (as its DOF order names them) and their angle channels in radians;
+    its other DOFs are added to `ignored`."""
+    axes, vals = "", []
+    for k, d in enumerate(b.dof):
+        if d in _ROT_DOFS:
+            axes += d[1]
+            vals.append(channel(b.name, k) * to_rad)
+        else:
+            ignored.add(d)
+    return axes, vals
+
+
 def _fk_numpy(sk, c_root, c_bones, channel, to_rad, root_t, rot_axes, rot_vals, ignored) -> np.ndarray:
     """Positions [3, J, F] in ASF units: the vectorised FK of the module doc ([3, 3, F] stacks)."""
     frames = root_t.shape[0]
@@ -454,13 +467,7 @@ def _fk_numpy(sk, c_root, c_bones, channel, to_rad, root_t, rot_axes, rot_vals, 
     positions[:, 0] = root_t.T
     for i, b in enumerate(sk.bones, start=1):
         c = c_bones[i - 1]
-        axes, vals = "", []
-        for k, d in enumerate(b.dof):
-            if d in _ROT_DOFS:
-                axes += d[1]
-                vals.append(channel(b.name, k) * to_rad)
-            else:
-                ignored.add(d)
+        axes, vals = _bone_rotations(b, channel, to_rad, ignored)
         parent_world = world[b.parent + 1]
         if axes:
             m = euler_matrices(np.stack(vals[::-1], axis=1), axes[::-1])
@@ -490,13 +497,7 @@ def _fk_compiled(sk, c_root, c_bones, channel, to_rad, root_t, rot_axes, rot_val
     parents[0], rot_slot[0] = -1, 0
     c[0], c_t[0] = c_root.reshape(9), c_root.T.reshape(9)
     for i, b in enumerate(sk.bones, start=1):
-        axes, vals = "", []
-        for k, d in enumerate(b.dof):
-            if d in _ROT_DOFS:
-                axes += d[1]
-                vals.append(channel(b.name, k) * to_rad)
-            else:
-                ignored.add(d)
+        axes, vals = _bone_rotations(b, channel, to_rad, ignored)
         parents[i] = b.parent + 1
         cb = c_bones[i - 1]
         c[i], c_t[i] = cb.reshape(9), cb.T.reshape(9)
