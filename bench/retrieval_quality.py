@@ -247,7 +247,7 @@ def mirror_planes(sigs) -> np.ndarray:
     since the permutation is an involution)."""
     from scipy.spatial.distance import cdist
 
-    from mocap_retrieval.transforms.distance import mirror_permutation
+    from mocap_retrieval.transforms.mirror import mirror_permutation
 
     perm = mirror_permutation(sigs[0])
     feats = np.stack([np.asarray(s.features, dtype=np.float64) for s in sigs])  # [N, P, 22]

@@ -78,7 +78,7 @@ def explore(W, Wbd, shared, cache, noise, row):
 
     from _degrade import product_noise_pairs
 
-    from mocap_retrieval.transforms.distance import mirror_permutation
+    from mocap_retrieval.transforms.mirror import mirror_permutation
     from mocap_retrieval.transforms.metric import (N_STATS, VIDEO_EXPANSION, VIDEO_FUSION_WEIGHT, FEATURE_TRANSFORMS,
                                                    Metric, MetricScorer, calibration_factor, feature_matrix, fit_metric)
     from mocap_retrieval.transforms.retrieval import clip_distances

@@ -387,7 +387,7 @@ def _synthetic_motion(rng, frames=90):
 def _mirrored_motion(m):
     from dataclasses import replace as dc_replace
 
-    from mocap_retrieval.transforms.distance import _mirror_name
+    from mocap_retrieval.transforms.mirror import _mirror_name
 
     perm = [m.joint_names.index(_mirror_name(n)) for n in m.joint_names]
     pos = np.array(m.positions)
@@ -397,7 +397,7 @@ def _mirrored_motion(m):
 
 def test_mirror_permutation_is_the_signature_of_the_mirrored_clip():
     from mocap_retrieval.transforms.canonical import CANONICAL_POINTS
-    from mocap_retrieval.transforms.distance import mirror_permutation
+    from mocap_retrieval.transforms.mirror import mirror_permutation
     from mocap_retrieval.transforms.signature import compute_signature
 
     m = _synthetic_motion(np.random.default_rng(3))
@@ -420,7 +420,7 @@ def test_mirror_permutation_is_the_signature_of_the_mirrored_clip():
 
 
 def test_mirror_distance_is_min_of_both_orientations():
-    from mocap_retrieval.transforms.distance import mirror_permutation
+    from mocap_retrieval.transforms.mirror import mirror_permutation
 
     rng = np.random.default_rng(5)
     q = random_signature(rng, 120, layout="canonical")
