@@ -11,7 +11,8 @@ from conftest import KINECT, random_walk_clip, write_trc
 from mocap_retrieval.transforms import tables
 from mocap_retrieval.pipelines.index import IndexJob, run_index
 from mocap_retrieval.transforms.degrade import NoiseOptions, degraded_views, noise_sample, noise_signatures, view_rng
-from mocap_retrieval.transforms.metric import fit_metric_from_tables, metric_bytes, metric_from_bytes
+from mocap_retrieval.transforms.metric import fit_metric_from_tables
+from mocap_retrieval.transforms.metric_file import metric_bytes, metric_from_bytes
 from mocap_retrieval.transforms.motion import Motion
 
 

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from mocap_retrieval.transforms import metric as M
+from mocap_retrieval.transforms import metric_file as MF
 from mocap_retrieval.transforms.signature import N_FEATURES, Signature
 
 D = M.CANONICAL_PAIRS * M.N_STATS
@@ -108,15 +109,15 @@ def test_eligibility():
 def test_save_load_roundtrip_through_filesystems(tmp_path):
     x, y, _ = synthetic(n_classes=3, per_class=6)
     m = M.fit_metric(x, y, pca_dims=8)
-    path = M.metric_path(str(tmp_path), "g1")
+    path = MF.metric_path(str(tmp_path), "g1")
     assert path.endswith("metric-g1.npz")
-    M.save_metric(m, path, generation="g1")
-    back = M.load_metric(path, expect_generation="g1")
+    MF.save_metric(m, path, generation="g1")
+    back = MF.load_metric(path, expect_generation="g1")
     assert back.checksum() == m.checksum()
     assert np.array_equal(back.embed_matrix(x), m.embed_matrix(x))
     assert back.info["classes"] == m.info["classes"]
     with pytest.raises(M.MetricError, match="generation"):
-        M.load_metric(path, expect_generation="g2")
+        MF.load_metric(path, expect_generation="g2")
 
 
 def _rewrite(data: bytes, edit) -> bytes:
@@ -131,8 +132,8 @@ def _rewrite(data: bytes, edit) -> bytes:
 
 def test_version_and_checksum_checks():
     x, y, _ = synthetic(n_classes=3, per_class=6)
-    data = M.metric_bytes(M.fit_metric(x, y, pca_dims=8))
-    M.metric_from_bytes(data)  # fine as written
+    data = MF.metric_bytes(M.fit_metric(x, y, pca_dims=8))
+    MF.metric_from_bytes(data)  # fine as written
 
     def fmt(meta, arrays):
         meta["format"] = "mocap-metric/0"
@@ -145,9 +146,9 @@ def test_version_and_checksum_checks():
 
     for edit, msg in ((fmt, "format"), (sigv, "re-index"), (tamper, "checksum")):
         with pytest.raises(M.MetricError, match=msg):
-            M.metric_from_bytes(_rewrite(data, edit))
+            MF.metric_from_bytes(_rewrite(data, edit))
     with pytest.raises(M.MetricError):
-        M.metric_from_bytes(b"not an npz")
+        MF.metric_from_bytes(b"not an npz")
 
 
 def test_noise_covariance_makes_the_metric_ignore_the_degradation_direction():
@@ -194,7 +195,7 @@ def test_query_expansion_pulls_a_displaced_query_to_its_class_and_is_stored():
     q /= np.linalg.norm(q)
     own = m.reference[np.asarray(y) == "c0"]
     assert M.Metric.distances(m.expand(q, 5), own).mean() < M.Metric.distances(q, own).mean()
-    back = M.metric_from_bytes(M.metric_bytes(m))
+    back = MF.metric_from_bytes(MF.metric_bytes(m))
     np.testing.assert_array_equal(back.reference, m.reference)
     assert back.checksum() == m.checksum()
     np.testing.assert_array_equal(back.expand(e, k), got)
@@ -209,7 +210,7 @@ def test_an_expanded_query_is_computed_once_per_metric():
     first = m.expand(e, 3)
     assert m.expand(e.copy(), 3) is first and not first.flags.writeable
     assert m.expand(e, 5) is not first
-    np.testing.assert_array_equal(M.metric_from_bytes(M.metric_bytes(m)).expand(e, 3), first)
+    np.testing.assert_array_equal(MF.metric_from_bytes(MF.metric_bytes(m)).expand(e, 3), first)
 
 
 def test_a_version_1_metric_file_without_reference_still_reads():
@@ -220,7 +221,7 @@ def test_a_version_1_metric_file_without_reference_still_reads():
     def v1(meta, arrays):
         meta["format"] = "mocap-metric/1"
 
-    back = M.metric_from_bytes(_rewrite(M.metric_bytes(old), v1))
+    back = MF.metric_from_bytes(_rewrite(MF.metric_bytes(old), v1))
     assert back.reference is None and back.checksum() == old.checksum()
     e = back.embed_matrix(x[:1])[0]
     assert back.expand(e, 10) is e

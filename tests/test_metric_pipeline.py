@@ -11,7 +11,8 @@ from conftest import KINECT, random_walk_clip, write_trc
 from mocap_retrieval.transforms import tables
 from mocap_retrieval.pipelines.index import IndexJob, run_index
 from mocap_retrieval.pipelines.query import QueryJob, run_query
-from mocap_retrieval.transforms.metric import MetricError, MetricScorer, load_metric
+from mocap_retrieval.transforms.metric import MetricError, MetricScorer
+from mocap_retrieval.transforms.metric_file import load_metric
 from mocap_retrieval.transforms.query import rank_candidates, query_from_row
 from mocap_retrieval.transforms.store import StoredIndex, read_tables
 

@@ -24,8 +24,8 @@ the same rule `normalization.calibrate` uses for the canonical/generic pair).
 
 Where it is stored: `metric-<generation>.npz` beside `normalization-<generation>.json` of the
 same generation (written through apache_beam FileSystems, so any Beam filesystem), with a format
-version (`METRIC_FORMAT_VERSION`), the signature version it was fitted on and a sha256 of its
-arrays; `load_metric` refuses a file of another format / signature version or whose checksum
+version, the signature version it was fitted on and a sha256 of its arrays
+(transforms/metric_file.py); `load_metric` refuses a file of another format / signature version or whose checksum
 does not match. How to turn it off: `query` / `evaluate --metric none` (the product's rankings
 are then exactly those without a metric), `index --metric none` (none is fitted).
 
@@ -39,7 +39,6 @@ motions and whitens those that vary within a class (across performers and source
 from __future__ import annotations
 
 import hashlib
-import io
 import json
 from dataclasses import dataclass, field
 from typing import Mapping, Sequence
@@ -50,7 +49,6 @@ from .degrade import NoiseOptions
 from .signature import N_FEATURES, SIGNATURE_FORMAT_VERSION, Signature
 
 __all__ = [
-    "METRIC_FORMAT_VERSION",
     "DEFAULT_PCA_DIMS",
     "DEFAULT_SHRINKAGE",
     "DEFAULT_TRANSFORM",
@@ -63,18 +61,11 @@ __all__ = [
     "feature_matrix",
     "fit_metric",
     "metric_eligible",
-    "save_metric",
-    "load_metric",
-    "metric_bytes",
-    "metric_from_bytes",
-    "metric_path",
     "degraded_noise_pairs",
     "VIDEO_FUSION_WEIGHT",
     "VIDEO_EXPANSION",
 ]
 
-METRIC_FORMAT_VERSION = "mocap-metric/2"  # /2: the optional reference embeddings (query expansion)
-READABLE_FORMATS = ("mocap-metric/1", METRIC_FORMAT_VERSION)  # a /1 file has no reference: no expansion
 CANONICAL_PAIRS = 120
 N_STATS = N_FEATURES - 1  # features 1..21
 # Fixed on the development split only (bench/retrieval_quality.py --metric-dev): see README.
@@ -359,71 +350,6 @@ def fit_metric(x: np.ndarray | Sequence[Signature], labels: Sequence[str], *, pc
     m.reference = m.embed_matrix(x[lab])
     m.info["n_reference"] = int(lab.size)
     return m
-
-
-# --------------------------------------------------------------------------------------------
-# Storage
-
-
-def metric_path(directory: str, generation: str) -> str:
-    from apache_beam.io.filesystems import FileSystems
-
-    return FileSystems.join(directory, f"metric-{generation}.npz")
-
-
-def metric_bytes(metric: Metric, generation: str | None = None) -> bytes:
-    meta = {
-        "format": METRIC_FORMAT_VERSION,
-        "signature": metric.signature,
-        "signature_version": metric.signature_version,
-        "transform": metric.transform,
-        "checksum": metric.checksum(),
-        "generation": generation,
-        "info": metric.info,
-    }
-    buf = io.BytesIO()
-    np.savez(buf, meta=np.asarray(json.dumps(meta, sort_keys=True)),
-             **{k: np.ascontiguousarray(v, dtype="<f4" if k == "reference" else "<f8")
-                for k, v in metric.arrays().items()})
-    return buf.getvalue()
-
-
-def metric_from_bytes(data: bytes, expect_generation: str | None = None) -> Metric:
-    try:
-        z = np.load(io.BytesIO(data), allow_pickle=False)
-        meta = json.loads(str(z["meta"]))
-        arrays = {k: z[k] for k in ("mean", "std", "projection", "center")}
-        arrays["reference"] = z["reference"] if "reference" in z.files else None
-    except MetricError:
-        raise
-    except Exception as exc:
-        raise MetricError(f"not a metric file: {exc}") from None
-    if meta.get("format") not in READABLE_FORMATS:
-        raise MetricError(f"metric format {meta.get('format')!r}, this version reads {' / '.join(READABLE_FORMATS)}")
-    if meta.get("signature_version") != SIGNATURE_FORMAT_VERSION:
-        raise MetricError(f"metric fitted on signatures {meta.get('signature_version')!r}, the index has "
-                          f"{SIGNATURE_FORMAT_VERSION!r}: re-index with --labels to refit")
-    if expect_generation is not None and meta.get("generation") not in (None, expect_generation):
-        raise MetricError(f"metric of generation {meta.get('generation')!r}, the table is {expect_generation!r}")
-    m = Metric(**arrays, transform=meta.get("transform", "none"), signature=meta.get("signature", "canonical"),
-               signature_version=meta["signature_version"], info=meta.get("info", {}))
-    if m.checksum() != meta.get("checksum"):
-        raise MetricError("metric checksum does not match its contents (corrupt or edited file)")
-    return m
-
-
-def save_metric(metric: Metric, path: str, generation: str | None = None) -> None:
-    from apache_beam.io.filesystems import FileSystems
-
-    with FileSystems.create(path) as f:
-        f.write(metric_bytes(metric, generation))
-
-
-def load_metric(path: str, expect_generation: str | None = None) -> Metric:
-    from apache_beam.io.filesystems import FileSystems
-
-    with FileSystems.open(path) as f:
-        return metric_from_bytes(f.read(), expect_generation)
 
 
 # --------------------------------------------------------------------------------------------

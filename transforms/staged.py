@@ -11,7 +11,8 @@ import json
 from apache_beam.io.filesystems import FileSystems
 
 from . import tables
-from .metric import DEFAULT_NOISE, fit_metric_from_tables, metric_path, save_metric
+from .metric import DEFAULT_NOISE, fit_metric_from_tables
+from .metric_file import metric_path, save_metric
 from .normalization import normalization_from_tables
 
 __all__ = ["METRIC_MODES", "write_normalization"]

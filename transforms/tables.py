@@ -587,7 +587,7 @@ def read_metric(directory: str, manifest: dict | None = None):
     name = manifest.get("metric")
     if not name:
         return None
-    from mocap_retrieval.transforms.metric import load_metric
+    from mocap_retrieval.transforms.metric_file import load_metric
 
     path = FileSystems.join(directory, name)
     if not FileSystems.exists(path):
