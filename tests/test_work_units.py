@@ -117,8 +117,8 @@ def test_a_bundle_reads_each_shard_once_whatever_the_unit_order(index_dir, monke
     rows = tables.read_table(str(index_dir / "index"), "signatures").to_pylist()
     queries = [query_from_row(r) for r in rows[:6]]
     reads = []
-    real = store.read_shard
-    monkeypatch.setattr(store, "read_shard", lambda spec, open_file, configs=None: reads.append((spec, tuple(configs))) or real(spec, open_file, configs))
+    real = store.read_stored_shard
+    monkeypatch.setattr(store, "read_stored_shard", lambda spec, norm, open_file, configs=None: reads.append((spec, tuple(configs))) or real(spec, norm, open_file, configs))
 
     def score(units, one_bundle):
         fn = _ScoreShardFn(table.normalization, "default", 4, False, False, query_batches=2)
@@ -191,21 +191,21 @@ def test_one_shard_in_memory_at_a_time(index_dir, monkeypatch):
     queries = [query_from_row(r) for r in rows[:3]]
     alive_at_read = []
     loaded = []
-    real_init = store.StoredIndex.__init__
+    real_set = store.StoredIndex._set
 
-    def init(self, *a, **k):
-        real_init(self, *a, **k)
+    def init(self, *a, **k):  # every StoredIndex, streamed or from a table, is set up here
+        real_set(self, *a, **k)
         loaded.append(weakref.ref(self))
 
-    real = store.read_shard
+    real = store.read_stored_shard
 
-    def read(spec, open_file, configs=None):
+    def read(spec, normalization, open_file, configs=None):
         gc.collect()
         alive_at_read.append(sum(r() is not None for r in loaded))
-        return real(spec, open_file, configs)
+        return real(spec, normalization, open_file, configs)
 
-    monkeypatch.setattr(store.StoredIndex, "__init__", init)
-    monkeypatch.setattr(store, "read_shard", read)
+    monkeypatch.setattr(store.StoredIndex, "_set", init)
+    monkeypatch.setattr(store, "read_stored_shard", read)
     fn = _ScoreShardFn(table.normalization, "default", 3, False, False)
     fn.start_bundle()
     for s in specs:

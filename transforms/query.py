@@ -362,7 +362,7 @@ class _ScoreShardFn(beam.DoFn):
         self._pending = []
 
     def _stored(self, spec):
-        from .store import StoredIndex, open_shard_file, read_shard
+        from .store import open_shard_file, read_stored_shard
 
         if self._held is not None and self._held[0] == spec:
             return self._held[1].value
@@ -372,13 +372,13 @@ class _ScoreShardFn(beam.DoFn):
             holder = _SHARDS.get(tag)
         if holder is None:
             try:
-                shard = read_shard(spec, open_shard_file, self.configs)
+                stored = read_stored_shard(spec, self.normalization, open_shard_file, self.configs)
             except FileNotFoundError as exc:
                 # Shards of two generations cannot be merged into one ranking: no retry here.
                 raise IOError(f"{spec.path}: the index generation this sharded query started on was deleted while it ran "
                               "(more commits than --keep-generations keeps); run the query again") from exc
             Metrics.counter(NAMESPACE, "shards").inc()
-            loaded = _Holder(StoredIndex(shard, self.normalization))
+            loaded = _Holder(stored)
             with _SHARDS_LOCK:  # another thread may have loaded it meanwhile: keep one copy
                 holder = _SHARDS.setdefault(tag, loaded)
         self._held = (spec, holder)
