@@ -197,3 +197,45 @@ def test_hostile_files_become_error_rows(clip_dir, tmp_path):
     assert kinds["bomb.npy"] in ("limit_exceeded", "unsafe_archive")
     assert kinds["huge.bvh"] in ("limit_exceeded", "truncated")
     assert any(r["source_path"].endswith("evil.zip/good/inside.npy") for r in sig.to_pylist())
+
+
+def test_a_bundle_lists_a_folder_once_for_its_clips_siblings(mocap_dir, tmp_path, monkeypatch):
+    """The AMC clips of one folder find their ASF through one listing per bundle (each clip used
+    to list the folder, matching every name in it: quadratic in the folder's size), and every
+    clip still records the ASF it read (content hash and dependencies) as before."""
+    import glob
+    import os
+
+    from mocap_retrieval.transforms import index as index_mod
+    from mocap_retrieval.transforms.motion import Limits
+
+    amcs = sorted(glob.glob(str(mocap_dir / "hdm05" / "bd" / "*.amc")))[:5]
+    for f in amcs + glob.glob(str(mocap_dir / "hdm05" / "bd" / "*.asf")):
+        os.symlink(f, tmp_path / os.path.basename(f))
+    ex = index_mod._ExpandClipsFn(Limits())
+    tasks = [t for f in sorted(glob.glob(str(tmp_path / "*.amc"))) for t in ex.process(index_mod.file_info_from(f))]
+    patterns = []
+    real = index_mod.match_literal
+    monkeypatch.setattr(index_mod, "match_literal", lambda p: patterns.append(p) or real(p))
+
+    def run(one_bundle):
+        fn = index_mod._IndexClipFn(None, Limits(), {}, "2026-01-01T00:00:00+00:00")
+        out = []
+        for i, t in enumerate(tasks):
+            if one_bundle and i == 0 or not one_bundle:
+                fn.start_bundle()
+            out += list(fn.process(t))
+            if not one_bundle:
+                fn.finish_bundle()
+        fn.finish_bundle()
+        return out
+
+    bundled = run(True)
+    assert len(patterns) == 1 and patterns[0].endswith("/*")  # one listing, no per-clip stat of the ASF
+    patterns.clear()
+    separate = run(False)
+    assert len(patterns) == len(tasks)
+    assert [k for k, _ in bundled] == ["signature"] * len(tasks)
+    for (_, a), (_, b) in zip(bundled, separate):
+        assert a["content_hash"] == b["content_hash"] and a["dependencies"] == b["dependencies"]
+        assert any(d.endswith("HDM_bd.asf") or "HDM_bd.asf|" in d for d in a["dependencies"])

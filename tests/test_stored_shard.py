@@ -12,7 +12,7 @@ import pytest
 
 from conftest import random_walk_clip
 from mocap_retrieval.pipelines.index import IndexJob, run_index
-from mocap_retrieval.transforms import store, tables
+from mocap_retrieval.transforms import store
 from mocap_retrieval.transforms.index_table import IndexTable
 from mocap_retrieval.transforms.query import query_from_row, rank_candidates
 

@@ -192,24 +192,33 @@ class ExpandClips(beam.PTransform):
 class _RecordingOpener:
     """Opens files beside a clip and remembers what it read, for the content hash and provenance."""
 
-    def __init__(self, task: ClipTask, limits: Limits, member_opener=None):
+    def __init__(self, task: ClipTask, limits: Limits, member_opener=None, listings: dict | None = None):
         self.task = task
         self.limits = limits
         self.read: list[tuple[str, bytes, str]] = []  # (name, bytes, "path|size|mtime")
         self._archive = dict(task.siblings)
         self._member_opener = member_opener  # a member by reference: reads the siblings its MemberRef names
+        # {folder: {basename: FileMetadata}} shared by the clips of one bundle: every AMC of a
+        # folder of hundreds lists the folder to find its ASF, and each listing matched every
+        # name in it (quadratic in the folder's size; 1.2 ms per clip with two names)
+        self._listings = {} if listings is None else listings
+
+    def _folder(self, folder: str) -> dict:
+        got = self._listings.get(folder)
+        if got is None:
+            try:
+                found = match_literal(FileSystems.join(glob_escape(folder), "*"))
+            except Exception as exc:  # a listing failure is not "no siblings"
+                raise MotionError("io_error", f"cannot list {folder}: {exc}") from exc
+            got = self._listings[folder] = {posixpath.basename(m.path): m for m in found}
+        return got
 
     def list(self) -> list[str]:
         if self.task.member is not None:
             return sorted(self.task.member.siblings)
         if self.task.data is not None:
             return sorted(self._archive)
-        folder = posixpath.dirname(self.task.source_path)
-        try:
-            found = match_literal(FileSystems.join(glob_escape(folder), "*"))
-        except Exception as exc:  # a listing failure is not "no siblings"
-            raise MotionError("io_error", f"cannot list {folder}: {exc}") from exc
-        return sorted(posixpath.basename(m.path) for m in found)
+        return sorted(self._folder(posixpath.dirname(self.task.source_path)))
 
     def __call__(self, basename: str) -> bytes:
         if "/" in basename or basename in ("", ".", ".."):
@@ -222,8 +231,10 @@ class _RecordingOpener:
             path = posixpath.join(posixpath.dirname(self.task.source_path), basename)
             self.read.append((basename, data, f"{path}|{len(data)}|0"))
             return data
-        path = FileSystems.join(posixpath.dirname(self.task.source_path), basename)
-        meta = stat_literal(path)
+        folder = posixpath.dirname(self.task.source_path)
+        path = FileSystems.join(folder, basename)
+        listed = self._listings.get(folder)  # the bundle listed this folder already: its entry, not another match
+        meta = ([listed[basename]] if basename in listed else []) if listed is not None else stat_literal(path)
         if not meta:
             raise MotionError("missing_sibling", f"{basename} not found beside {self.task.source_path}")
         self.limits.check_bytes(meta[0].size_in_bytes)
@@ -255,6 +266,7 @@ class _IndexClipFn(beam.DoFn):
         self.errors = Metrics.counter(NAMESPACE, "errors")
         self._reader = None
         self._archives: dict = {}  # (path, size, mtime) -> ArchiveReader, least recently used first
+        self._listings: dict = {}  # folder -> {name: FileMetadata}, per bundle (_RecordingOpener)
         # Made here, not in setup(): the key travels with the pickled DoFn, so the copies of it
         # on one process's threads share one pose/lifter session (as RunInference does).
         from apache_beam.utils.shared import Shared
@@ -287,8 +299,12 @@ class _IndexClipFn(beam.DoFn):
             self._archives.pop(next(iter(self._archives))).close()
         return reader.read(task.member)
 
+    def start_bundle(self):
+        self._listings = {}  # folder listings of this bundle only (a nightly run sees each folder as it is then)
+
     def finish_bundle(self):
         self._close_archives()
+        self._listings = {}
 
     def teardown(self):
         self._close_archives()
@@ -347,7 +363,7 @@ class _IndexClipFn(beam.DoFn):
         except Exception as exc:
             yield self._error(prov, stage, MotionError("io_error", f"{task.source_path}: {exc}"))
             return
-        opener = _RecordingOpener(task, self.limits, member_opener)
+        opener = _RecordingOpener(task, self.limits, member_opener, self._listings)
         try:
             motion = self._read(data, task.source_path, opener)
         except MotionError as exc:

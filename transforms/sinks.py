@@ -24,7 +24,6 @@ content, so the same rows in the same bundles give the same files on every runne
 from __future__ import annotations
 
 import hashlib
-import io
 import uuid
 import zlib
 from dataclasses import dataclass
@@ -52,17 +51,18 @@ def _sort_key(row: dict, columns: Sequence[str]):
     return tuple("" if row.get(c) is None else str(row.get(c)) for c in columns)
 
 
-def _parquet_bytes(rows: list[dict], spec: TableSpec) -> bytes:
+def _parquet_bytes(rows: list[dict], spec: TableSpec):
+    """The Parquet file of `rows`, as a bytes-like pyarrow Buffer (not copied into a bytes object)."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
     table = pa.Table.from_pylist([{k: r.get(k) for k in spec.schema.names} for r in rows], schema=spec.schema)
-    buf = io.BytesIO()
+    sink = pa.BufferOutputStream()
     # Float lists (signatures, ~10^4 distinct values a row) gain nothing from dictionary encoding
     # or min/max statistics and cost most of the write (0.12 -> 0.03 s per 200 signature rows);
     # the table read back is the same (tests/test_sinks_encoding.py).
-    pq.write_table(table, buf, **_write_options(spec.schema))
-    return buf.getvalue()
+    pq.write_table(table, sink, **_write_options(spec.schema))
+    return sink.getvalue()
 
 
 def _write_options(schema) -> dict:
@@ -84,7 +84,7 @@ def _write_tmp(tmp_dir: str, spec: TableSpec, rows: list[dict]) -> dict:
     digest = hashlib.sha256(data).hexdigest()
     path = FileSystems.join(tmp_dir, f"{spec.name}-{digest[:20]}-{uuid.uuid4().hex[:8]}.parquet")
     with FileSystems.create(path) as f:
-        f.write(data)
+        f.write(memoryview(data))
     return {"table": spec.name, "path": path, "digest": digest, "rows": len(rows)}
 
 
@@ -97,6 +97,14 @@ class _WriteBundlesFn(beam.DoFn):
         self.tables = dict(tables)
         self.max_rows_per_file = max_rows_per_file
         self.max_bytes_per_file = max_bytes_per_file
+
+    def setup(self):
+        # The table and its Parquet bytes (tens of MB a bundle) from ordinary pages, not huge
+        # pages of Arrow's mimalloc arenas: a fresh worker's first write cost about twice the
+        # system time with them (transforms/_worker_memory.py)
+        from ._worker_memory import use_small_pages
+
+        use_small_pages()
 
     def start_bundle(self):
         self.buffers: dict[str, list[dict]] = {k: [] for k in self.tables}
@@ -144,6 +152,11 @@ class _WriteShardFn(beam.DoFn):
     def __init__(self, tmp_dir: str, tables: Mapping[str, TableSpec]):
         self.tmp_dir = tmp_dir
         self.tables = dict(tables)
+
+    def setup(self):
+        from ._worker_memory import use_small_pages  # as _WriteBundlesFn
+
+        use_small_pages()
 
     def process(self, element):
         (kind, shard), rows = element
