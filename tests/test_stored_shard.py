@@ -209,3 +209,61 @@ def test_real_index_shards(mocap_dir, tmp_path):
     for path in table.signature_files:
         for spec, got, want in _both(path, 5, ["canonical", "generic"], table.normalization):
             _assert_same(got, want)
+
+
+def test_prefetched_coarse_distances_are_the_ones_of_one_query_at_a_time(index):
+    """CoarseIndex.prefetch scores many queries per block of coarse vectors: the values are
+    bit for bit those of `distances` for one query (whole groups and row subsets, with and
+    without the histogram term), each handed out once."""
+    from mocap_retrieval.transforms.retrieval import scoring_groups
+    from mocap_retrieval.transforms.shortlist import prefetch_shortlists
+
+    _, table, full = index
+    spec = store.shard_specs(table.signature_files, 14)[0]
+    stored = store.read_stored_shard(spec, table.normalization)
+    queries = [query_from_row(r) for r in full.to_pylist()[:9]]
+    keep = np.ones(len(stored), bool)
+    keep[[2, 5]] = False  # row subsets too
+    for k in (None, keep):
+        want = []
+        for q in queries:
+            for g in scoring_groups(q.signatures, stored.index, "default", k):
+                rows = None if g.whole else g.rows
+                for hist in (g.kwargs["histogram"], not g.kwargs["histogram"]):
+                    want.append((g, rows, hist, stored.coarse.distances(g.query, stored.index, g.config, g.kwargs["weights"], hist, rows)))
+        stored.coarse.prefetch([(g.query, g.config, g.kwargs["weights"], hist, rows) for g, rows, hist, _ in want], stored.index)
+        for g, rows, hist, d in want:
+            got = stored.coarse.distances(g.query, stored.index, g.config, g.kwargs["weights"], hist, rows)
+            assert got.dtype == d.dtype and np.array_equal(got, d)
+        assert all(not v for v in stored.coarse._local.memo.values())  # each used once
+        prefetch_shortlists([q.signatures for q in queries], stored.index, stored.coarse, "default", k)
+        assert sum(len(v) for v in stored.coarse._local.memo.values()) == sum(
+            len(scoring_groups(q.signatures, stored.index, "default", k)) for q in queries)
+        stored.coarse.clear_prefetch()
+
+
+def test_batched_shard_scoring_gives_the_same_candidates(index, monkeypatch):
+    """_ScoreShardFn with the coarse stage batched (PREFETCH_QUERIES at a time) and one query at
+    a time: the same candidate lists."""
+    from mocap_retrieval.transforms import query as query_mod
+    from mocap_retrieval.transforms.shortlist import CoarseIndex
+
+    _, table, full = index
+    queries = [query_from_row(r) for r in full.to_pylist()]
+    specs = store.shard_specs(table.signature_files, 6)
+
+    def score(prefetch):
+        if not prefetch:
+            monkeypatch.setattr(query_mod, "PREFETCH_QUERIES", 1)
+            monkeypatch.setattr(CoarseIndex, "prefetch", lambda self, items, index: None)
+        else:
+            monkeypatch.setattr(query_mod, "PREFETCH_QUERIES", 4)
+        fn = query_mod._ScoreShardFn(table.normalization, "default", 5, False, False, shortlist=3)
+        fn.setup()
+        fn.start_bundle()
+        for s in specs:
+            fn.process((s, 0), queries)
+        return sorted((wv.value[0], wv.value[1]) for wv in fn.finish_bundle())
+
+    batched = score(True)
+    assert score(False) == batched and len(batched) == len(queries)

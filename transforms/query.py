@@ -330,6 +330,12 @@ _SHARDS: "weakref.WeakValueDictionary" = weakref.WeakValueDictionary()
 _SHARDS_LOCK = threading.Lock()
 
 
+# Queries whose coarse distances a scoring worker computes together (shortlist.CoarseIndex.prefetch):
+# each block of a shard's coarse vectors is read once per this many queries; their distances
+# (float64, one vector per query and scoring group) are held meanwhile.
+PREFETCH_QUERIES = 32
+
+
 class _ScoreShardFn(beam.DoFn):
     """Work units: an index shard (a row range of one Parquet file) against one batch of the
     queries (all queries when there is one batch).
@@ -418,13 +424,23 @@ class _ScoreShardFn(beam.DoFn):
             return
         stored = self._stored(spec)
         Metrics.counter(NAMESPACE, "work_units").inc()
-        for q in todo:
-            try:
-                cands = rank_candidates(stored, q, self.config, self.top_k, self.exclude_self, self.exclude_same_performer,
-                                        self.shortlist, self.metric)
-            except ValueError:
-                cands = None  # the query has no comparable signature; reported once, below
-            yield ((q.query_id, q.query_path), cands)
+        batched = bool(self.shortlist and self.shortlist > 0 and self.metric is None and not self.exclude_self
+                       and not self.exclude_same_performer)
+        for start in range(0, len(todo), PREFETCH_QUERIES):
+            part = todo[start : start + PREFETCH_QUERIES]
+            if batched:  # the coarse stage of these queries at once (the same values: shortlist.CoarseIndex.prefetch)
+                from .shortlist import prefetch_shortlists
+
+                prefetch_shortlists([q.signatures for q in part], stored.index, stored.coarse, self.config)
+            for q in part:
+                try:
+                    cands = rank_candidates(stored, q, self.config, self.top_k, self.exclude_self, self.exclude_same_performer,
+                                            self.shortlist, self.metric)
+                except ValueError:
+                    cands = None  # the query has no comparable signature; reported once, below
+                yield ((q.query_id, q.query_path), cands)
+        if batched:
+            stored.coarse.clear_prefetch()
 
 
 class _MergeTopK(beam.CombineFn):

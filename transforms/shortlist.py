@@ -10,7 +10,8 @@ distance -> retrieval -> shortlist.
 
 from __future__ import annotations
 
-from typing import Mapping
+import threading
+from typing import Mapping, Sequence
 
 import numpy as np
 
@@ -20,7 +21,7 @@ from .distance import distances, histogram_distance
 from .retrieval import RetrievalIndex, scoring_groups
 from .signature import Signature
 
-__all__ = ["CoarseIndex", "shortlist", "shortlist_distances", "subset_index"]
+__all__ = ["CoarseIndex", "prefetch_shortlists", "shortlist", "shortlist_distances", "subset_index"]
 
 
 def _query_segment(sig: Signature, config: str) -> np.ndarray:
@@ -36,6 +37,7 @@ class CoarseIndex:
     def __init__(self, coarse: Mapping[str, np.ndarray]):
         self.coarse = {c: np.asarray(v, dtype=np.float32) for c, v in coarse.items()}
         self._cache: dict = {}
+        self._local = threading.local()  # each thread's `prefetch` results (threads may share one index)
 
     @classmethod
     def from_packed(cls, packed: Mapping) -> "CoarseIndex":
@@ -59,29 +61,87 @@ class CoarseIndex:
         """Coarse distance of the query to the clips of configuration `config` (rows of
         coarse[config], all or those in `rows`), float64."""
         w = np.asarray(weights, dtype=np.float64)
+        mine = getattr(self._local, "memo", {}).get(id(query), [])
+        for got in mine:  # `prefetch`ed (the same values), each handed out once: the caller owns it
+            if got[0] is query and got[1] == (config, w.tobytes(), bool(histogram)) and _same_rows(got[2], rows):
+                mine.remove(got)
+                return got[3]
+        return self._many([query], index, config, w, histogram, rows)[0]
+
+    def prefetch(self, items: Sequence[tuple], index) -> None:
+        """Computes, for the calls of `distances` that follow in this thread, the coarse
+        distances of many queries at once: items are (query signature, config, weights,
+        histogram, rows) as `distances` will be called with. Queries that share a config,
+        weights and rows are scored together, each block of the weighted coarse vectors read
+        from memory once for all of them instead of once per query (the coarse stage streams
+        the whole shard per query: memory-bound, and slower still when two workers share the
+        memory); the values are those of one query at a time, bit for bit (the same operations
+        on the same blocks, only the loops swapped). Replaces the previous prefetch."""
+        memo: dict = {}
+        self._local.memo = memo
+        groups: dict = {}
+        for query, config, weights, histogram, rows in items:
+            w = np.asarray(weights, dtype=np.float64)
+            key = (config, w.tobytes(), bool(histogram), None if rows is None else np.asarray(rows).tobytes())
+            groups.setdefault(key, (w, rows, []))[2].append(query)
+        for (config, wkey, histogram, _), (w, rows, queries) in groups.items():
+            for query, d in zip(queries, self._many(queries, index, config, w, histogram, rows)):
+                memo.setdefault(id(query), []).append((query, (config, wkey, histogram), rows, d))
+
+    def clear_prefetch(self) -> None:
+        self._local.memo = {}
+
+    def _many(self, queries, index, config: str, w: np.ndarray, histogram: bool, rows) -> list[np.ndarray]:
         sigma = np.asarray(index.scales[config], dtype=np.float64)
         mult = w[1:] / sigma[1:]
         x, cols, m = self._weighted(config, mult)
         if rows is not None:
             x = x[rows]
-        q = (_query_segment(query, config)[cols].astype(np.float64) * m).astype(np.float32)
+        qs = [(_query_segment(query, config)[cols].astype(np.float64) * m).astype(np.float32) for query in queries]
         bins = coarse_bins(config)
-        out = np.empty(x.shape[0], dtype=np.float32)
+        out = np.empty((len(qs), x.shape[0]), dtype=np.float32)
         step = max(1, (1 << 16) // max(1, x.shape[1]))  # float32 blocks that stay in cache
         buf = np.empty((min(step, x.shape[0]), x.shape[1]), dtype=np.float32)
         for a in range(0, x.shape[0], step):
             b = min(x.shape[0], a + step)
             blk = buf[: b - a]
-            np.subtract(x[a:b], q, out=blk)
-            np.abs(blk, out=blk)
-            blk.sum(axis=1, out=out[a:b])
-        out = out.astype(np.float64) * (2.0 / bins)
-        if histogram and w[0] > 0:
-            p = index.packed[config]
-            if p.histograms is not None and query.histogram is not None and np.asarray(query.histogram).size == p.histograms.shape[1]:
-                h = p.histograms if rows is None else p.histograms[rows]
-                out += w[0] * histogram_distance(query.histogram, h)
-        return out
+            xa = x[a:b]
+            for i, q in enumerate(qs):  # a row's sum depends on that row alone: the same value in any block
+                np.subtract(xa, q, out=blk)
+                np.abs(blk, out=blk)
+                blk.sum(axis=1, out=out[i, a:b])
+        got = []
+        for i, query in enumerate(queries):
+            d = out[i].astype(np.float64) * (2.0 / bins)
+            if histogram and w[0] > 0:
+                p = index.packed[config]
+                if p.histograms is not None and query.histogram is not None and np.asarray(query.histogram).size == p.histograms.shape[1]:
+                    h = p.histograms if rows is None else p.histograms[rows]
+                    d += w[0] * histogram_distance(query.histogram, h)
+            got.append(d)
+        return got
+
+
+def _same_rows(a, b) -> bool:
+    if a is None or b is None:
+        return a is None and b is None
+    return a is b or (a.shape == b.shape and np.array_equal(a, b))
+
+
+def prefetch_shortlists(query_signatures: Sequence[Mapping[str, object]], index, coarse: CoarseIndex, config,
+                        keep: np.ndarray | None = None) -> None:
+    """`coarse.prefetch` of the coarse distances `shortlist` will ask for, for each of these
+    queries (their scoring groups under `config` and `keep`); a query with no usable signature
+    is left to `shortlist` (which raises for it)."""
+    items = []
+    for sigs in query_signatures:
+        try:
+            groups = scoring_groups(sigs, index, config, keep)
+        except ValueError:
+            continue
+        for g in groups:
+            items.append((g.query, g.config, g.kwargs["weights"], g.kwargs["histogram"], None if g.whole else g.rows))
+    coarse.prefetch(items, index)
 
 
 def _smallest(d: np.ndarray, k: int) -> np.ndarray:
