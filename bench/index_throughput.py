@@ -8,6 +8,7 @@
    time of an empty pipeline at each worker count (the runner's fixed start-up cost).
 
     python bench/index_throughput.py [--shared ../shared] [--clips 200] [--pipeline-only] [--repeats 2]
+    python bench/index_throughput.py --pipeline-only --archive --kernels auto --today PYTHON --repeats 3
 
 The pipeline's fixed start-up (runner, worker processes, imports, numba's first kernel load, the
 commit) is a large share of 200 clips' wall time; `--clips 600` (every CMU BVH, HDM05 ASF/AMC and
@@ -170,22 +171,27 @@ def run_other_installation(python: str, src: str, out: str, workers: int) -> dic
     return json.loads(done.stdout.strip().splitlines()[-1])
 
 
-def bench_pipeline(files: list[str], workers: list[int], kernels=("auto",), repeats: int = 1, today: str | None = None) -> None:
+def bench_pipeline(files: list[str], workers: list[int], kernels=("auto",), repeats: int = 1, today: str | None = None,
+                   archive: Path | None = None) -> None:
     from apache_beam.options.pipeline_options import PipelineOptions
 
     from mocap_retrieval.pipelines.index import IndexJob, run_index
 
     tmp = tempfile.mkdtemp(prefix="mocap-bench-")
     try:
-        src = Path(tmp) / "in"
-        src.mkdir()
-        for i, f in enumerate(files):  # one flat folder (AMC needs its ASF beside it)
-            sub = src / f"{i:04d}"
-            sub.mkdir()
-            os.symlink(f, sub / os.path.basename(f))
-            if f.endswith(".amc"):
-                for asf in glob.glob(os.path.join(os.path.dirname(f), "*.asf")):
-                    os.symlink(asf, sub / os.path.basename(asf))
+        if archive is not None:  # the folder as it is: every file, archives' members, the ASF beside its AMCs
+            pattern = str(archive / "**")
+        else:
+            src = Path(tmp) / "in"
+            src.mkdir()
+            for i, f in enumerate(files):  # one folder per file (AMC needs its ASF beside it)
+                sub = src / f"{i:04d}"
+                sub.mkdir()
+                os.symlink(f, sub / os.path.basename(f))
+                if f.endswith(".amc"):
+                    for asf in glob.glob(os.path.join(os.path.dirname(f), "*.asf")):
+                        os.symlink(asf, sub / os.path.basename(asf))
+            pattern = str(src / "**")
         print(f"pipeline  numba cache filled in a separate process ({warm_kernel_cache(files):.1f} s)", flush=True)
         print(f"pipeline  load average {load_average()}; empty pipeline (start-up): "
               + ", ".join(f"workers={n} {empty_pipeline_seconds(n):.1f} s" for n in workers), flush=True)
@@ -200,7 +206,7 @@ def bench_pipeline(files: list[str], workers: list[int], kernels=("auto",), repe
                     opts = PipelineOptions(["--direct_running_mode=multi_processing", f"--direct_num_workers={n}"])
                     out = Path(tmp) / f"out{n}-{k}-{rep}"
                     cpu, main, t = _children_cpu(), time.process_time(), time.perf_counter()
-                    summary = run_index(IndexJob(inputs=[str(src / "**")], output=str(out)), opts)
+                    summary = run_index(IndexJob(inputs=[pattern], output=str(out)), opts)
                     dt, cpu, main = time.perf_counter() - t, _children_cpu() - cpu, time.process_time() - main
                     results[(n, k)] = dt
                     cpus[(n, k)] = cpu + main
@@ -210,7 +216,7 @@ def bench_pipeline(files: list[str], workers: list[int], kernels=("auto",), repe
                     shutil.rmtree(out, ignore_errors=True)
                 if today:
                     out = Path(tmp) / f"out{n}-today-{rep}"
-                    got = run_other_installation(today, str(src / "**"), str(out), n)
+                    got = run_other_installation(today, pattern, str(out), n)
                     results[(n, "today")], cpus[(n, "today")] = got["seconds"], got["worker_cpu"] + got["main_cpu"]
                     print(f"pipeline  DirectRunner multi_processing workers={n} {'today':13s} {got['signatures'] / got['seconds']:8.1f} clips/s  "
                           f"({got['signatures']} clips, {got['seconds']:.1f} s wall, {got['worker_cpu']:.1f} s worker CPU + "
@@ -255,6 +261,9 @@ def main() -> int:
     ap.add_argument("--pipeline-only", action="store_true", help="only the index pipeline runs")
     ap.add_argument("--repeats", type=int, default=1,
                     help="run the side-by-side pipeline comparison this many times (each repeat prints its ratios)")
+    ap.add_argument("--archive", action="store_true",
+                    help="the pipeline indexes the whole shared MoCap folder as it is (every file, the archives' members "
+                         "too: what a nightly re-index of an archive reads) instead of --clips files")
     ap.add_argument("--today", metavar="PYTHON", default=None,
                     help="also run the pipeline with this interpreter of another installation (e.g. a venv of a checkout of "
                          "the code as issue 12 found it, 1727c31) and print compiled-vs-it ratios beside the numpy-path ones")
@@ -266,11 +275,16 @@ def main() -> int:
         print(f"no shared data at {mocap}", file=sys.stderr)
         return 1
     files = _files(mocap, args.clips)
-    print(f"{len(files)} files from {mocap}; {os.cpu_count()} cores")
+    if args.archive:  # (files: still the parse / signature parts' and the numba warm-up's)
+        n = sum(os.path.isfile(f) for f in glob.glob(str(mocap / "**"), recursive=True))
+        print(f"pipeline on the whole archive {mocap}: {n} files (zip members are clips too); {os.cpu_count()} cores")
+    else:
+        print(f"{len(files)} files from {mocap}; {os.cpu_count()} cores")
     if not args.pipeline_only:
         bench_parse(files, args.peer_clips)
         bench_signature(files)
-    bench_pipeline(files, [1, 2], tuple(args.kernels.split(",")), max(1, args.repeats), args.today)
+    bench_pipeline(files, [1, 2], tuple(args.kernels.split(",")), max(1, args.repeats), args.today,
+                   mocap if args.archive else None)
     return 0
 
 
