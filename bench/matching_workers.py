@@ -185,8 +185,12 @@ with open(qpath, "rb") as f:
 with open(qpath + ".normalization", "rb") as f:
     norm = pickle.load(f)
 r0 = resource.getrusage(resource.RUSAGE_SELF)
+from mocap_retrieval.transforms import store
 for spec in shard_specs([path], shard_size)[:shards]:
-    stored = StoredIndex(read_shard(spec, configs=["canonical", "generic"]), norm)
+    if hasattr(store, "read_stored_shard"):  # as the scoring DoFn builds a shard (installations before it: the general path)
+        stored = store.read_stored_shard(spec, norm, store.open_shard_file, ["canonical", "generic"])
+    else:
+        stored = StoredIndex(read_shard(spec, configs=["canonical", "generic"]), norm)
     for q in queries:
         rank_candidates(stored, q, "default", 10, False, False, int(sys.argv[6]), None)
     del stored
