@@ -4,20 +4,16 @@ from __future__ import annotations
 
 import datetime
 import os
-import shutil
 import time
 
-import apache_beam as beam
 import numpy as np
 import pytest
-from apache_beam.options.pipeline_options import PipelineOptions
 from apache_beam.testing.test_pipeline import TestPipeline
 from apache_beam.testing.util import BeamAssertException, assert_that
 
 from conftest import RUNNERS, random_walk_clip
 from mocap_retrieval.transforms import tables
 from mocap_retrieval.pipelines.cli import main as cli_main
-from mocap_retrieval.pipelines.index import IndexJob, run_index
 from mocap_retrieval.schemas import ERROR_SCHEMA, SIGNATURE_SCHEMA
 from mocap_retrieval.transforms.index import ERROR, SIGNATURE, IndexMotionFiles
 
