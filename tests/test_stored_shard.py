@@ -267,3 +267,29 @@ def test_batched_shard_scoring_gives_the_same_candidates(index, monkeypatch):
 
     batched = score(True)
     assert score(False) == batched and len(batched) == len(queries)
+
+
+def test_whole_tables_of_several_files(index, tmp_path, monkeypatch):
+    """read_stored_files: the StoredIndex of read_tables over several files (rows of each out of
+    clip order, files in any order); files of different columns go the general way."""
+    _, table, full = index
+    monkeypatch.setattr(store, "SHARD_READ_BATCH", 3)
+    paths = []
+    for i, (lo, hi) in enumerate(((9, 14), (0, 4), (4, 9))):
+        paths.append(str(tmp_path / f"signatures-part-{i}.parquet"))
+        pq.write_table(full.slice(lo, hi - lo), paths[-1], row_group_size=2)
+    for files in (paths, paths[:1], paths[::-1]):
+        for configs in (None, ["canonical", "generic"]):
+            want = store.StoredIndex(store.read_tables(files, configs=configs), table.normalization)
+            _assert_same(store.read_stored_files(files, table.normalization, configs=configs), want)
+    odd = str(tmp_path / "signatures-part-old.parquet")
+    pq.write_table(full.slice(0, 4).drop_columns([store.COARSE_COLUMN]), odd)
+    general = []
+    real = store.read_tables
+    monkeypatch.setattr(store, "read_tables", lambda *a, **k: general.append(1) or real(*a, **k))
+    mixed = [paths[0], paths[2], odd]
+    got = store.read_stored_files(mixed, table.normalization)
+    assert general == [1]
+    _assert_same(got, store.StoredIndex(real(mixed), table.normalization))
+    with pytest.raises(FileNotFoundError):  # a deleted file: the general path's error (load_stored moves on)
+        store.read_stored_files([paths[0], str(tmp_path / "gone.parquet")], table.normalization)

@@ -234,14 +234,18 @@ class _RankWholeIndexFn(beam.DoFn):
         self._shared = Shared()
         self._stored = None
 
+    def setup(self):
+        # The index from ordinary pages (transforms/_worker_memory.py); loading a 20,000-clip
+        # table: bench/index_load.py
+        use_small_pages()
+
     def _load(self):
         Metrics.counter(NAMESPACE, "index_loads").inc()
         from apache_beam.io.filesystems import FileSystems
 
         from . import store
 
-        stored, table = load_stored(self.table, lambda t: store.StoredIndex(store.read_tables(t.signature_files, FileSystems.open),
-                                                                            t.normalization))
+        stored, table = load_stored(self.table, lambda t: store.read_stored_files(t.signature_files, t.normalization, FileSystems.open))
         return _Holder((stored, table.metric if self.use_metric else None))
 
     def process(self, q):

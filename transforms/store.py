@@ -22,7 +22,8 @@ from .distance import PackedSignatures
 from .retrieval import RetrievalIndex
 from .signature import N_FEATURES
 
-__all__ = ["ShardSpec", "shard_specs", "read_shard", "open_shard_file", "read_tables", "StoredIndex", "META_COLUMNS", "stored_coarse"]
+__all__ = ["ShardSpec", "shard_specs", "read_shard", "read_stored_shard", "read_stored_files", "open_shard_file", "read_tables",
+           "StoredIndex", "META_COLUMNS", "stored_coarse"]
 
 log = logging.getLogger(__name__)
 
@@ -334,11 +335,43 @@ def read_stored_shard(spec: ShardSpec, normalization: dict | None, open_file: Ca
     that do not fit their lists) is read the general way."""
     configs = config_names() if configs is None else configs
     try:
-        with open_file(spec.path) as f:
-            built = _stream_stored(pq.ParquetFile(f, pre_buffer=False), spec, configs, normalization)
+        built = _stream_stored(open_file, [spec], configs, normalization)
     except Exception as exc:
         raise _named(spec.path, exc) from exc
     return built if built is not None else StoredIndex(read_shard(spec, open_file, configs), normalization)
+
+
+def read_stored_files(files: Sequence[str], normalization: dict | None, open_file: Callable = _open, configs=None) -> StoredIndex:
+    """`StoredIndex(read_tables(files, open_file, configs), normalization)` (a whole table, e.g. the
+    whole-index query path's), streamed file after file as `read_stored_shard` streams a shard.
+    Files whose columns differ (generations of older formats side by side), and any file the
+    streamed build does not cover, are read the general way (which names a bad file)."""
+    configs = config_names() if configs is None else configs
+    specs = [ShardSpec(path, 0, -1) for path in sorted(files)]  # stop: the file's rows, from its footer
+    try:
+        built = _stream_stored(open_file, specs, configs, normalization) if specs else None
+    except Exception:  # read again the general way: the same table, or the error naming the file
+        built = None
+    return built if built is not None else StoredIndex(read_tables(files, open_file, configs), normalization)
+
+
+class _Batch:
+    """A record batch of the streamed build and the position of its first row among all rows."""
+
+    def __init__(self, batch, pos: int):
+        self.batch, self.pos, self.num_rows = batch, pos, batch.num_rows
+
+    def column(self, name):
+        return self.batch.column(name)
+
+
+def _heavy_batches(open_file: Callable, specs: Sequence[ShardSpec], columns):
+    pos = 0
+    for spec in specs:
+        with open_file(spec.path) as f:
+            for batch in _shard_batches(pq.ParquetFile(f, pre_buffer=False), spec, columns):
+                yield _Batch(batch, pos)
+                pos += batch.num_rows
 
 
 class _Irregular(Exception):
@@ -375,16 +408,30 @@ class _ListTarget:
             self.out[starts[i] : starts[i] + n] = vals[lo : lo + n]
 
 
-def _stream_stored(pf, spec: ShardSpec, configs, normalization) -> StoredIndex | None:
+def _stream_stored(open_file: Callable, specs: Sequence[ShardSpec], configs, normalization) -> StoredIndex | None:
+    """The streamed build of the rows of `specs` (row ranges of files of one schema; a stop < 0:
+    to the file's end), in that order before the sort by clip; None where it does not apply."""
     from .coarse import COARSE_VERSION, coarse_layout
 
-    file_schema = pf.schema_arrow
-    names = set(file_schema.names)
-    wanted = [c for c in _columns(configs) if c in names]
-    heavy = [c for c in wanted if c.endswith(("_features", "_histogram")) or c == COARSE_COLUMN]
-    light = [c for c in wanted if c not in heavy]
-    meta = pa.Table.from_batches(list(_shard_batches(pf, spec, light)),
-                                 schema=pa.schema([file_schema.field(c) for c in light], metadata=file_schema.metadata))
+    file_schema, parts, resolved = None, [], []
+    for spec in specs:
+        with open_file(spec.path) as f:
+            pf = pq.ParquetFile(f, pre_buffer=False)
+            if file_schema is None:
+                file_schema = pf.schema_arrow
+                names = set(file_schema.names)
+                wanted = [c for c in _columns(configs) if c in names]
+                heavy = [c for c in wanted if c.endswith(("_features", "_histogram")) or c == COARSE_COLUMN]
+                light = [c for c in wanted if c not in heavy]
+                light_schema = pa.schema([file_schema.field(c) for c in light], metadata=file_schema.metadata)
+            elif any(c not in pf.schema_arrow.names or not pf.schema_arrow.field(c).equals(file_schema.field(c), check_metadata=True)
+                     for c in wanted) or {c for c in _columns(configs) if c in set(pf.schema_arrow.names)} != set(wanted):
+                return None  # files of different columns: the general path concatenates them
+            if spec.stop < 0:
+                spec = ShardSpec(spec.path, 0, pf.metadata.num_rows)
+            resolved.append(spec)
+            parts.append(pa.Table.from_batches(list(_shard_batches(pf, spec, light)), schema=light_schema))
+    meta = parts[0] if len(parts) == 1 else pa.concat_tables(parts)
     n = meta.num_rows
     order = np.arange(n)
     if n:
@@ -431,11 +478,9 @@ def _stream_stored(pf, spec: ShardSpec, configs, normalization) -> StoredIndex |
 
     hist_len = {}
     read_cols = [c for c in heavy if c in targets or (c == COARSE_COLUMN and coarse_ok)]
-    pos = 0
     try:
-        for batch in _shard_batches(pf, spec, read_cols):
-            d = dest[pos : pos + batch.num_rows]
-            pos += batch.num_rows
+        for batch in _heavy_batches(open_file, resolved, read_cols):
+            d = dest[batch.pos : batch.pos + batch.num_rows]
             for name in read_cols:
                 arr = batch.column(name)
                 if name == COARSE_COLUMN:

@@ -485,9 +485,14 @@ class _RankLatestIndexFn(beam.DoFn):
         self.generation = None
         self._stored = None
 
+    def setup(self):
+        from ._worker_memory import use_small_pages  # the loaded index from ordinary pages (as RankQueries' workers)
+
+        use_small_pages()
+
     def _load(self):
         from .index_table import IndexTable, load_stored
-        from .store import StoredIndex, read_tables
+        from .store import read_stored_files
 
         gen = (tables.read_manifest(self.index_dir) or {}).get("generation")
         if gen is not None and gen == self.generation:
@@ -495,7 +500,7 @@ class _RankLatestIndexFn(beam.DoFn):
         # IndexTable reads one generation (versions checked); load_stored moves on to the current
         # one when a commit deletes it before its files are read
         stored, table = load_stored(IndexTable(self.index_dir),
-                                    lambda t: StoredIndex(read_tables(t.signature_files, FileSystems.open), t.normalization))
+                                    lambda t: read_stored_files(t.signature_files, t.normalization, FileSystems.open))
         self.metric = table.metric if self.metric_mode == "auto" else None
         self._stored, self.generation = stored, table.generation
         Metrics.counter(NAMESPACE, "index_loads").inc()
