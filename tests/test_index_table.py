@@ -204,7 +204,7 @@ def test_a_query_spanning_two_commits_completes_on_the_current_generation(world,
 
     d = _copy_index(world, tmp_path)
     started_on = tables.read_manifest(str(d))["generation"]
-    real = store.read_tables
+    real = store.read_stored_files  # the query worker's read of the whole table
     commits = []
 
     def two_commits_first(files, *a, **kw):
@@ -213,7 +213,7 @@ def test_a_query_spanning_two_commits_completes_on_the_current_generation(world,
             commits.append(_commit_subset(d, {"k01.trc", "k02.trc", "k05.trc"}))
         return real(files, *a, **kw)
 
-    monkeypatch.setattr(store, "read_tables", two_commits_first)
+    monkeypatch.setattr(store, "read_stored_files", two_commits_first)
     job = QueryJob(index=str(d), queries=[str(world / "clips" / "k05.trc")], output=str(tmp_path / "q"), top_k=10,
                    force_mode="whole_index", metric="none")
     summary = run_query(job, PipelineOptions([]))

@@ -315,7 +315,7 @@ def test_a_query_running_across_a_commit_completes(tmp_path, monkeypatch):
     clips, out = _small_index(tmp_path)
     _index(out, clips / "*.npy")  # an older generation, deleted by the commit below
     started_on = _generation(out)
-    real = store.read_tables
+    real = store.read_stored_files  # the query worker's read of the whole table
     commits = []
 
     def delayed(files, *a, **kw):
@@ -324,7 +324,7 @@ def test_a_query_running_across_a_commit_completes(tmp_path, monkeypatch):
             commits.append(tables.commit_tables(str(out), gen))
         return real(files, *a, **kw)
 
-    monkeypatch.setattr(store, "read_tables", delayed)
+    monkeypatch.setattr(store, "read_stored_files", delayed)
     job = QueryJob(index=str(out), queries=[str(clips / "walk_0.npy")], output=str(tmp_path / "q"), top_k=10,
                    force_mode="whole_index")
     summary = run_query(job, PipelineOptions([]))
