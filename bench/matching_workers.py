@@ -18,7 +18,9 @@ twice the wall time), the shard reads and work units (the DoFn's counters), and,
 run, the wall time of an empty pipeline at the same worker count (the runner's start-up: worker
 processes, imports, stages), with the ratio of the times beyond it (a diagnostic; the target is
 on the whole wall time). The load (`uptime`) is printed at start, with every run and at the end:
-on a busy machine the 2-worker ratio is not the machine's.
+on a busy machine the 2-worker ratio is not the machine's. The table's file is read through once
+before the runs, so that they read it from the page cache (a run after a pause otherwise reads
+part of a 7 GB table from disk, which this VM's page cache does not keep).
 
 With `--trace`, each run also prints per worker process its work units, when the first one
 started and the last one ended (seconds after the pipeline was started) and their CPU seconds
@@ -383,6 +385,12 @@ def main(argv=None) -> int:
             os.replace(path + ".part", path)
             print(f"replicated table of {args.clips} clips written ({time.perf_counter() - t_write:.0f} s, "
                   f"{os.path.getsize(path) / 2**30:.1f} GiB)", flush=True)
+        t_cache = time.perf_counter()
+        with open(path, "rb") as f:  # the table's file into the page cache: every run reads it from memory, not disk
+            while f.read(1 << 24):
+                pass
+        print(f"table file read through once ({os.path.getsize(path) / 2**30:.2f} GiB, {time.perf_counter() - t_cache:.1f} s: "
+              "the page cache holds it for the runs)", flush=True)
         qpath = os.path.join(tmp, "queries.pickle")
         with open(qpath, "wb") as f:
             pickle.dump(qs, f)
