@@ -93,9 +93,9 @@ def test_a_table_in_clip_order_is_copied_in_blocks(index, tmp_path, monkeypatch)
     calls = []
     real = store._ListTarget.take
 
-    def take(self, arr, dest):
+    def take(self, arr, dest, stored=None):
         calls.append(np.all(np.diff(dest) == 1))
-        return real(self, arr, dest)
+        return real(self, arr, dest, stored)
 
     monkeypatch.setattr(store._ListTarget, "take", take)
     for spec, got, want in _both(path, 5, None, table.normalization):

@@ -48,6 +48,7 @@ __all__ = [
     "coarse_segment",
     "coarse_vector",
     "split_coarse",
+    "coarse_segments",
 ]
 
 COARSE_VERSION = COARSE_FORMAT_VERSION
@@ -140,12 +141,22 @@ def split_coarse(flat_values: np.ndarray, row_offsets: np.ndarray, present: Mapp
         lengths += length * present[config].astype(np.int64)
     if not np.array_equal(np.diff(row_offsets), lengths):
         return None
-    out, start = {}, row_offsets[:-1].astype(np.int64).copy()
-    for config, length in layout:
-        seg = np.full((n, length), np.nan, np.float32)
-        has = np.flatnonzero(present[config])
-        if has.size:
-            seg[has] = flat_values[start[has, None] + np.arange(length)[None, :]]
+    return coarse_segments(flat_values, row_offsets[:-1], present)
+
+
+def coarse_segments(flat_values: np.ndarray, starts: np.ndarray, present: Mapping[str, np.ndarray],
+                    configs=None) -> dict[str, np.ndarray]:
+    """{config: [n, length] float32} of stored vectors whose row r starts at flat_values[starts[r]]
+    and holds the segments of the configs present for it, in `coarse_layout()` order; NaN rows
+    where present[config] is False. configs: only these segments (None: all)."""
+    n = starts.size
+    out, start = {}, np.asarray(starts, dtype=np.int64).copy()
+    for config, length in coarse_layout():
+        if configs is None or config in configs:
+            seg = np.full((n, length), np.nan, np.float32)
+            has = np.flatnonzero(present[config])
+            if has.size:
+                seg[has] = flat_values[start[has, None] + np.arange(length)[None, :]]
+            out[config] = seg
         start += length * present[config].astype(np.int64)
-        out[config] = seg
     return out

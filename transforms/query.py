@@ -430,11 +430,11 @@ class _ScoreShardFn(beam.DoFn):
         Metrics.counter(NAMESPACE, "work_units").inc()
         batched = bool(self.shortlist and self.shortlist > 0 and self.metric is None and not self.exclude_self
                        and not self.exclude_same_performer)
+        from .shortlist import prefetch_shortlists
+
         for start in range(0, len(todo), PREFETCH_QUERIES):
             part = todo[start : start + PREFETCH_QUERIES]
             if batched:  # the coarse stage of these queries at once (the same values: shortlist.CoarseIndex.prefetch)
-                from .shortlist import prefetch_shortlists
-
                 prefetch_shortlists([q.signatures for q in part], stored.index, stored.coarse, self.config)
             for q in part:
                 try:

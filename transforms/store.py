@@ -205,7 +205,7 @@ def _packed(table: pa.Table, config: str) -> tuple[PackedSignatures | None, np.n
     sizes = sub.column(f"{config}_rows").to_numpy(zero_copy_only=False).astype(np.int64)
     if flat is None:
         flat = flat_list_values(sub.column(f"{config}_features"), np.float32)
-    feats = flat.astype(np.float32, copy=False).reshape(-1, N_FEATURES)
+    feats = flat.reshape(-1, N_FEATURES)  # float32 (flat_list_values)
     offsets = np.zeros(sizes.size + 1, np.int64)
     np.cumsum(sizes, out=offsets[1:])
     hist_col = sub.column(f"{config}_histogram")
@@ -355,22 +355,13 @@ def read_stored_files(files: Sequence[str], normalization: dict | None, open_fil
     return built if built is not None else StoredIndex(read_tables(files, open_file, configs), normalization)
 
 
-class _Batch:
-    """A record batch of the streamed build and the position of its first row among all rows."""
-
-    def __init__(self, batch, pos: int):
-        self.batch, self.pos, self.num_rows = batch, pos, batch.num_rows
-
-    def column(self, name):
-        return self.batch.column(name)
-
-
 def _heavy_batches(open_file: Callable, specs: Sequence[ShardSpec], columns):
+    """(position of its first row among all the specs' rows, record batch), spec after spec."""
     pos = 0
     for spec in specs:
         with open_file(spec.path) as f:
             for batch in _shard_batches(pq.ParquetFile(f, pre_buffer=False), spec, columns):
-                yield _Batch(batch, pos)
+                yield pos, batch
                 pos += batch.num_rows
 
 
@@ -386,18 +377,19 @@ class _ListTarget:
         self.out = np.empty(total, np.float32)
         self.starts, self.lengths = starts, lengths
 
-    def take(self, arr, dest: np.ndarray):
-        """One batch: `arr` a list array of file rows whose sorted rows are `dest`."""
+    def take(self, arr, dest: np.ndarray, stored: np.ndarray | None = None):
+        """One batch: `arr` a list array of file rows whose sorted rows are `dest`; `stored`: the
+        batch's rows that hold a list at all (None: every row with a length). Raises _Irregular
+        when a row's list is not of its length."""
         offsets = arr.offsets.to_numpy(zero_copy_only=False).astype(np.int64)
-        values = arr.values
         got = np.diff(offsets)
         want = self.lengths[dest]
-        use = want >= 0
+        use = want >= 0 if stored is None else (want >= 0) & stored
         if not np.array_equal(got[use], want[use]):
             raise _Irregular()
         if not use.any():
             return
-        vals = values.to_numpy(zero_copy_only=False)  # a view: float lists without nulls
+        vals = arr.values.to_numpy(zero_copy_only=False)  # a view: float lists without nulls
         starts = self.starts[dest]
         if use.all() and np.all(np.diff(dest) == 1) and np.all(np.diff(starts) == want[:-1]):
             lo, hi = int(offsets[0]), int(offsets[-1])  # rows in order, one block
@@ -411,7 +403,7 @@ class _ListTarget:
 def _stream_stored(open_file: Callable, specs: Sequence[ShardSpec], configs, normalization) -> StoredIndex | None:
     """The streamed build of the rows of `specs` (row ranges of files of one schema; a stop < 0:
     to the file's end), in that order before the sort by clip; None where it does not apply."""
-    from .coarse import COARSE_VERSION, coarse_layout
+    from .coarse import COARSE_VERSION, coarse_layout, coarse_segments
 
     file_schema, parts, resolved = None, [], []
     for spec in specs:
@@ -424,9 +416,11 @@ def _stream_stored(open_file: Callable, specs: Sequence[ShardSpec], configs, nor
                 heavy = [c for c in wanted if c.endswith(("_features", "_histogram")) or c == COARSE_COLUMN]
                 light = [c for c in wanted if c not in heavy]
                 light_schema = pa.schema([file_schema.field(c) for c in light], metadata=file_schema.metadata)
-            elif any(c not in pf.schema_arrow.names or not pf.schema_arrow.field(c).equals(file_schema.field(c), check_metadata=True)
-                     for c in wanted) or {c for c in _columns(configs) if c in set(pf.schema_arrow.names)} != set(wanted):
-                return None  # files of different columns: the general path concatenates them
+            else:
+                here = pf.schema_arrow
+                if ([c for c in _columns(configs) if c in set(here.names)] != wanted
+                        or any(not here.field(c).equals(file_schema.field(c), check_metadata=True) for c in wanted)):
+                    return None  # files of different columns: the general path concatenates them
             if spec.stop < 0:
                 spec = ShardSpec(spec.path, 0, pf.metadata.num_rows)
             resolved.append(spec)
@@ -472,29 +466,26 @@ def _stream_stored(open_file: Callable, specs: Sequence[ShardSpec], configs, nor
         row_len = sum(length * present[c].astype(np.int64) for c, length in layout)
         coarse_starts = np.zeros(n, np.int64)
         np.cumsum(row_len[:-1], out=coarse_starts[1:])
-        coarse_has = np.zeros(n, bool)  # rows whose vector is stored (and fits)
+        coarse_has = np.zeros(n, bool)  # rows whose vector is stored
         coarse_target = _ListTarget(int(row_len.sum()), coarse_starts, row_len)
-        coarse_flat = coarse_target.out
 
     hist_len = {}
     read_cols = [c for c in heavy if c in targets or (c == COARSE_COLUMN and coarse_ok)]
     try:
-        for batch in _heavy_batches(open_file, resolved, read_cols):
-            d = dest[batch.pos : batch.pos + batch.num_rows]
+        for pos, batch in _heavy_batches(open_file, resolved, read_cols):
+            d = dest[pos : pos + batch.num_rows]
             for name in read_cols:
                 arr = batch.column(name)
                 if name == COARSE_COLUMN:
-                    ok = pc.is_valid(arr).to_numpy(zero_copy_only=False)
-                    coarse_has[d] = ok
-                    wanted_len = row_len[d]
-                    if not np.array_equal(np.diff(arr.offsets.to_numpy(zero_copy_only=False))[ok], wanted_len[ok]):
-                        coarse_ok = False  # lengths that do not fit the layout: no stored vectors (stored_coarse)
-                        read_cols = [c for c in read_cols if c != COARSE_COLUMN]
+                    if not coarse_ok:
                         continue
-                    saved = coarse_target.lengths
-                    coarse_target.lengths = np.where(coarse_has, row_len, -1)
-                    coarse_target.take(arr, d)
-                    coarse_target.lengths = saved
+                    ok = pc.is_valid(arr).to_numpy(zero_copy_only=False)
+                    try:
+                        coarse_target.take(arr, d, ok)
+                    except _Irregular:  # lengths that do not fit the layout: no stored vectors (as stored_coarse)
+                        coarse_ok = False
+                        continue
+                    coarse_has[d] = ok
                     continue
                 if name.endswith("_histogram"):
                     c = name[: -len("_histogram")]
@@ -526,16 +517,6 @@ def _stream_stored(open_file: Callable, specs: Sequence[ShardSpec], configs, nor
         packed[c] = PackedSignatures(feats, offsets, hists, layout_of(c), c)
         members_out[c] = members
     coarse = None
-    if coarse_ok:
-        # as stored_coarse: rows without a stored vector have none of its segments
-        coarse, start = {}, coarse_starts.copy()
-        for c, length in layout:
-            here = present[c] & coarse_has
-            if c in packed:
-                seg = np.full((n, length), np.nan, np.float32)
-                rows = np.flatnonzero(here)
-                if rows.size:
-                    seg[rows] = coarse_flat[start[rows, None] + np.arange(length)[None, :]]
-                coarse[c] = seg
-            start += length * present[c].astype(np.int64)
+    if coarse_ok:  # as stored_coarse: rows without a stored vector have none of its segments
+        coarse = coarse_segments(coarse_target.out, coarse_starts, {c: present[c] & coarse_has for c, _ in layout}, packed)
     return StoredIndex._from_parts(meta, packed, members_out, normalization, coarse)
